@@ -1,0 +1,1 @@
+"""api: arrives with its own issue; see README."""

@@ -1,0 +1,1 @@
+"""deploy: arrives with its own issue; see README."""

@@ -1,0 +1,116 @@
+"""The two solvers of one quasi-dynamic step: an exact QP (ProxSuite) and a log-barrier Newton method.
+
+Both solve over v with a diagonal cost matrix Q = diag(qd):
+    exact:     min 1/2 v'Qv - b'v                      s.t.  C v + e >= 0
+    smoothed:  min kappa (1/2 v'Qv - b'v) - sum log(C v + e)
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import numpy as np
+import proxsuite
+from scipy.linalg.lapack import dpotrf, dpotrs
+
+_BIG = 1e20
+
+
+class SolverError(RuntimeError):
+    """A step's optimisation problem could not be solved."""
+
+
+@dataclass(frozen=True)
+class QPSolution:
+    """Primal solution and the constraint impulses (one per row, >= 0)."""
+
+    v: np.ndarray
+    impulse: np.ndarray
+    iterations: int
+
+
+def solve_qp(qd, b, C, e, x0=None, z0=None, eps: float = 1e-9) -> QPSolution:
+    """Exact step QP with ProxSuite's dense solver, warm-started from (x0, z0) when given."""
+    n, m = len(qd), len(e)
+    if m == 0:
+        return QPSolution(b / qd, np.zeros(0), 0)
+    qp = proxsuite.proxqp.dense.QP(n, 0, m)
+    qp.settings.eps_abs = eps
+    qp.settings.eps_rel = 0.0
+    qp.settings.verbose = False
+    if x0 is not None:
+        qp.settings.initial_guess = proxsuite.proxqp.InitialGuess.WARM_START
+    qp.init(np.diag(qd), -b, None, None, C, -e, np.full(m, _BIG))
+    if x0 is not None:
+        qp.solve(np.asarray(x0, float), None, None if z0 is None else -np.asarray(z0, float))
+    else:
+        qp.solve()
+    status = qp.results.info.status
+    if status != proxsuite.proxqp.QPSolverOutput.PROXQP_SOLVED:
+        raise SolverError(f"ProxSuite did not solve the contact QP: {status}")
+    # ProxSuite's Lagrangian is H x + g + C'z = 0, so an active lower bound has z <= 0.
+    return QPSolution(qp.results.x.copy(), np.maximum(-qp.results.z, 0.0), qp.results.info.iter)
+
+
+def strictly_feasible_point(qd, C, e, margin: float) -> np.ndarray:
+    """Phase 1: the smallest v (Q-norm) with C v + e >= margin, so the barrier can start there."""
+    sol = solve_qp(qd, np.zeros(len(qd)), C, e - margin)
+    return sol.v
+
+
+@dataclass(frozen=True)
+class BarrierSolution:
+    """Barrier minimiser, its slacks, the Cholesky factor of the Hessian there, and iterations."""
+
+    v: np.ndarray
+    slack: np.ndarray
+    chol: np.ndarray  # lower-triangular L with L L' = Hessian at v
+    iterations: int
+
+
+def barrier_newton(qd, b, C, e, kappa: float, v0=None, tol: float = 1e-10,
+                   max_iter: int = 100, alpha: float = 0.4, beta: float = 0.5) -> BarrierSolution:
+    """Damped Newton with backtracking on the log-barrier problem, from a strictly feasible v0."""
+    n = len(qd)
+    kq = kappa * qd
+    v = np.zeros(n) if v0 is None else np.array(v0, dtype=float)
+    s = C @ v + e
+    if np.any(s <= 0.0):
+        raise SolverError("barrier start point is not strictly feasible")
+    # Move the start toward the contact-free optimum b/qd as far as stays well inside the barrier:
+    # a deterministic warm start that saves Newton iterations when few contacts are active.
+    dv = b / qd - v
+    Cdv = C @ dv
+    neg = Cdv < 0.0
+    step = 1.0 if not neg.any() else min(1.0, 0.5 * float(np.min(-s[neg] / Cdv[neg])))
+    v = v + step * dv
+    s = s + step * Cdv
+    kb = kappa * b
+    Kq = np.diag(kq)
+    f = 0.5 * v @ (kq * v) - kb @ v - np.sum(np.log(s))
+    for it in range(max_iter):
+        inv_s = 1.0 / s
+        g = kq * v - kb - C.T @ inv_s
+        W = C * inv_s[:, None]
+        L, info = dpotrf(W.T @ W + Kq, lower=1, clean=1)
+        if info != 0:
+            raise SolverError("barrier Hessian is not positive definite")
+        dv = -dpotrs(L, g, lower=1)[0]
+        decrement = -(g @ dv)
+        if 0.5 * decrement < tol:
+            return BarrierSolution(v, s, L, it)
+        Cdv = C @ dv
+        neg = Cdv < 0.0
+        # Stepping at most 0.99 of the way to the nearest constraint keeps every slack positive.
+        step = min(1.0, 0.99 * float(np.min(-s[neg] / Cdv[neg]))) if neg.any() else 1.0
+        for _ in range(60):
+            v_new = v + step * dv
+            s_new = s + step * Cdv
+            f_new = 0.5 * v_new @ (kq * v_new) - kb @ v_new - np.sum(np.log(s_new))
+            if f_new <= f - alpha * step * decrement:
+                break
+            step *= beta
+        else:
+            raise SolverError("barrier line search failed")
+        v, s, f = v_new, s_new, f_new
+    raise SolverError(f"barrier Newton did not converge in {max_iter} iterations (kappa={kappa})")

@@ -1,0 +1,219 @@
+"""A task's scene written once: geometry, masses, friction, limits and gains as plain dataclasses.
+
+Both simulators are compiled from these objects (`factory.planning_model` for Pinocchio,
+`factory.mujoco_model` for MuJoCo), so nothing is copied by hand between them.
+Poses follow the SDF convention: a link's pose is given in its robot's model frame at the zero
+configuration, as (xyz, rpy) with R = Rz(yaw) Ry(pitch) Rx(roll); a joint sits at its child
+link's origin and its axis is given in the model frame.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass, field
+from typing import Literal
+
+import numpy as np
+
+
+def rpy_to_matrix(rpy) -> np.ndarray:
+    """Rotation matrix of extrinsic roll-pitch-yaw angles (R = Rz Ry Rx)."""
+    r, p, y = (float(a) for a in rpy)
+    cr, sr, cp, sp, cy, sy = np.cos(r), np.sin(r), np.cos(p), np.sin(p), np.cos(y), np.sin(y)
+    rx = np.array([[1, 0, 0], [0, cr, -sr], [0, sr, cr]])
+    ry = np.array([[cp, 0, sp], [0, 1, 0], [-sp, 0, cp]])
+    rz = np.array([[cy, -sy, 0], [sy, cy, 0], [0, 0, 1]])
+    return rz @ ry @ rx
+
+
+def matrix_to_quat_wxyz(R: np.ndarray) -> np.ndarray:
+    """Unit quaternion (w, x, y, z) of a rotation matrix."""
+    import scipy.spatial.transform as tf
+
+    x, y, z, w = tf.Rotation.from_matrix(R).as_quat()
+    return np.array([w, x, y, z])
+
+
+@dataclass(frozen=True)
+class Pose:
+    """A rigid transform as translation and roll-pitch-yaw."""
+
+    xyz: tuple[float, float, float] = (0.0, 0.0, 0.0)
+    rpy: tuple[float, float, float] = (0.0, 0.0, 0.0)
+
+    def matrix(self) -> np.ndarray:
+        """4x4 homogeneous matrix."""
+        T = np.eye(4)
+        T[:3, :3] = rpy_to_matrix(self.rpy)
+        T[:3, 3] = self.xyz
+        return T
+
+
+@dataclass(frozen=True)
+class Inertial:
+    """Mass, centre of mass (link frame) and principal inertia about it (aligned with the link)."""
+
+    mass: float
+    com: tuple[float, float, float] = (0.0, 0.0, 0.0)
+    diag: tuple[float, float, float] = (1e-4, 1e-4, 1e-4)
+
+
+@dataclass(frozen=True)
+class Sphere:
+    """A collision sphere fixed to a link, centre in the link frame."""
+
+    center: tuple[float, float, float]
+    radius: float
+    friction: float = 0.5
+
+
+@dataclass(frozen=True)
+class Link:
+    """A rigid link: its pose in the model frame at q = 0, inertia and collision spheres."""
+
+    name: str
+    pose: Pose
+    inertial: Inertial
+    spheres: tuple[Sphere, ...] = ()
+
+
+@dataclass(frozen=True)
+class Joint:
+    """A joint between two links: revolute (actuated, with limits and stiffness) or fixed."""
+
+    name: str
+    parent: str
+    child: str
+    kind: Literal["revolute", "fixed"] = "revolute"
+    axis: tuple[float, float, float] = (0.0, 0.0, 1.0)  # model frame
+    lower: float = 0.0
+    upper: float = 0.0
+    kp: float = 0.0  # joint-space stiffness K_a of the planner = position-actuator gain in MuJoCo
+    effort: float = 300.0
+
+
+@dataclass(frozen=True)
+class Robot:
+    """A fixed-base robot: a tree of links rooted at `links[0]`, welded to the world at `base`."""
+
+    name: str
+    base: Pose
+    links: tuple[Link, ...]
+    joints: tuple[Joint, ...]
+
+    def actuated(self) -> list[Joint]:
+        """The revolute joints in tree order."""
+        return [j for j in self.ordered_joints() if j.kind == "revolute"]
+
+    def ordered_joints(self) -> list[Joint]:
+        """Joints sorted so that every parent link comes before its children."""
+        order, known = [], {self.links[0].name}
+        pending = list(self.joints)
+        while pending:
+            ready = [j for j in pending if j.parent in known]
+            if not ready:
+                raise ValueError(f"robot {self.name}: joints {[j.name for j in pending]} are not connected")
+            for j in ready:
+                order.append(j)
+                known.add(j.child)
+                pending.remove(j)
+        return order
+
+    def link(self, name: str) -> Link:
+        """The link called `name`."""
+        for link in self.links:
+            if link.name == name:
+                return link
+        raise KeyError(f"robot {self.name} has no link {name!r}")
+
+
+@dataclass(frozen=True)
+class Cylinder:
+    """A solid cylinder along the object's local z axis."""
+
+    radius: float
+    height: float
+
+
+@dataclass(frozen=True)
+class Box:
+    """A solid box with the given full side lengths."""
+
+    size: tuple[float, float, float]
+
+
+@dataclass(frozen=True)
+class ObjectSpec:
+    """The manipuland: a rigid shape that is either planar (x, y, yaw) or a free body in SE(3)."""
+
+    name: str
+    shape: Cylinder | Box
+    mass: float
+    inertia_diag: tuple[float, float, float]
+    friction: float
+    motion: Literal["planar", "free"]
+    plane_height: float = 0.0  # planar objects: height of the object frame above the world origin
+
+
+@dataclass(frozen=True)
+class Table:
+    """A static horizontal slab the object rests on (used by the second-order simulator)."""
+
+    top_height: float
+    size: tuple[float, float] = (3.0, 3.0)
+    friction: float = 0.1
+
+
+@dataclass(frozen=True)
+class ContactParams:
+    """Parameters of the quasi-dynamic contact model."""
+
+    h: float = 0.05  # time step of one planning step (s)
+    kappa: float = 100.0  # log-barrier weight; multiplies the cost, so larger is less smooth
+    detection_tolerance: float = 0.2  # pairs closer than this (m) enter the model
+    n_d: int = 2  # friction-pyramid rays per contact
+    mass_scale: float = 5.0  # object-mass regulariser scale (see contact.model.object_mass_matrix)
+    gravity: tuple[float, float, float] = (0.0, 0.0, -9.8)
+
+
+@dataclass(frozen=True)
+class Scene:
+    """Everything both simulators need about one task's world."""
+
+    name: str
+    robots: tuple[Robot, ...]
+    obj: ObjectSpec
+    table: Table | None
+    contact: ContactParams = field(default_factory=ContactParams)
+    self_collision: bool = True  # pairs between non-adjacent bodies of the same robot
+
+    def actuated_joints(self) -> list[tuple[Robot, Joint]]:
+        """All actuated joints, robot by robot, in the order of the robot block of q."""
+        return [(r, j) for r in self.robots for j in r.actuated()]
+
+    @property
+    def n_robot(self) -> int:
+        """Number of actuated robot joints."""
+        return len(self.actuated_joints())
+
+    def joint_limits(self) -> tuple[np.ndarray, np.ndarray]:
+        """Lower and upper limits of the robot block of q."""
+        js = [j for _, j in self.actuated_joints()]
+        return np.array([j.lower for j in js]), np.array([j.upper for j in js])
+
+    def kp(self) -> np.ndarray:
+        """Joint stiffness K_a of the robot block."""
+        return np.array([j.kp for _, j in self.actuated_joints()])
+
+    def joint_names(self) -> list[str]:
+        """Names `robot/joint` of the robot block of q."""
+        return [f"{r.name}/{j.name}" for r, j in self.actuated_joints()]
+
+
+def link_frames(robot: Robot) -> dict[str, np.ndarray]:
+    """Pose (4x4) of every link in the robot's model frame at q = 0."""
+    return {link.name: link.pose.matrix() for link in robot.links}
+
+
+def relative(T_a: np.ndarray, T_b: np.ndarray) -> np.ndarray:
+    """Pose of frame b expressed in frame a."""
+    return np.linalg.inv(T_a) @ T_b

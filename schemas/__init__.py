@@ -1,0 +1,1 @@
+"""schemas: arrives with its own issue; see README."""

@@ -1,0 +1,1 @@
+"""workers: arrives with its own issue; see README."""
