@@ -1,0 +1,221 @@
+"""Compile a Scene into the MuJoCo execution model: the real, unsmoothed, second-order world.
+
+The object is a free body on a table with friction and gravity, whatever its planning model;
+the arms are the same kinematic trees as in the planner with position actuators (kp = K_a,
+critically damped) and gravity compensation; friction cones are elliptic (pyramidal ones let a
+squeezed cylinder creep sideways).
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import mujoco
+import numpy as np
+
+from factory.scene import Scene, link_frames, matrix_to_quat_wxyz, relative
+
+TIMESTEP = 0.002  # s; stable for stiff position control of these arms (notes/feasibility.md §3)
+
+
+def _set_pose(element, T: np.ndarray) -> None:
+    element.pos = T[:3, 3]
+    element.quat = matrix_to_quat_wxyz(T[:3, :3])
+
+
+def build_mujoco_spec(scene: Scene) -> mujoco.MjSpec:
+    """An MjSpec of the scene (compile it with `.compile()`)."""
+    spec = mujoco.MjSpec()
+    spec.modelname = scene.name
+    spec.compiler.degree = False  # MjSpec defaults to degrees; every angle here is in radians
+    spec.option.timestep = TIMESTEP
+    spec.option.cone = mujoco.mjtCone.mjCONE_ELLIPTIC
+    spec.option.integrator = mujoco.mjtIntegrator.mjINT_IMPLICITFAST
+    spec.option.gravity = np.asarray(scene.contact.gravity, float)
+
+    n_rob = len(scene.robots)
+    robot_bits = (1 << n_rob) - 1
+    obj_bit, table_bit = 1 << n_rob, 1 << (n_rob + 1)
+    world = spec.worldbody
+
+    if scene.table is not None:
+        t = scene.table
+        g = world.add_geom()
+        g.name = "table"
+        # A plane, not a box: MuJoCo's cylinder-plane contact is analytic and rests flat, while
+        # cylinder-box goes through the general convex collider and rocks the cylinder.
+        g.type = mujoco.mjtGeom.mjGEOM_PLANE
+        g.size = [t.size[0] / 2, t.size[1] / 2, 0.05]
+        g.pos = [0.5, 0.0, t.top_height]
+        g.friction = [t.friction, 0.005, 0.0001]
+        g.priority = 1  # the table's friction wins over the object's on their contact
+        g.contype, g.conaffinity = table_bit, obj_bit
+        g.rgba = [0.6, 0.5, 0.4, 1.0]
+
+    obj = scene.obj
+    body = world.add_body()
+    body.name = obj.name
+    body.pos = [0.6, 0.0, obj.plane_height]
+    body.add_freejoint().name = f"{obj.name}_free"
+    body.explicitinertial = True
+    body.ipos = [0.0, 0.0, 0.0]  # must be set: left unset it is not the body origin
+    body.iquat = [1.0, 0.0, 0.0, 0.0]
+    body.mass = obj.mass
+    body.inertia = list(obj.inertia_diag)
+    g = body.add_geom()
+    g.name = f"{obj.name}_geom"
+    if hasattr(obj.shape, "radius"):
+        g.type = mujoco.mjtGeom.mjGEOM_CYLINDER
+        g.size = [obj.shape.radius, obj.shape.height / 2, 0.0]
+    else:
+        g.type = mujoco.mjtGeom.mjGEOM_BOX
+        g.size = [s / 2 for s in obj.shape.size]
+    g.friction = [obj.friction, 0.005, 0.0001]
+    g.condim = 3
+    g.contype, g.conaffinity = obj_bit, robot_bits | table_bit
+    g.rgba = [0.2, 0.5, 0.9, 1.0]
+
+    for ri, robot in enumerate(scene.robots):
+        bit = 1 << ri
+        T_model = link_frames(robot)
+        bodies = {}
+        root = robot.links[0]
+        rb = world.add_body()
+        rb.name = f"{robot.name}/{root.name}"
+        _set_pose(rb, robot.base.matrix() @ T_model[root.name])
+        bodies[root.name] = rb
+        for joint in robot.ordered_joints():
+            child = world_child = bodies[joint.parent].add_body()
+            child.name = f"{robot.name}/{joint.child}"
+            _set_pose(child, relative(T_model[joint.parent], T_model[joint.child]))
+            bodies[joint.child] = world_child
+            if joint.kind == "revolute":
+                jn = child.add_joint()
+                jn.name = f"{robot.name}/{joint.name}"
+                jn.type = mujoco.mjtJoint.mjJNT_HINGE
+                axis = T_model[joint.child][:3, :3].T @ np.asarray(joint.axis, float)
+                jn.axis = axis / np.linalg.norm(axis)
+                jn.range = [joint.lower, joint.upper]
+                jn.limited = mujoco.mjtLimited.mjLIMITED_TRUE
+                jn.armature = 0.01
+                act = spec.add_actuator()
+                act.name = jn.name
+                act.target = jn.name
+                act.trntype = mujoco.mjtTrn.mjTRN_JOINT
+                act.set_to_position(kp=joint.kp, dampratio=1.0)
+                act.ctrlrange = [joint.lower, joint.upper]
+                act.ctrllimited = mujoco.mjtLimited.mjLIMITED_TRUE
+        for link in robot.links:
+            b = bodies[link.name]
+            b.gravcomp = 1.0
+            b.explicitinertial = True
+            b.mass = link.inertial.mass
+            b.ipos = list(link.inertial.com)
+            b.iquat = [1.0, 0.0, 0.0, 0.0]
+            b.inertia = list(link.inertial.diag)
+            for k, sph in enumerate(link.spheres):
+                g = b.add_geom()
+                g.name = f"{robot.name}/{link.name}/{k}"
+                g.type = mujoco.mjtGeom.mjGEOM_SPHERE
+                g.size = [sph.radius, 0.0, 0.0]
+                g.pos = list(sph.center)
+                g.friction = [sph.friction, 0.005, 0.0001]
+                g.condim = 3
+                g.contype = bit
+                g.conaffinity = (robot_bits & ~bit) | obj_bit
+                g.mass = 0.0
+                g.rgba = [0.95, 0.45, 0.1, 1.0] if ri == 0 else [0.3, 0.8, 0.3, 1.0]
+    return spec
+
+
+@dataclass
+class MujocoWorld:
+    """A compiled MuJoCo scene with maps between its state and the planner's configuration."""
+
+    scene: Scene
+    model: mujoco.MjModel
+    data: mujoco.MjData
+    obj_qpos: int  # address of the object's free joint in qpos
+    obj_dof: int
+    robot_qpos: np.ndarray  # qpos addresses of the actuated joints, planner order
+    robot_dof: np.ndarray
+    actuators: np.ndarray  # actuator ids, planner order
+    sphere_geoms: np.ndarray  # geom ids in the planner's sphere order
+
+    def set_plan_state(self, q: np.ndarray) -> None:
+        """Put the world at planner configuration q, at rest, with commands holding the arms."""
+        q = np.asarray(q, float)
+        d = self.data
+        d.qvel[:] = 0.0
+        d.act[:] = 0.0
+        d.qpos[self.obj_qpos:self.obj_qpos + 7] = self.object_qpos(q)
+        rq = q[self.n_obj_q:]
+        d.qpos[self.robot_qpos] = rq
+        d.ctrl[self.actuators] = rq
+        d.time = 0.0
+        mujoco.mj_forward(self.model, d)
+
+    @property
+    def n_obj_q(self) -> int:
+        return 3 if self.scene.obj.motion == "planar" else 7
+
+    def object_qpos(self, q: np.ndarray) -> np.ndarray:
+        """Free-joint qpos (xyz, quat wxyz) of the object at planner configuration q."""
+        if self.scene.obj.motion == "planar":
+            x, y, yaw = q[:3]
+            return np.array([x, y, self.scene.obj.plane_height, np.cos(yaw / 2), 0.0, 0.0, np.sin(yaw / 2)])
+        qx, qy, qz, qw = q[3:7]  # Pinocchio stores xyzw
+        return np.array([q[0], q[1], q[2], qw, qx, qy, qz])
+
+    def plan_state(self) -> np.ndarray:
+        """The planner configuration of the current state (planar: the object's x, y, yaw)."""
+        d = self.data
+        pos = d.qpos[self.obj_qpos:self.obj_qpos + 3]
+        w, x, y, z = d.qpos[self.obj_qpos + 3:self.obj_qpos + 7]
+        if self.scene.obj.motion == "planar":
+            yaw = np.arctan2(2 * (w * z + x * y), 1 - 2 * (y * y + z * z))
+            obj = np.array([pos[0], pos[1], yaw])
+        else:
+            obj = np.array([pos[0], pos[1], pos[2], x, y, z, w])
+        return np.concatenate([obj, d.qpos[self.robot_qpos]])
+
+    def track(self, u_from: np.ndarray, u_to: np.ndarray, duration: float) -> None:
+        """Ramp the position commands linearly from u_from to u_to over `duration` seconds."""
+        n = max(1, int(round(duration / self.model.opt.timestep)))
+        for k in range(1, n + 1):
+            self.data.ctrl[self.actuators] = u_from + (u_to - u_from) * (k / n)
+            mujoco.mj_step(self.model, self.data)
+
+    def sphere_positions(self) -> np.ndarray:
+        """World positions (S, 3) of the robot spheres, in the planner's order."""
+        return self.data.geom_xpos[self.sphere_geoms].copy()
+
+    def max_penetration(self) -> float:
+        """Deepest current contact penetration (m, >= 0)."""
+        d = self.data
+        return float(max([0.0] + [-d.contact[i].dist for i in range(d.ncon)]))
+
+
+def build_mujoco_world(scene: Scene) -> MujocoWorld:
+    """Compile `scene` and index its joints, actuators and sphere geoms in planner order."""
+    from factory.planning_model import build_planning_model  # sphere order is defined there
+
+    model = build_mujoco_spec(scene).compile()
+    data = mujoco.MjData(model)
+    names = scene.joint_names()
+    jids = [mujoco.mj_name2id(model, mujoco.mjtObj.mjOBJ_JOINT, n) for n in names]
+    aids = [mujoco.mj_name2id(model, mujoco.mjtObj.mjOBJ_ACTUATOR, n) for n in names]
+    spheres = build_planning_model(scene).spheres.names
+    gids = [mujoco.mj_name2id(model, mujoco.mjtObj.mjOBJ_GEOM, n) for n in spheres]
+    oj = mujoco.mj_name2id(model, mujoco.mjtObj.mjOBJ_JOINT, f"{scene.obj.name}_free")
+    return MujocoWorld(
+        scene=scene,
+        model=model,
+        data=data,
+        obj_qpos=int(model.jnt_qposadr[oj]),
+        obj_dof=int(model.jnt_dofadr[oj]),
+        robot_qpos=np.array([model.jnt_qposadr[j] for j in jids], dtype=int),
+        robot_dof=np.array([model.jnt_dofadr[j] for j in jids], dtype=int),
+        actuators=np.array(aids, dtype=int),
+        sphere_geoms=np.array(gids, dtype=int),
+    )
