@@ -1,0 +1,34 @@
+import numpy as np
+import pytest
+
+from factory.contact import ContactModel
+from factory.tasks import get_task
+
+
+@pytest.fixture(scope="session")
+def task():
+    return get_task("iiwa_bimanual")
+
+
+@pytest.fixture(scope="session")
+def cm(task):
+    return ContactModel(task.scene)
+
+
+@pytest.fixture
+def squeeze(cm):
+    """A configuration with both arms beside the cylinder and a command squeezing it."""
+    q = np.zeros(cm.nq)
+    q[:3] = [0.65, 0.0, 0.3]
+    u = q[3:].copy()
+    u[0], u[3] = -0.3, 0.3
+    return q, u
+
+
+@pytest.fixture
+def arms_away(cm):
+    """Arms swung away from each other and from the cylinder: no pair within the tolerance."""
+    q = np.zeros(cm.nq)
+    q[:3] = [0.65, 0.0, 0.0]
+    q[3], q[6] = 1.6, -1.6
+    return q
