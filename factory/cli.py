@@ -11,6 +11,9 @@ def _cmd_push(args) -> int:
     from factory.push import run_push
     from factory.tasks import get_task
 
+    if args.steps < 1:
+        print("factory push: error: --steps must be at least 1", file=sys.stderr)
+        return 2
     task = get_task(args.task)
     r = run_push(task, seed=args.seed, steps=args.steps)
     if not args.json:
@@ -42,9 +45,6 @@ def build_parser() -> argparse.ArgumentParser:
 
 def main(argv=None) -> int:
     args = build_parser().parse_args(argv)
-    if getattr(args, "steps", 1) is not None and getattr(args, "steps", 1) < 1:
-        print("factory: error: --steps must be at least 1", file=sys.stderr)
-        return 2
     return args.func(args)
 
 

@@ -85,10 +85,10 @@ def build_mujoco_spec(scene: Scene) -> mujoco.MjSpec:
         _set_pose(rb, robot.base.matrix() @ T_model[root.name])
         bodies[root.name] = rb
         for joint in robot.ordered_joints():
-            child = world_child = bodies[joint.parent].add_body()
+            child = bodies[joint.parent].add_body()
             child.name = f"{robot.name}/{joint.child}"
             _set_pose(child, relative(T_model[joint.parent], T_model[joint.child]))
-            bodies[joint.child] = world_child
+            bodies[joint.child] = child
             if joint.kind == "revolute":
                 jn = child.add_joint()
                 jn.name = f"{robot.name}/{joint.name}"

@@ -73,10 +73,6 @@ class PlanningModel:
             return q1 - q0
         return pin.difference(self.model, q0, q1)
 
-    def compose(self, q_obj: np.ndarray, q_robot: np.ndarray) -> np.ndarray:
-        """Full configuration from the object and robot blocks."""
-        return np.concatenate([np.asarray(q_obj, float), np.asarray(q_robot, float)])
-
 
 def _inertia(mass: float, com, diag) -> pin.Inertia:
     """Spatial inertia about the link frame from mass, centre of mass and principal moments."""

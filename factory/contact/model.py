@@ -85,7 +85,7 @@ class StepResult:
 class SmoothedStepResult(StepResult):
     """A smoothed step plus its linearisation q+ ~ c (+) B (u' - q_a) around the command used."""
 
-    B: np.ndarray = None  # (nv, n_robot) = dq+/du in tangent coordinates
+    B: np.ndarray = None  # (nv, n_robot): d/du of q+'s tangent displacement from q, i.e. h dv/du
     c: np.ndarray = None  # (nq,) drift: the linear model's prediction at u' = q_a
 
 
@@ -114,12 +114,7 @@ class ContactModel:
     # ----------------------------------------------------------------- validation
     def check_q(self, q) -> np.ndarray:
         """q as a float array, or InvalidInput naming what is wrong."""
-        q = np.asarray(q, dtype=float)
-        if q.shape != (self.nq,):
-            raise InvalidInput(f"configuration q must have shape ({self.nq},), got {q.shape}")
-        bad = np.nonzero(~np.isfinite(q))[0]
-        if len(bad):
-            raise InvalidInput(f"configuration q has non-finite entries at indices {bad.tolist()}")
+        q = self._checked(q, self.nq, "configuration q")
         self._check_limits(q[self.pm.n_obj_q:], "configuration q")
         if self.scene.obj.motion == "free":
             nrm = np.linalg.norm(q[3:7])
@@ -129,14 +124,19 @@ class ContactModel:
 
     def check_u(self, u) -> np.ndarray:
         """The command as a float array, or InvalidInput naming what is wrong."""
-        u = np.asarray(u, dtype=float)
-        if u.shape != (self.n_robot,):
-            raise InvalidInput(f"command u must have shape ({self.n_robot},) (one per robot joint), got {u.shape}")
-        bad = np.nonzero(~np.isfinite(u))[0]
-        if len(bad):
-            raise InvalidInput(f"command u has non-finite entries at indices {bad.tolist()}")
+        u = self._checked(u, self.n_robot, "command u")
         self._check_limits(u, "command u")
         return u
+
+    @staticmethod
+    def _checked(x, n: int, what: str) -> np.ndarray:
+        x = np.asarray(x, dtype=float)
+        if x.shape != (n,):
+            raise InvalidInput(f"{what} must have shape ({n},), got {x.shape}")
+        bad = np.nonzero(~np.isfinite(x))[0]
+        if len(bad):
+            raise InvalidInput(f"{what} has non-finite entries at indices {bad.tolist()}")
+        return x
 
     def _check_limits(self, x, what: str) -> None:
         out = np.nonzero((x < self.lower - 1e-9) | (x > self.upper + 1e-9))[0]
@@ -220,9 +220,3 @@ class ContactModel:
         c = self.pm.integrate(q, dq_c)
         return SmoothedStepResult(q_next, v, contacts, imp, forces, sol.iterations, z, B=B, c=c)
 
-
-def make_contact_model(task_name: str) -> ContactModel:
-    """The contact model of a registered task."""
-    from factory.tasks import get_task
-
-    return ContactModel(get_task(task_name).scene)
