@@ -51,3 +51,13 @@ def test_free_box_quaternion_is_checked(sweeper):
     q[3:7] = [0, 0, 0, 2.0]
     with pytest.raises(InvalidInput, match="quaternion"):
         sweeper.detect(q)
+
+
+def test_gravity_pulls_a_free_object_down_in_any_orientation(sweeper):
+    cm = sweeper.with_params(gravity=(0.0, 0.0, -9.8))
+    for quat in ([0, 0, 0, 1], [np.sin(0.6), 0, 0, np.cos(0.6)], [0, np.sin(1.2), 0, np.cos(1.2)]):
+        q = np.array([1.0, 1.0, 0.0, *quat, 0.0])  # far from the arm: no contact
+        r = cm.exact_step(q, np.zeros(1))
+        dz = r.q_next[2] - q[2]
+        assert dz < 0 and np.allclose(r.q_next[:2], q[:2], atol=1e-12)
+        np.testing.assert_allclose(r.q_next[3:7], q[3:7], atol=1e-12)  # no torque, no rotation

@@ -15,6 +15,7 @@ from __future__ import annotations
 from dataclasses import dataclass, replace
 
 import numpy as np
+import pinocchio as pin
 from scipy.linalg.lapack import dpotrs
 
 from factory.contact.detection import Contacts, detect
@@ -170,7 +171,8 @@ class ContactModel:
         obj = self.scene.obj
         if obj.motion == "planar":
             return np.zeros(3)  # gravity is normal to the plane of motion
-        R = self.pm.data.oMi[self.pm.obj_joint].rotation  # valid: detect() ran kinematics at q
+        x, y, z, w = q[3:7]  # Pinocchio's free flyer stores the quaternion as xyzw
+        R = pin.Quaternion(w, x, y, z).normalized().toRotationMatrix()
         return np.concatenate([obj.mass * R.T @ np.asarray(self.params.gravity), np.zeros(3)])
 
     def _finish(self, q, prob: StepProblem, v_free, z, contacts, iterations):
