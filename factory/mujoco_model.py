@@ -13,7 +13,7 @@ from dataclasses import dataclass
 import mujoco
 import numpy as np
 
-from factory.scene import Scene, link_frames, matrix_to_quat_wxyz, relative
+from factory.scene import Cylinder, Scene, link_frames, matrix_to_quat_wxyz, relative, sphere_name, sphere_names
 
 TIMESTEP = 0.002  # s; stable for stiff position control of these arms (notes/feasibility.md §3)
 
@@ -64,7 +64,7 @@ def build_mujoco_spec(scene: Scene) -> mujoco.MjSpec:
     body.inertia = list(obj.inertia_diag)
     g = body.add_geom()
     g.name = f"{obj.name}_geom"
-    if hasattr(obj.shape, "radius"):
+    if isinstance(obj.shape, Cylinder):
         g.type = mujoco.mjtGeom.mjGEOM_CYLINDER
         g.size = [obj.shape.radius, obj.shape.height / 2, 0.0]
     else:
@@ -115,7 +115,7 @@ def build_mujoco_spec(scene: Scene) -> mujoco.MjSpec:
             b.inertia = list(link.inertial.diag)
             for k, sph in enumerate(link.spheres):
                 g = b.add_geom()
-                g.name = f"{robot.name}/{link.name}/{k}"
+                g.name = sphere_name(robot, link, k)
                 g.type = mujoco.mjtGeom.mjGEOM_SPHERE
                 g.size = [sph.radius, 0.0, 0.0]
                 g.pos = list(sph.center)
@@ -198,15 +198,12 @@ class MujocoWorld:
 
 def build_mujoco_world(scene: Scene) -> MujocoWorld:
     """Compile `scene` and index its joints, actuators and sphere geoms in planner order."""
-    from factory.planning_model import build_planning_model  # sphere order is defined there
-
     model = build_mujoco_spec(scene).compile()
     data = mujoco.MjData(model)
     names = scene.joint_names()
     jids = [mujoco.mj_name2id(model, mujoco.mjtObj.mjOBJ_JOINT, n) for n in names]
     aids = [mujoco.mj_name2id(model, mujoco.mjtObj.mjOBJ_ACTUATOR, n) for n in names]
-    spheres = build_planning_model(scene).spheres.names
-    gids = [mujoco.mj_name2id(model, mujoco.mjtObj.mjOBJ_GEOM, n) for n in spheres]
+    gids = [mujoco.mj_name2id(model, mujoco.mjtObj.mjOBJ_GEOM, n) for n in sphere_names(scene)]
     oj = mujoco.mj_name2id(model, mujoco.mjtObj.mjOBJ_JOINT, f"{scene.obj.name}_free")
     return MujocoWorld(
         scene=scene,

@@ -14,7 +14,7 @@ from dataclasses import dataclass
 import numpy as np
 import pinocchio as pin
 
-from factory.scene import Scene, link_frames, relative
+from factory.scene import Scene, link_frames, relative, sphere_name
 
 
 @dataclass(frozen=True)
@@ -133,7 +133,7 @@ def build_planning_model(scene: Scene) -> PlanningModel:
                 sph_r.append(sph.radius)
                 sph_mu.append(sph.friction)
                 sph_robot.append(ri)
-                sph_names.append(f"{robot.name}/{link.name}/{k}")
+                sph_names.append(sphere_name(robot, link, k))
 
     spheres = SphereTable(
         joint=np.array(sph_joint, dtype=int),

@@ -217,3 +217,13 @@ def link_frames(robot: Robot) -> dict[str, np.ndarray]:
 def relative(T_a: np.ndarray, T_b: np.ndarray) -> np.ndarray:
     """Pose of frame b expressed in frame a."""
     return np.linalg.inv(T_a) @ T_b
+
+
+def sphere_name(robot: Robot, link: Link, k: int) -> str:
+    """The name both simulators give the k-th collision sphere of a link."""
+    return f"{robot.name}/{link.name}/{k}"
+
+
+def sphere_names(scene: Scene) -> list[str]:
+    """Names of all robot collision spheres, robot by robot and link by link (the planner's order)."""
+    return [sphere_name(r, link, k) for r in scene.robots for link in r.links for k in range(len(link.spheres))]

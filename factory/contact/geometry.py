@@ -9,6 +9,8 @@ from __future__ import annotations
 
 import numpy as np
 
+from factory.scene import Box, Cylinder
+
 _EPS = 1e-12
 
 
@@ -84,8 +86,6 @@ def point_box_local(p, half_size):
 
 def sphere_shape(centers, radii, R, t, shape):
     """Spheres (A) against one cylinder or box (B) posed at rotation R and origin t."""
-    from factory.scene import Box, Cylinder
-
     local = (centers - t) @ R  # R^T (c - t) row-wise
     if isinstance(shape, Cylinder):
         phi, n_l, c_l = point_cylinder_local(local, shape.radius, 0.5 * shape.height)
