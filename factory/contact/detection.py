@@ -7,7 +7,7 @@ from dataclasses import dataclass
 import numpy as np
 
 from factory.contact.geometry import cross, sphere_shape, sphere_sphere
-from factory.planning_model import PlanningModel, kinematics
+from factory.planning_model import PlanningModel, kinematics, sphere_positions
 
 
 @dataclass(frozen=True)
@@ -84,3 +84,17 @@ def detect(pm: PlanningModel, q: np.ndarray, tolerance: float) -> Contacts:
         b=b,
         J_ab=np.concatenate([J[slot[a]], J[slot_b]], axis=1),
     )
+
+
+def clearance(pm: PlanningModel, q: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """Signed distances of every robot sphere to the object (S,) and of every robot pair (P,).
+
+    The collision checker of the planners: no Jacobians, no tolerance cut-off.
+    """
+    centers = sphere_positions(pm, q)  # runs forward kinematics, so oMi below is current
+    T_o = pm.data.oMi[pm.obj_joint]
+    sp = pm.spheres
+    phi_o = sphere_shape(centers, sp.radius, T_o.rotation, T_o.translation, pm.scene.obj.shape)[0]
+    ia, ib = pm.robot_pairs[:, 0], pm.robot_pairs[:, 1]
+    d = centers[ia] - centers[ib]
+    return phi_o, np.sqrt(np.einsum("ij,ij->i", d, d)) - sp.radius[ia] - sp.radius[ib]

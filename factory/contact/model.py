@@ -88,6 +88,7 @@ class SmoothedStepResult(StepResult):
 
     B: np.ndarray = None  # (nv, n_robot): d/du of q+'s tangent displacement from q, i.e. h dv/du
     c: np.ndarray = None  # (nq,) drift: the linear model's prediction at u' = q_a
+    dz_du: np.ndarray = None  # (rows, n_robot): sensitivity of the barrier impulses z to u
 
 
 class InvalidInput(ValueError):
@@ -220,5 +221,7 @@ class ContactModel:
         B[prob.free] = dpotrs(sol.chol, rhs, lower=1)[0]
         dq_c = h * v - B @ (u - q[self.pm.n_obj_q:])
         c = self.pm.integrate(q, dq_c)
-        return SmoothedStepResult(q_next, v, contacts, imp, forces, sol.iterations, z, B=B, c=c)
+        # z = 1 / (kappa slack), slack = C v + e: dz/du = -kappa z^2 C dv/du, with dv/du = B / h.
+        dz_du = -(kappa * z * z)[:, None] * (prob.C @ (B[prob.free] / h))
+        return SmoothedStepResult(q_next, v, contacts, imp, forces, sol.iterations, z, B=B, c=c, dz_du=dz_du)
 

@@ -114,3 +114,23 @@ def barrier_newton(qd, b, C, e, kappa: float, v0=None, tol: float = 1e-10,
             raise SolverError("barrier line search failed")
         v, s, f = v_new, s_new, f_new
     raise SolverError(f"barrier Newton did not converge in {max_iter} iterations (kappa={kappa})")
+
+
+def solve_dense_qp(H, g, C, lower, upper, eps: float = 1e-9) -> np.ndarray:
+    """min 1/2 x'Hx + g'x  s.t.  lower <= C x <= upper, with ProxSuite's dense solver."""
+    n, m = len(g), len(lower)
+    qp = proxsuite.proxqp.dense.QP(n, 0, m)
+    qp.settings.eps_abs = eps
+    qp.settings.eps_rel = 0.0
+    qp.settings.verbose = False
+    # ProxSuite's infeasibility test misfires on these small, well-posed problems (du = 0 is
+    # always feasible in the callers); a tiny threshold keeps it from stopping early.
+    qp.settings.eps_primal_inf = 1e-14
+    qp.settings.eps_dual_inf = 1e-14
+    qp.init(np.asarray(H, float), np.asarray(g, float), None, None, np.asarray(C, float),
+            np.asarray(lower, float), np.asarray(upper, float))
+    qp.solve()
+    status = qp.results.info.status
+    if status != proxsuite.proxqp.QPSolverOutput.PROXQP_SOLVED:
+        raise SolverError(f"ProxSuite did not solve the QP: {status}")
+    return qp.results.x.copy()

@@ -29,6 +29,18 @@ class Task:
     success_position: float  # m
     success_orientation: float  # rad
     data_dt: float  # recording step of demonstrations (s)
+    # Grasp sampling (per actuated joint, planner order): each arm's first joint sweeps from
+    # row[0] toward row[1] until it meets the object, its second joint then closes toward row[1],
+    # the others are drawn in [row[0], row[1]]; `park` points every arm away from the object.
+    grasp_sweeps: np.ndarray | None = None  # (n_robot, 2)
+    park: np.ndarray | None = None  # (n_robot,)
+    subgoal_lb: np.ndarray | None = None  # object-pose box that Contact-RRT samples subgoals in
+    subgoal_ub: np.ndarray | None = None
+
+    def progress_distance(self, pose) -> float:
+        """The paper's weighted distance to the goal, D = |p_goal - p| + 0.2 |log(R' R_goal)|."""
+        dp, dr = self.pose_errors(pose)
+        return dp + 0.2 * dr
 
     def pose_errors(self, pose) -> tuple[float, float]:
         """Position error (m) and orientation error (rad) of an object pose to the goal."""

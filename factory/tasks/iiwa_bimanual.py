@@ -107,4 +107,11 @@ def make_task() -> Task:
         success_position=0.10,
         success_orientation=0.2,
         data_dt=0.1,
+        # Left arm (base at +y) first, then right; the left mirrors the right.
+        grasp_sweeps=np.array([[HALF_PI, -HALF_PI], [-HALF_PI, HALF_PI], [0.0, -HALF_PI],
+                               [-HALF_PI, HALF_PI], [HALF_PI, -HALF_PI], [0.0, HALF_PI]]),
+        park=np.array([HALF_PI, 0.0, 0.0, -HALF_PI, 0.0, 0.0]),
+        # Yaw may overshoot the goal a little on either side, as in the reference RRT's box.
+        subgoal_lb=np.array([0.35, -0.35, -0.1]),
+        subgoal_ub=np.array([0.85, 0.35, np.pi + 0.1]),
     )

@@ -1,0 +1,1 @@
+"""Planners over the smoothed contact model: PlanContact, SampleGrasp, transits, Greedy, Contact-RRT."""

@@ -1,0 +1,50 @@
+"""Collision checks of robot configurations against the object and each other (planner side)."""
+
+from __future__ import annotations
+
+import numpy as np
+
+from factory.contact import ContactModel, clearance
+
+
+def min_clearance(cm: ContactModel, q: np.ndarray, robot: int | None = None) -> float:
+    """Smallest signed distance at q over the object pairs and robot pairs (of one robot, or all)."""
+    phi_o, gap = clearance(cm.pm, q)
+    if robot is not None:
+        sp = cm.pm.spheres.robot
+        pr = cm.pm.robot_pairs
+        phi_o = phi_o[sp == robot]
+        gap = gap[(sp[pr[:, 0]] == robot) | (sp[pr[:, 1]] == robot)]
+    return float(min(phi_o.min(initial=np.inf), gap.min(initial=np.inf)))
+
+
+def object_clearance(cm: ContactModel, q: np.ndarray, robot: int) -> float:
+    """Smallest signed distance between one robot's spheres and the object."""
+    phi_o, _ = clearance(cm.pm, q)
+    return float(phi_o[cm.pm.spheres.robot == robot].min())
+
+
+def segment_is_free(cm: ContactModel, q_obj: np.ndarray, a: np.ndarray, b: np.ndarray,
+                    resolution: float = 0.02, floor: float = 0.0) -> bool:
+    """Whether the straight joint-space line a -> b (object fixed) keeps clearance >= floor.
+
+    The ends may sit closer than `floor` (a grasp is near contact); the line may then not go deeper
+    than its ends do.
+    """
+    n = max(1, int(np.ceil(np.max(np.abs(b - a)) / resolution)))
+    ends = min(min_clearance(cm, np.concatenate([q_obj, a])), min_clearance(cm, np.concatenate([q_obj, b])))
+    lim = min(floor, ends - 1e-4)
+    for k in range(1, n):
+        if min_clearance(cm, np.concatenate([q_obj, a + (b - a) * (k / n)])) < lim:
+            return False
+    return True
+
+
+def random_free_robot(cm: ContactModel, q_obj: np.ndarray, rng: np.random.Generator,
+                      margin: float = 0.02, tries: int = 10000) -> np.ndarray:
+    """Robot joints drawn uniformly in the joint limits, at least `margin` from any collision."""
+    for _ in range(tries):
+        r = rng.uniform(cm.lower, cm.upper)
+        if min_clearance(cm, np.concatenate([q_obj, r])) > margin:
+            return r
+    raise RuntimeError(f"no collision-free robot configuration found in {tries} draws")

@@ -1,0 +1,107 @@
+"""SampleGrasp: a collision-free arm configuration just short of contact with the object.
+
+Per arm, with the other arms parked, the reference sweep-and-bisect: draw the distal joints, sweep
+the first joint toward the object until it collides and bisect back to the last free angle, then
+close the second joint toward the object as far as stays free ("envelop"). Arms are then paired
+at random until a pair is free of each other.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import numpy as np
+
+from factory.contact import ContactModel
+from factory.planning.collision import min_clearance, object_clearance
+from factory.tasks import Task
+
+
+@dataclass(frozen=True)
+class GraspConfig:
+    """Sampler sizes and tolerances (the reference's values)."""
+
+    tries_per_arm: int = 5
+    sweep_samples: int = 11
+    sweep_tolerance: float = 0.05  # rad, bisection of the first joint
+    envelop_tolerance: float = 0.01  # rad, bisection of the second joint
+    pair_tries: int = 20
+    max_gap: float = 0.05  # m; a grasp must come this close to the object
+    min_gap: float = 0.002  # m; and stay this far away, so the transit ends free
+
+
+def robot_slices(cm: ContactModel) -> list[slice]:
+    """Index range of each robot's actuated joints in the planner's robot vector."""
+    out, k = [], 0
+    for robot in cm.scene.robots:
+        n = len(robot.actuated())
+        out.append(slice(k, k + n))
+        k += n
+    return out
+
+
+def _bisect(free_at, a: float, b: float, tol: float) -> float:
+    """Last free value between a (free) and b (not free)."""
+    while abs(b - a) > tol:
+        m = 0.5 * (a + b)
+        a, b = (m, b) if free_at(m) else (a, m)
+    return a
+
+
+def sample_arm(cm: ContactModel, task: Task, q_obj: np.ndarray, robot: int, rng: np.random.Generator,
+               cfg: GraspConfig = GraspConfig()) -> np.ndarray | None:
+    """One arm's near-contact joints (others parked), or None if this draw finds none."""
+    sl = robot_slices(cm)[robot]
+    sweeps = task.grasp_sweeps[sl]
+    base = task.park.copy()
+    arm = np.array([rng.uniform(min(r), max(r)) for r in sweeps])
+    arm[0] = sweeps[0, 0]
+
+    def clear(a):
+        r = base.copy()
+        r[sl] = a
+        q = np.concatenate([q_obj, r])
+        return min_clearance(cm, q, robot) > cfg.min_gap
+
+    def with_joint(j, value):
+        a = arm.copy()
+        a[j] = value
+        return a
+
+    if not clear(arm):
+        return None
+    grid = np.linspace(sweeps[0, 0], sweeps[0, 1], cfg.sweep_samples)
+    hit = next((k for k in range(1, len(grid)) if not clear(with_joint(0, grid[k]))), None)
+    if hit is None:
+        return None  # the sweep never meets the object
+    arm[0] = _bisect(lambda v: clear(with_joint(0, v)), grid[hit - 1], grid[hit], cfg.sweep_tolerance)
+    end = sweeps[1, 1]
+    if clear(with_joint(1, end)):
+        arm[1] = end
+    else:
+        arm[1] = _bisect(lambda v: clear(with_joint(1, v)), arm[1], end, cfg.envelop_tolerance)
+    r = base.copy()
+    r[sl] = arm
+    if object_clearance(cm, np.concatenate([q_obj, r]), robot) > cfg.max_gap:
+        return None
+    return arm
+
+
+def sample_grasp(cm: ContactModel, task: Task, q_obj: np.ndarray, rng: np.random.Generator,
+                 cfg: GraspConfig = GraspConfig()) -> np.ndarray | None:
+    """Robot joints (all arms) near contact with the object at q_obj, or None."""
+    slices = robot_slices(cm)
+    candidates = []
+    for robot in range(len(slices)):
+        found = [a for a in (sample_arm(cm, task, q_obj, robot, rng, cfg) for _ in range(cfg.tries_per_arm))
+                 if a is not None]
+        if not found:
+            return None
+        candidates.append(found)
+    for _ in range(cfg.pair_tries):
+        r = np.empty(cm.n_robot)
+        for sl, found in zip(slices, candidates):
+            r[sl] = found[rng.integers(len(found))]
+        if min_clearance(cm, np.concatenate([q_obj, r])) > cfg.min_gap:
+            return r
+    return None

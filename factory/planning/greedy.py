@@ -1,0 +1,96 @@
+"""Greedy Search (the paper's Algorithm 2): grasp, push toward the final goal until stuck, regrasp.
+
+No subgoals are sampled: every PlanContact step aims at the goal itself, which is what makes the
+demonstrations consistent. A contact segment ends at the goal, at an active padded joint limit,
+when PlanContact finds no improving command, or when progress stalls; then the arms regrasp.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass, field
+
+import numpy as np
+
+from factory.contact import ContactModel
+from factory.planning.grasp import GraspConfig, sample_grasp
+from factory.planning.plan import CONTACT, TRANSIT, Plan, Segment
+from factory.planning.plan_contact import PlanContactConfig, plan_contact
+from factory.planning.transit import TransitConfig, plan_transit
+from factory.tasks import Task
+
+
+@dataclass(frozen=True)
+class GreedyConfig:
+    """Budgets and tolerances of Greedy Search."""
+
+    max_grasps: int = 60  # grasp samples in all, including useless ones
+    max_segments: int = 20
+    max_segment_steps: int = 60
+    stall_window: int = 6  # steps over which the error must drop by at least stall_progress
+    stall_progress: float = 5e-3
+    goal_fraction: float = 0.5  # plan until errors are below this fraction of the success thresholds
+    contact: PlanContactConfig = field(default_factory=PlanContactConfig)
+    grasp: GraspConfig = field(default_factory=GraspConfig)
+    transit: TransitConfig = field(default_factory=TransitConfig)
+
+
+def reached(task: Task, q_obj: np.ndarray, fraction: float) -> bool:
+    """Whether an object pose is within `fraction` of the task's success thresholds."""
+    dp, dr = task.pose_errors(q_obj)
+    return dp < fraction * task.success_position and dr < fraction * task.success_orientation
+
+
+def push_segment(cm: ContactModel, task: Task, q: np.ndarray, goal: np.ndarray,
+                 cfg: GreedyConfig) -> Segment | None:
+    """Iterate PlanContact toward `goal` from grasp q; None if not one step improves."""
+    qs, us, errs = [q], [], []
+    n_o = cm.pm.n_obj_q
+    for _ in range(cfg.max_segment_steps):
+        step = plan_contact(cm, task, qs[-1], goal, us[-1] if us else q[n_o:], cfg.contact)
+        if step is None:
+            break
+        qs.append(step.q_next)
+        us.append(step.u)
+        errs.append(step.error)
+        if step.at_joint_limit or reached(task, step.q_next[:n_o], cfg.goal_fraction):
+            break
+        w = cfg.stall_window
+        if len(errs) > w and errs[-w - 1] - errs[-1] < cfg.stall_progress:
+            break
+    if not us:
+        return None
+    return Segment(CONTACT, np.array(qs), np.array(us))
+
+
+def transit_segment(q: np.ndarray, waypoints: list[np.ndarray], n_o: int) -> Segment:
+    """A transit: release the squeeze (command = current joints), then the waypoints in turn."""
+    robot = [q[n_o:]] + list(waypoints[1:])
+    qs = np.array([np.concatenate([q[:n_o], r]) for r in [q[n_o:]] + robot])
+    return Segment(TRANSIT, qs, np.array(robot))
+
+
+def greedy_search(cm: ContactModel, task: Task, q0: np.ndarray, rng: np.random.Generator,
+                  cfg: GreedyConfig = GreedyConfig()) -> Plan:
+    """Plan from q0 (object pose + robot joints) to the task's goal."""
+    n_o = cm.pm.n_obj_q
+    q = np.asarray(q0, float)
+    segments: list[Segment] = []
+    grasps = calls = 0
+    while grasps < cfg.max_grasps and sum(s.kind == CONTACT for s in segments) < cfg.max_segments:
+        if reached(task, q[:n_o], cfg.goal_fraction):
+            break
+        grasps += 1
+        grasp = sample_grasp(cm, task, q[:n_o], rng, cfg.grasp)
+        if grasp is None:
+            continue
+        push = push_segment(cm, task, np.concatenate([q[:n_o], grasp]), task.goal, cfg)
+        calls += 0 if push is None else push.num_steps + 1
+        if push is None:
+            continue  # a grasp that cannot move the object toward the goal is not used
+        path = plan_transit(cm, task, q[:n_o], q[n_o:], grasp, rng, cfg.transit)
+        if path is None:
+            continue
+        segments += [transit_segment(q, path, n_o), push]
+        q = push.q[-1]
+    return Plan("greedy", np.asarray(q0, float), tuple(segments), reached(task, q[:n_o], cfg.goal_fraction),
+                calls, {"grasps_sampled": grasps})

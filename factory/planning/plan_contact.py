@@ -1,0 +1,147 @@
+"""PlanContact (the paper's Problem 1): one command that moves the object toward a desired pose.
+
+The nominal command u_bar is the command in force (the previous one; q_a right after a grasp), so
+the linearisation is taken while the arms squeeze: at u_bar = q_a there is no normal force and
+the smoothed B cannot see that friction would turn the object (measured: segments stalled after
+a few steps). The smoothed model gives the sensitivity B at u_bar; the prediction is
+q_obj+(u_bar + du) ~ f(q, u_bar)_obj + B_obj du with f the forward step. The QP
+    min |W (q_obj+(u_bar) + B_obj du - q_des)|^2 + rho |du|^2
+    s.t. |du|_inf <= s,  padded joint limits on u_bar + du,  predicted object xy inside the bounds
+is solved by ProxSuite, and the command is kept only if the forward step from it really brings
+the object closer to q_des; otherwise the trust region s is halved.
+
+Why the forward step is not the kappa = 100 barrier step by default: the barrier acts at a distance.
+With the arms a few centimetres from the cylinder and u = q_a it moves the object ~4 cm per step
+(measured), a force MuJoCo does not have, so plans made with it cannot be executed. The barrier
+gives the gradient B (its purpose); the states are propagated by the exact step (kappa -> inf), or
+by a barrier step with a large `forward_kappa` if one is configured.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import numpy as np
+
+from factory.contact import ContactModel
+from factory.contact.solvers import SolverError, solve_dense_qp
+from factory.tasks import Task
+
+
+@dataclass(frozen=True)
+class PlanContactConfig:
+    """Trust region, regularisation and limits of PlanContact."""
+
+    trust_region: float = 0.08  # rad, |du|_inf at the first try
+    min_trust_region: float = 0.01  # give up below this
+    regularization: float = 1e-2  # rho
+    weights: tuple[float, ...] = (1.0, 1.0, 1.0)  # W on the object coordinates (m, m, rad)
+    limit_padding: float = 0.05  # fraction of each joint range kept free at both ends
+    bounds_margin: float = 0.03  # m kept between predicted object positions and the pose bounds
+    min_improvement: float = 1e-4  # required decrease of the weighted error
+    forward_kappa: float | None = None  # None: exact step; else a barrier step with this kappa
+    kappa: float | None = None  # smoothing of B; None: the scene's contact parameters
+    impulse_rows: bool = True  # keep the linearised barrier impulses non-negative (CTR-like)
+
+
+@dataclass(frozen=True)
+class ContactStep:
+    """An accepted PlanContact step."""
+
+    u: np.ndarray  # the command
+    q_next: np.ndarray  # smoothed next configuration
+    error: float  # weighted object error to q_des after the step
+    at_joint_limit: bool  # a padded joint limit is active at the command
+    trust_region: float
+
+
+def padded_limits(cm: ContactModel, padding: float) -> tuple[np.ndarray, np.ndarray]:
+    """Joint limits shrunk by `padding` of each range at both ends."""
+    span = cm.upper - cm.lower
+    return cm.lower + padding * span, cm.upper - padding * span
+
+
+def object_error(task: Task, cfg: PlanContactConfig, q_obj: np.ndarray, q_des: np.ndarray) -> float:
+    """Weighted distance between object poses (yaw is compared unwrapped, as planned)."""
+    return float(np.linalg.norm(np.asarray(cfg.weights) * (q_obj - q_des)))
+
+
+@dataclass(frozen=True)
+class Linearization:
+    """The one-step model at q around the nominal command u_bar."""
+
+    B: np.ndarray  # (nv, n_robot) from the smoothed step
+    base: np.ndarray  # forward step's object pose at u_bar
+    z: np.ndarray  # barrier impulses at u_bar
+    dz_du: np.ndarray  # their sensitivity to the command
+
+
+def forward(cm: ContactModel, q: np.ndarray, u: np.ndarray, cfg: PlanContactConfig) -> np.ndarray:
+    """The planner's forward step (see the module docstring)."""
+    if cfg.forward_kappa is None:
+        return cm.exact_step(q, u).q_next
+    return cm.smoothed_step(q, u, kappa=cfg.forward_kappa).q_next
+
+
+def linearize(cm: ContactModel, q: np.ndarray, u_bar: np.ndarray,
+              cfg: PlanContactConfig = PlanContactConfig()) -> Linearization:
+    """B of the smoothed model and the forward step's object pose, both at u_bar."""
+    sm = cm.smoothed_step(q, u_bar, kappa=cfg.kappa)
+    return Linearization(sm.B, forward(cm, q, u_bar, cfg)[:cm.pm.n_obj_q], sm.z, sm.dz_du)
+
+
+def plan_contact(cm: ContactModel, task: Task, q: np.ndarray, q_des: np.ndarray, u_bar: np.ndarray,
+                 cfg: PlanContactConfig = PlanContactConfig(),
+                 lin: Linearization | None = None) -> ContactStep | None:
+    """The best accepted command toward q_des from q, or None if no trust region improves."""
+    n_o = cm.pm.n_obj_q
+    lin = lin if lin is not None else linearize(cm, q, u_bar, cfg)
+    Bo = lin.B[:n_o]
+    base = lin.base
+    W = np.asarray(cfg.weights)
+    WB = W[:, None] * Bo
+    H = 2.0 * (WB.T @ WB + cfg.regularization * np.eye(cm.n_robot))
+    g = 2.0 * WB.T @ (W * (base - q_des))
+    lo, hi = padded_limits(cm, cfg.limit_padding)
+    # Predicted object xy stays inside the bounds less a margin (or at least no further out).
+    lb_xy = np.minimum(task.pose_lb[:2] + cfg.bounds_margin, base[:2])
+    ub_xy = np.maximum(task.pose_ub[:2] - cfg.bounds_margin, base[:2])
+    C = np.vstack([np.eye(cm.n_robot), Bo[:2]])
+    if cfg.impulse_rows and len(lin.z):
+        # CTR-like rows: the linearised barrier impulses stay >= 0, so the linear model cannot
+        # "pull" the object by retreating from a far contact (a barrier artefact).
+        C = np.vstack([C, lin.dz_du])
+    err0 = object_error(task, cfg, q[:n_o], q_des)
+    s = cfg.trust_region
+    while s >= cfg.min_trust_region - 1e-12:
+        lower = np.concatenate([np.maximum(-s, lo - u_bar), lb_xy - base[:2]])
+        upper = np.concatenate([np.minimum(s, hi - u_bar), ub_xy - base[:2]])
+        lower[:cm.n_robot] = np.minimum(lower[:cm.n_robot], upper[:cm.n_robot])  # u_bar beyond padding
+        if len(C) > len(lower):
+            lower = np.concatenate([lower, -lin.z])
+            upper = np.concatenate([upper, np.full(len(lin.z), 1e20)])
+        try:
+            du = solve_dense_qp(H, g, C, lower, upper)
+        except SolverError:
+            return None  # du = 0 is feasible by construction, so this is numerical trouble
+        u = np.clip(u_bar + du, lo, hi)
+        try:
+            q_next = forward(cm, q, u, cfg)
+        except SolverError:  # a jammed, deeply overlapping step: treat as not improving
+            s *= 0.5
+            continue
+        err = object_error(task, cfg, q_next[:n_o], q_des)
+        robot_ok = bool(np.all((q_next[n_o:] >= cm.lower) & (q_next[n_o:] <= cm.upper)))
+        if err < err0 - cfg.min_improvement and robot_ok and _inside_or_not_further(task, q[:2], q_next[:2]):
+            r = q_next[n_o:]  # contact can push a joint past its padding even if u respects it
+            at_limit = bool(np.any((u <= lo + 1e-4) | (u >= hi - 1e-4) | (r < lo) | (r > hi)))
+            return ContactStep(u, q_next, err, at_limit, s)
+        s *= 0.5
+    return None
+
+
+def _inside_or_not_further(task: Task, xy: np.ndarray, xy_next: np.ndarray) -> bool:
+    """The next object position is inside the pose bounds, or no further outside than now."""
+    def excess(p):
+        return np.maximum(task.pose_lb[:2] - p, 0.0) + np.maximum(p - task.pose_ub[:2], 0.0)
+    return bool(np.all(excess(xy_next) <= excess(xy) + 1e-9))
