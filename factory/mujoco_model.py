@@ -216,3 +216,10 @@ def build_mujoco_world(scene: Scene) -> MujocoWorld:
         actuators=np.array(aids, dtype=int),
         sphere_geoms=np.array(gids, dtype=int),
     )
+
+
+def object_tilt(world: MujocoWorld) -> float:
+    """Angle (rad) between the object's axis and the world vertical: 0 while it stands upright."""
+    w, x, y, z = world.data.qpos[world.obj_qpos + 3:world.obj_qpos + 7]
+    zz = 1.0 - 2.0 * (x * x + y * y)  # world z-component of the body z-axis
+    return float(np.arccos(np.clip(zz, -1.0, 1.0)))

@@ -26,10 +26,16 @@ class TransitConfig:
     rrt_iterations: int = 300
     rrt_step: float = 0.2  # rad
     limit_padding: float = 0.05
+    margin: float = 0.03  # m of clearance kept on the middle legs of a retreat path
 
 
 def _free_path(cm, q_obj, path, cfg) -> bool:
-    return all(segment_is_free(cm, q_obj, a, b, cfg.resolution) for a, b in zip(path[:-1], path[1:]))
+    """Every leg is free; legs that neither leave the old grasp nor reach the new one keep a margin,
+    because in execution the object is not exactly where the plan left it."""
+    legs = list(zip(path[:-1], path[1:]))
+    return all(segment_is_free(cm, q_obj, a, b, cfg.resolution,
+                               floor=cfg.margin if 0 < i < len(legs) - 1 else 0.0)
+               for i, (a, b) in enumerate(legs))
 
 
 def plan_transit(cm: ContactModel, task: Task, q_obj: np.ndarray, start: np.ndarray, goal: np.ndarray,

@@ -1,0 +1,75 @@
+"""Planner benchmark: plan + execute one demo per seed for each planner and print the figures.
+
+    python bench/planners.py [--seeds 50] [--planners greedy,rrt] [--workers 2]
+
+Each demo runs in one process (one core); `--workers` only runs several seeds side by side. The
+last line is one JSON object keyed by planner.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import os
+import sys
+import time
+from concurrent.futures import ProcessPoolExecutor
+
+import numpy as np
+
+sys.path.insert(0, os.path.join(os.path.dirname(__file__), ".."))
+os.environ.setdefault("OMP_NUM_THREADS", "1")
+
+
+def _one(args):
+    planner, seed = args
+    from factory.demo import make_demo
+    from factory.planning.plan import CONTACT
+    from factory.tasks import get_task
+
+    task = get_task("iiwa_bimanual")
+    t0 = time.perf_counter()
+    d = make_demo(task, planner, seed)
+    wall = time.perf_counter() - t0
+    s = d.summary(task)
+    # Progress per contact segment with the paper's weighted distance D (planned states).
+    prog = [task.progress_distance(seg.q[0][:3]) - task.progress_distance(seg.q[-1][:3])
+            for seg in d.plan.segments if seg.kind == CONTACT]
+    s.update(wall_seconds=wall, segment_progress=prog)
+    return s
+
+
+def main(argv=None) -> int:
+    p = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    p.add_argument("--seeds", type=int, default=50)
+    p.add_argument("--planners", default="greedy,rrt")
+    p.add_argument("--workers", type=int, default=2)
+    a = p.parse_args(argv)
+    out = {}
+    for planner in a.planners.split(","):
+        jobs = [(planner, s) for s in range(a.seeds)]
+        with ProcessPoolExecutor(a.workers) as ex:
+            rows = list(ex.map(_one, jobs))
+        for r in rows:
+            print(f"{planner} seed {r['seed']:3d}: plan {r['plan_success']!s:5} exec success {r['success']!s:5} "
+                  f"accepted {r['accepted']!s:5} pos {r['position_error']:.3f} m ori {r['orientation_error']:.3f} rad "
+                  f"segments {r['num_segments']:2d} wall {r['wall_seconds']:.1f} s {r['reject_reason']}", flush=True)
+        prog = np.concatenate([r["segment_progress"] for r in rows if r["segment_progress"]] or [np.zeros(0)])
+        out[planner] = {
+            "seeds": a.seeds,
+            "plan_success_rate": float(np.mean([r["plan_success"] for r in rows])),
+            "success_rate": float(np.mean([r["success"] for r in rows])),
+            "accepted_rate": float(np.mean([r["accepted"] for r in rows])),
+            "median_seconds": float(np.median([r["wall_seconds"] for r in rows])),
+            "median_plan_seconds": float(np.median([r["plan_seconds"] for r in rows])),
+            "median_segments": float(np.median([r["num_segments"] for r in rows])),
+            "negative_progress_fraction": float(np.mean(prog < 0)) if len(prog) else 0.0,
+            "segments_total": int(len(prog)),
+        }
+        print(json.dumps({planner: out[planner]}), flush=True)
+    print(json.dumps(out))
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())

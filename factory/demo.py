@@ -1,0 +1,95 @@
+"""One demonstration end to end: seeded start state, plan (greedy or Contact-RRT), chunked rollout."""
+
+from __future__ import annotations
+
+import time
+from dataclasses import dataclass
+
+import numpy as np
+
+from factory.contact import ContactModel
+from factory.mujoco_model import MujocoWorld, build_mujoco_world
+from factory.planning.collision import min_clearance
+from factory.planning.greedy import GreedyConfig, greedy_search
+from factory.planning.plan import Plan
+from factory.planning.rrt import RRTConfig, contact_rrt
+from factory.rollout import Rollout, RolloutConfig, rollout_plan
+from factory.tasks import Task
+
+PLANNERS = ("greedy", "rrt")
+START_SPREAD = 0.5  # rad: start joints are drawn within this of the park pose
+
+
+def start_state(cm: ContactModel, task: Task, rng: np.random.Generator, margin: float = 0.02) -> np.ndarray:
+    """Seeded start: object pose from the task's initial box, arms collision-free near the park pose.
+
+    The arms start out of the way (drawn within START_SPREAD of the park pose, not anywhere in the
+    joint ranges), as a robot does at the start of a task; fully random arms are often folded
+    across each other, which costs transit search without changing the contact data.
+    """
+    q_obj = task.sample_object_pose(rng)
+    for _ in range(10000):
+        r = np.clip(task.park + rng.uniform(-START_SPREAD, START_SPREAD, cm.n_robot), cm.lower, cm.upper)
+        q = np.concatenate([q_obj, r])
+        if min_clearance(cm, q) > margin:
+            return q
+    raise RuntimeError("no collision-free start configuration")
+
+
+@dataclass(frozen=True)
+class DemoResult:
+    """A planned and executed demonstration with its summary figures."""
+
+    planner: str
+    seed: int
+    plan: Plan
+    rollout: Rollout
+    plan_seconds: float
+    rollout_seconds: float
+
+    def summary(self, task: Task) -> dict:
+        pe, oe = task.pose_errors(self.plan.final_q[:3])
+        r = self.rollout
+        return {
+            "task": task.name,
+            "planner": self.planner,
+            "seed": self.seed,
+            "plan_success": bool(self.plan.reached_goal),
+            "accepted": bool(r.accepted),
+            "reject_reason": r.reject_reason,
+            "success": bool(r.success and r.accepted),
+            "position_error": float(r.position_error),
+            "orientation_error": float(r.orientation_error),
+            "plan_position_error": float(pe),
+            "plan_orientation_error": float(oe),
+            "num_segments": self.plan.num_contact_segments,
+            "num_regrasps": self.plan.num_regrasps,
+            "num_steps": r.num_steps,
+            "num_plan_steps": self.plan.num_steps,
+            "num_episodes": len(r.episodes),
+            "plan_iterations": self.plan.iterations,
+            "plan_seconds": round(self.plan_seconds, 4),
+            "rollout_seconds": round(self.rollout_seconds, 4),
+        }
+
+
+def make_demo(task: Task, planner: str, seed: int, cm: ContactModel | None = None,
+              world: MujocoWorld | None = None, greedy_cfg: GreedyConfig = GreedyConfig(),
+              rrt_cfg: RRTConfig = RRTConfig(), rollout_cfg: RolloutConfig = RolloutConfig(),
+              q0: np.ndarray | None = None) -> DemoResult:
+    """Plan and execute one demo; everything random is drawn from `seed`."""
+    if planner not in PLANNERS:
+        raise ValueError(f"unknown planner {planner!r}; known planners: {', '.join(PLANNERS)}")
+    cm = cm or ContactModel(task.scene)
+    world = world or build_mujoco_world(task.scene)
+    rng = np.random.default_rng(seed)
+    start = start_state(cm, task, rng) if q0 is None else np.asarray(q0, float)
+    t0 = time.perf_counter()
+    if planner == "greedy":
+        plan = greedy_search(cm, task, start, rng, greedy_cfg)
+    else:
+        plan = contact_rrt(cm, task, start, rng, rrt_cfg)
+    t1 = time.perf_counter()
+    ro = rollout_plan(task, world, plan, rollout_cfg)
+    t2 = time.perf_counter()
+    return DemoResult(planner, seed, plan, ro, t1 - t0, t2 - t1)

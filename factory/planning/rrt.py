@@ -1,0 +1,139 @@
+"""Contact-RRT (the paper's Algorithm 1): a tree over configurations grown by PlanContact and regrasps.
+
+Each node keeps the smoothed linearisation at its nominal command, so the nearest node to a sampled
+object subgoal is chosen by the reachability-aware Mahalanobis distance
+    d(s; node) = (s - base)' (B_o B_o' + reg I)^-1 (s - base),
+the ellipsoid {base + B_o du : |du| <= 1} being what one step from the node can reach.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass, field
+
+import numpy as np
+
+from factory.contact import ContactModel
+from factory.planning.grasp import GraspConfig, sample_grasp
+from factory.planning.greedy import reached, transit_segment
+from factory.planning.plan import CONTACT, Plan, Segment
+from factory.planning.plan_contact import Linearization, PlanContactConfig, linearize, plan_contact
+from factory.planning.transit import TransitConfig, plan_transit
+from factory.tasks import Task
+
+
+@dataclass(frozen=True)
+class RRTConfig:
+    """The reference's IiwaBimanual parameters (notes/contact_planning.md section 4)."""
+
+    max_nodes: int = 3000
+    p_grasp: float = 0.3
+    p_goal: float = 0.2
+    regularization: float = 1e-3
+    goal_fraction: float = 0.5  # stop when a node is within this fraction of the success thresholds
+    contact: PlanContactConfig = field(default_factory=PlanContactConfig)
+    grasp: GraspConfig = field(default_factory=GraspConfig)
+    transit: TransitConfig = field(default_factory=TransitConfig)
+
+
+class Tree:
+    """Nodes with parents, edge kinds and commands, and stacked metric data for nearest queries."""
+
+    def __init__(self, n_obj: int, capacity: int, regularization: float):
+        self.q, self.u_bar, self.lin, self.parent, self.edge_u = [], [], [], [], []
+        self.base = np.zeros((capacity, n_obj))
+        self.sigma_inv = np.zeros((capacity, n_obj, n_obj))
+        self.reg = regularization
+
+    def __len__(self) -> int:
+        return len(self.q)
+
+    def add(self, q, u_bar, lin: Linearization, parent: int, edge_u) -> int:
+        k = len(self.q)
+        self.q.append(q)
+        self.u_bar.append(u_bar)
+        self.lin.append(lin)
+        self.parent.append(parent)
+        self.edge_u.append(edge_u)  # None marks a regrasp edge
+        Bo = lin.B[:len(lin.base)]
+        self.base[k] = lin.base
+        self.sigma_inv[k] = np.linalg.inv(Bo @ Bo.T + self.reg * np.eye(len(lin.base)))
+        return k
+
+    def distances(self, s: np.ndarray) -> np.ndarray:
+        """Mahalanobis distance of subgoal s from every node's one-step reachable set."""
+        n = len(self.q)
+        d = s[None, :] - self.base[:n]
+        return np.einsum("ni,nij,nj->n", d, self.sigma_inv[:n], d)
+
+    def nearest(self, s: np.ndarray) -> int:
+        return int(np.argmin(self.distances(s)))
+
+    def path_to(self, k: int) -> list[int]:
+        out = []
+        while k >= 0:
+            out.append(k)
+            k = self.parent[k]
+        return out[::-1]
+
+
+def contact_rrt(cm: ContactModel, task: Task, q0: np.ndarray, rng: np.random.Generator,
+                cfg: RRTConfig = RRTConfig()) -> Plan:
+    """Grow the tree from q0 until a node reaches the goal or the node budget is spent."""
+    n_o = cm.pm.n_obj_q
+    q0 = np.asarray(q0, float)
+    tree = Tree(n_o, cfg.max_nodes, cfg.regularization)
+    tree.add(q0, q0[n_o:], linearize(cm, q0, q0[n_o:], cfg.contact), -1, None)
+    goal_node = None
+    while len(tree) < cfg.max_nodes and goal_node is None:
+        if rng.random() < cfg.p_grasp:
+            i = int(rng.integers(len(tree)))
+            q_obj = tree.q[i][:n_o]
+            grasp = sample_grasp(cm, task, q_obj, rng, cfg.grasp)
+            if grasp is None:
+                continue
+            q_new = np.concatenate([q_obj, grasp])
+            k = tree.add(q_new, grasp, linearize(cm, q_new, grasp, cfg.contact), i, None)
+        else:
+            sub = task.goal if rng.random() < cfg.p_goal else rng.uniform(task.subgoal_lb, task.subgoal_ub)
+            i = tree.nearest(sub)
+            step = plan_contact(cm, task, tree.q[i], sub, tree.u_bar[i], cfg.contact, lin=tree.lin[i])
+            if step is None:
+                continue
+            k = tree.add(step.q_next, step.u, linearize(cm, step.q_next, step.u, cfg.contact), i, step.u)
+        if reached(task, tree.q[k][:n_o], cfg.goal_fraction):
+            goal_node = k
+    if goal_node is None:  # the closest node by the task's distance still gives a partial plan
+        goal_node = int(np.argmin([task.progress_distance(q[:n_o]) for q in tree.q]))
+    segments = extract_segments(cm, task, tree, tree.path_to(goal_node), rng, cfg.transit)
+    ok = segments is not None and reached(task, tree.q[goal_node][:n_o], cfg.goal_fraction)
+    return Plan("rrt", q0, tuple(segments or ()), ok, len(tree),
+                {"nodes": len(tree), "transit_failed": segments is None})
+
+
+def extract_segments(cm: ContactModel, task: Task, tree: Tree, path: list[int], rng: np.random.Generator,
+                     transit_cfg: TransitConfig) -> list[Segment] | None:
+    """Split a root-to-goal path into contact segments and transits (repeated regrasps trimmed)."""
+    n_o = cm.pm.n_obj_q
+    segments: list[Segment] = []
+    q = tree.q[path[0]]
+    run_q, run_u = [q], []
+    grasp = None  # a pending regrasp target (only the last of consecutive regrasps is kept)
+    for k in path[1:]:
+        if tree.edge_u[k] is None:
+            grasp = tree.q[k][n_o:]
+            continue
+        if grasp is not None:
+            if run_u:
+                segments.append(Segment(CONTACT, np.array(run_q), np.array(run_u)))
+            way = plan_transit(cm, task, q[:n_o], q[n_o:], grasp, rng, transit_cfg)
+            if way is None:
+                return None
+            segments.append(transit_segment(q, way, n_o))
+            q = np.concatenate([q[:n_o], grasp])
+            run_q, run_u, grasp = [q], [], None
+        run_q.append(tree.q[k])
+        run_u.append(tree.edge_u[k])
+        q = tree.q[k]
+    if run_u:
+        segments.append(Segment(CONTACT, np.array(run_q), np.array(run_u)))
+    return segments

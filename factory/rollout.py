@@ -1,0 +1,146 @@
+"""Execute a plan in MuJoCo in chunks that reset to the planned state, and record demonstrations.
+
+A chunk is one contact segment plus the transit after it (a leading transit, the approach from
+the start configuration, is a chunk of its own with an empty contact part). Its planned commands
+are laid on a timeline (each planner step lasts at least `min_step` and moves no joint faster than
+`v_contact` in contact, `v_transit` in free motion); the command signal is sampled every `dt` and MuJoCo's position actuators track linear
+ramps between consecutive samples, exactly as a policy's actions will be executed. Recorded per
+sample: object pose [x, y, yaw unwrapped], robot joints, and the action = the command at the next
+sample time. The planned trajectory is sampled on the same grid.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import numpy as np
+
+from factory.mujoco_model import MujocoWorld, object_tilt
+from factory.planning.plan import CONTACT, Plan, Segment
+from factory.tasks import Task
+
+
+@dataclass(frozen=True)
+class RolloutConfig:
+    """Timing of plan execution and acceptance limits."""
+
+    # Slow in contact so the quasi-dynamic plan holds: at 0.5 rad/s the cylinder was measured
+    # spinning on for 0.6 rad after release (low table friction); the reference used 0.1 rad/s.
+    v_contact: float = 0.15  # rad/s, fastest commanded joint motion while pushing
+    v_transit: float = 0.5  # rad/s in collision-free motion
+    min_step: float = 0.1  # s, shortest duration of one planner step
+    max_tilt: float = 0.3  # rad; a cylinder tipped further is a failed execution
+
+
+@dataclass(frozen=True)
+class Chunk:
+    """A contact segment (or None) and the transit that follows it (or None)."""
+
+    contact: Segment | None
+    transit: Segment | None
+
+    def steps(self) -> tuple[np.ndarray, np.ndarray, int]:
+        """Start configuration, commands (K, n), configurations after each command (K, nq), K_contact."""
+        parts = [s for s in (self.contact, self.transit) if s is not None]
+        q = np.concatenate([parts[0].q[:1]] + [s.q[1:] for s in parts])
+        u = np.concatenate([s.u for s in parts])
+        return q, u, 0 if self.contact is None else self.contact.num_steps
+
+
+def chunk_plan(plan: Plan) -> list[Chunk]:
+    """Cut a plan at the start of each contact segment."""
+    chunks: list[Chunk] = []
+    for seg in plan.segments:
+        if seg.kind == CONTACT:
+            chunks.append(Chunk(seg, None))
+        elif chunks and chunks[-1].transit is None:
+            chunks[-1] = Chunk(chunks[-1].contact, seg)
+        else:
+            chunks.append(Chunk(None, seg))
+    return chunks
+
+
+@dataclass(frozen=True)
+class Episode:
+    """One executed chunk sampled every dt, with its plan on the same grid."""
+
+    object_pose: np.ndarray  # (T, 3)
+    robot_q: np.ndarray  # (T, n_robot)
+    action: np.ndarray  # (T, n_robot)
+    contact_end: int  # samples [0, contact_end) belong to the contact segment
+    plan_object_pose: np.ndarray
+    plan_robot_q: np.ndarray
+    max_tilt: float
+
+    def __len__(self) -> int:
+        return len(self.action)
+
+
+def timeline(q: np.ndarray, u: np.ndarray, n_o: int, k_contact: int, cfg: RolloutConfig) -> np.ndarray:
+    """Knot times (K + 1,) of a chunk's steps (the first k_contact in contact), starting at 0."""
+    prev = np.vstack([q[:1, n_o:], u[:-1]])
+    v = np.where(np.arange(len(u)) < k_contact, cfg.v_contact, cfg.v_transit)
+    dur = np.maximum(cfg.min_step, np.max(np.abs(u - prev), axis=1) / v)
+    return np.concatenate([[0.0], np.cumsum(dur)])
+
+
+def _interp(t_query: np.ndarray, t: np.ndarray, values: np.ndarray) -> np.ndarray:
+    return np.stack([np.interp(t_query, t, values[:, j]) for j in range(values.shape[1])], axis=1)
+
+
+def execute_chunk(world: MujocoWorld, chunk: Chunk, dt: float, cfg: RolloutConfig) -> Episode:
+    """Reset to the chunk's planned start and track its commands, sampling every dt."""
+    q, u, k_contact = chunk.steps()
+    n_o = world.n_obj_q
+    t = timeline(q, u, n_o, k_contact, cfg)
+    n = int(np.ceil(t[-1] / dt - 1e-9)) + 1
+    grid = np.arange(n) * dt
+    cmd = _interp(np.minimum(grid + dt, t[-1]), t, np.vstack([q[:1, n_o:], u]))
+    plan_q = _interp(np.minimum(grid, t[-1]), t, q)
+    world.set_plan_state(q[0])
+    states, tilt = [], 0.0
+    prev = q[0, n_o:]
+    for i in range(n):
+        states.append(world.plan_state())
+        tilt = max(tilt, object_tilt(world))
+        world.track(prev, cmd[i], dt)
+        prev = cmd[i]
+    states = np.array(states)
+    yaw = np.unwrap(states[:, 2])
+    yaw += 2 * np.pi * np.round((q[0, 2] - yaw[0]) / (2 * np.pi))  # continue the plan's unwrapped yaw
+    obj = np.column_stack([states[:, :2], yaw])
+    contact_end = int(np.searchsorted(grid, t[k_contact] - 1e-9))
+    return Episode(obj, states[:, n_o:], cmd, contact_end, plan_q[:, :n_o], plan_q[:, n_o:], tilt)
+
+
+@dataclass(frozen=True)
+class Rollout:
+    """All executed chunks of a plan and the verdicts on them."""
+
+    episodes: tuple[Episode, ...]
+    accepted: bool  # every executed object position inside the pose bounds, cylinder upright
+    reject_reason: str
+    success: bool
+    position_error: float
+    orientation_error: float
+
+    @property
+    def num_steps(self) -> int:
+        return sum(len(e) for e in self.episodes)
+
+
+def rollout_plan(task: Task, world: MujocoWorld, plan: Plan, cfg: RolloutConfig = RolloutConfig()) -> Rollout:
+    """Execute every chunk of `plan` and judge the result."""
+    episodes = tuple(execute_chunk(world, c, task.data_dt, cfg) for c in chunk_plan(plan))
+    reason = ""
+    for i, e in enumerate(episodes):
+        inside = [task.within_bounds(p) for p in e.object_pose]
+        if not all(inside):
+            reason = f"chunk {i}: the object left the pose bounds at sample {inside.index(False)}"
+            break
+        if e.max_tilt > cfg.max_tilt:
+            reason = f"chunk {i}: the object tipped over ({e.max_tilt:.2f} rad)"
+            break
+    final = episodes[-1].object_pose[-1] if episodes else plan.q0[:3]
+    dp, dr = task.pose_errors(final)
+    return Rollout(episodes, not reason, reason, task.is_success(final), dp, dr)
