@@ -26,18 +26,9 @@ def object_clearance(cm: ContactModel, q: np.ndarray, robot: int) -> float:
 
 def segment_is_free(cm: ContactModel, q_obj: np.ndarray, a: np.ndarray, b: np.ndarray,
                     resolution: float = 0.02, floor: float = 0.0) -> bool:
-    """Whether the straight joint-space line a -> b (object fixed) keeps clearance >= floor.
-
-    The ends may sit closer than `floor` (a grasp is near contact); the line may then not go deeper
-    than its ends do.
-    """
+    """Whether the straight joint-space line a -> b (object fixed), ends included, keeps clearance >= floor."""
     n = max(1, int(np.ceil(np.max(np.abs(b - a)) / resolution)))
-    ends = min(min_clearance(cm, np.concatenate([q_obj, a])), min_clearance(cm, np.concatenate([q_obj, b])))
-    lim = min(floor, ends - 1e-4)
-    for k in range(1, n):
-        if min_clearance(cm, np.concatenate([q_obj, a + (b - a) * (k / n)])) < lim:
-            return False
-    return True
+    return all(min_clearance(cm, np.concatenate([q_obj, a + (b - a) * (k / n)])) >= floor for k in range(n + 1))
 
 
 def random_free_robot(cm: ContactModel, q_obj: np.ndarray, rng: np.random.Generator,

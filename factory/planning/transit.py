@@ -33,9 +33,17 @@ def _free_path(cm, q_obj, path, cfg) -> bool:
     """Every leg is free; legs that neither leave the old grasp nor reach the new one keep a margin,
     because in execution the object is not exactly where the plan left it."""
     legs = list(zip(path[:-1], path[1:]))
+    relax = _end_floor(cm, q_obj, path[0], path[-1])
     return all(segment_is_free(cm, q_obj, a, b, cfg.resolution,
-                               floor=cfg.margin if 0 < i < len(legs) - 1 else 0.0)
+                               floor=cfg.margin if 0 < i < len(legs) - 1 else relax)
                for i, (a, b) in enumerate(legs))
+
+
+def _end_floor(cm, q_obj, start, goal) -> float:
+    """Clearance the legs touching the path's ends must keep: 0, or as deep as an end already is
+    (the arm leaving a squeeze starts a fraction of a millimetre inside the object)."""
+    ends = min(min_clearance(cm, np.concatenate([q_obj, start])), min_clearance(cm, np.concatenate([q_obj, goal])))
+    return min(0.0, ends) - 1e-4
 
 
 def plan_transit(cm: ContactModel, task: Task, q_obj: np.ndarray, start: np.ndarray, goal: np.ndarray,
@@ -71,6 +79,7 @@ def _steer(a, b, step):
 def _rrt_connect(cm, q_obj, start, goal, lo, hi, rng, cfg):
     """Bidirectional RRT in joint space (max-norm steps), trees grown alternately."""
     trees = [([start], [-1]), ([goal], [-1])]
+    relax = _end_floor(cm, q_obj, start, goal)
 
     def free(x):
         return min_clearance(cm, np.concatenate([q_obj, x])) > 0.0
@@ -79,7 +88,7 @@ def _rrt_connect(cm, q_obj, start, goal, lo, hi, rng, cfg):
         nodes, parents = tree
         i = int(np.argmin([np.max(np.abs(n - target)) for n in nodes]))
         new = _steer(nodes[i], target, cfg.rrt_step)
-        if free(new) and segment_is_free(cm, q_obj, nodes[i], new, cfg.resolution):
+        if free(new) and segment_is_free(cm, q_obj, nodes[i], new, cfg.resolution, relax):
             nodes.append(new)
             parents.append(i)
             return len(nodes) - 1
@@ -118,6 +127,7 @@ def _shortcut(cm, q_obj, path, rng, cfg, tries: int = 50):
         if len(path) < 3:
             break
         i, j = sorted(rng.choice(len(path), 2, replace=False))
-        if j - i > 1 and segment_is_free(cm, q_obj, path[i], path[j], cfg.resolution):
+        if j - i > 1 and segment_is_free(cm, q_obj, path[i], path[j], cfg.resolution,
+                                         _end_floor(cm, q_obj, path[0], path[-1])):
             path = path[:i + 1] + path[j:]
     return path
