@@ -17,13 +17,15 @@ $(STAMP): $(BIN)/python pyproject.toml
 install: $(STAMP)
 
 demo: $(STAMP)
-	$(BIN)/factory push --task iiwa_bimanual --seed 0
+	mkdir -p factory-data
+	$(BIN)/factory plan --task iiwa_bimanual --planner greedy --seed 0 --plot factory-data/demo-greedy-seed0.png
 
 test: $(STAMP)
 	$(BIN)/python -m pytest
 
 bench: $(STAMP)
 	$(BIN)/python bench/contact_step.py
+	$(BIN)/python bench/planners.py --seeds 50
 
 clean:
 	rm -rf $(VENV)
