@@ -1,5 +1,7 @@
 """Planners and rollout on small, real cases (the IiwaBimanual scene, modest goals)."""
 
+import subprocess
+import sys
 from dataclasses import replace
 
 import numpy as np
@@ -60,13 +62,29 @@ def test_rollout_of_a_plan_stays_close_to_the_plan(small_demo):
     assert ro.success  # 0.4 rad is met within the task's thresholds in MuJoCo too
 
 
-def test_same_seed_same_demo(small_task, start, cm, small_demo):
-    again = make_demo(small_task, "greedy", seed=3, cm=cm, greedy_cfg=SMALL, q0=start)
-    assert len(again.rollout.episodes) == len(small_demo.rollout.episodes)
-    for a, b in zip(again.rollout.episodes, small_demo.rollout.episodes):
-        assert np.array_equal(a.object_pose, b.object_pose)
-        assert np.array_equal(a.action, b.action)
-        assert np.array_equal(a.plan_object_pose, b.plan_object_pose)
+_DEMO_HASH = """
+import hashlib, numpy as np
+from dataclasses import replace
+from factory.demo import make_demo
+from factory.planning.greedy import GreedyConfig
+from factory.tasks import get_task
+t = get_task("iiwa_bimanual")
+start = np.array([0.65, 0.0, 0.0])
+d = make_demo(replace(t, goal=start + [0, 0, 0.4]), "greedy", 3,
+              greedy_cfg=GreedyConfig(max_grasps=12, max_segments=3), q0=np.concatenate([start, t.park]))
+h = hashlib.sha256()
+for e in d.rollout.episodes:
+    for a in (e.object_pose, e.robot_q, e.action, e.plan_object_pose, e.plan_robot_q):
+        h.update(np.ascontiguousarray(a).tobytes())
+print(h.hexdigest())
+"""
+
+
+def test_same_seed_same_demo_bit_for_bit():
+    """Two fresh processes, same seed: identical recorded arrays (executed and planned)."""
+    runs = [subprocess.run([sys.executable, "-c", _DEMO_HASH], capture_output=True, text=True, check=True)
+            for _ in range(2)]
+    assert runs[0].stdout.strip() == runs[1].stdout.strip() != ""
 
 
 def test_rrt_nearest_uses_the_reachability_metric(cm, task):

@@ -28,6 +28,9 @@ from factory.contact.solvers import SolverError, solve_dense_qp
 from factory.tasks import Task
 
 
+ROUND_DECIMALS = 11
+
+
 @dataclass(frozen=True)
 class PlanContactConfig:
     """Trust region, regularisation and limits of PlanContact."""
@@ -124,9 +127,12 @@ def plan_contact(cm: ContactModel, task: Task, q: np.ndarray, q_des: np.ndarray,
             du = solve_dense_qp(H, g, C, lower, upper)
         except SolverError:
             return None  # du = 0 is feasible by construction, so this is numerical trouble
-        u = np.clip(u_bar + du, lo, hi)
+        # Rounded far below any physical scale: Eigen and numpy reductions sum in an order that
+        # depends on memory alignment, so raw results differ by ~1e-18 from run to run (measured)
+        # and a long plan amplifies that; rounding keeps the same seed bit-for-bit identical.
+        u = np.round(np.clip(u_bar + du, lo, hi), ROUND_DECIMALS)
         try:
-            q_next = forward(cm, q, u, cfg)
+            q_next = np.round(forward(cm, q, u, cfg), ROUND_DECIMALS)
         except SolverError:  # a jammed, deeply overlapping step: treat as not improving
             s *= 0.5
             continue
