@@ -98,7 +98,11 @@ def plan_contact(cm: ContactModel, task: Task, q: np.ndarray, q_des: np.ndarray,
                  lin: Linearization | None = None) -> ContactStep | None:
     """The best accepted command toward q_des from q, or None if no trust region improves."""
     n_o = cm.pm.n_obj_q
-    lin = lin if lin is not None else linearize(cm, q, u_bar, cfg)
+    if lin is None:
+        try:
+            lin = linearize(cm, q, u_bar, cfg)
+        except SolverError:  # a state the contact QP cannot resolve: no step from here
+            return None
     Bo = lin.B[:n_o]
     base = lin.base
     W = np.asarray(cfg.weights)

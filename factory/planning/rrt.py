@@ -12,7 +12,7 @@ from dataclasses import dataclass, field
 
 import numpy as np
 
-from factory.contact import ContactModel
+from factory.contact import ContactModel, SolverError
 from factory.planning.grasp import GraspConfig, sample_grasp
 from factory.planning.greedy import reached, transit_segment
 from factory.planning.plan import CONTACT, Plan, Segment
@@ -92,14 +92,20 @@ def contact_rrt(cm: ContactModel, task: Task, q0: np.ndarray, rng: np.random.Gen
             if grasp is None:
                 continue
             q_new = np.concatenate([q_obj, grasp])
-            k = tree.add(q_new, grasp, linearize(cm, q_new, grasp, cfg.contact), i, None)
+            lin = _linearize_or_none(cm, q_new, grasp, cfg.contact)
+            if lin is None:
+                continue
+            k = tree.add(q_new, grasp, lin, i, None)
         else:
             sub = task.goal if rng.random() < cfg.p_goal else rng.uniform(task.subgoal_lb, task.subgoal_ub)
             i = tree.nearest(sub)
             step = plan_contact(cm, task, tree.q[i], sub, tree.u_bar[i], cfg.contact, lin=tree.lin[i])
             if step is None:
                 continue
-            k = tree.add(step.q_next, step.u, linearize(cm, step.q_next, step.u, cfg.contact), i, step.u)
+            lin = _linearize_or_none(cm, step.q_next, step.u, cfg.contact)
+            if lin is None:
+                continue
+            k = tree.add(step.q_next, step.u, lin, i, step.u)
         if reached(task, tree.q[k][:n_o], cfg.goal_fraction):
             goal_node = k
     if goal_node is None:  # the closest node by the task's distance still gives a partial plan
@@ -108,6 +114,13 @@ def contact_rrt(cm: ContactModel, task: Task, q0: np.ndarray, rng: np.random.Gen
     ok = segments is not None and reached(task, tree.q[goal_node][:n_o], cfg.goal_fraction)
     return Plan("rrt", q0, tuple(segments or ()), ok, len(tree),
                 {"nodes": len(tree), "transit_failed": segments is None})
+
+
+def _linearize_or_none(cm, q, u_bar, cfg) -> Linearization | None:
+    try:
+        return linearize(cm, q, u_bar, cfg)
+    except SolverError:  # the contact QP cannot resolve this state: do not add it to the tree
+        return None
 
 
 def extract_segments(cm: ContactModel, task: Task, tree: Tree, path: list[int], rng: np.random.Generator,
