@@ -24,13 +24,6 @@ def object_clearance(cm: ContactModel, q: np.ndarray, robot: int) -> float:
     return float(phi_o[cm.pm.spheres.robot == robot].min())
 
 
-def segment_is_free(cm: ContactModel, q_obj: np.ndarray, a: np.ndarray, b: np.ndarray,
-                    resolution: float = 0.02, floor: float = 0.0) -> bool:
-    """Whether the straight joint-space line a -> b (object fixed), ends included, keeps clearance >= floor."""
-    n = max(1, int(np.ceil(np.max(np.abs(b - a)) / resolution)))
-    return all(min_clearance(cm, np.concatenate([q_obj, a + (b - a) * (k / n)])) >= floor for k in range(n + 1))
-
-
 def random_free_robot(cm: ContactModel, q_obj: np.ndarray, rng: np.random.Generator,
                       margin: float = 0.02, tries: int = 10000) -> np.ndarray:
     """Robot joints drawn uniformly in the joint limits, at least `margin` from any collision."""

@@ -25,6 +25,7 @@ class GraspConfig:
     sweep_samples: int = 11
     sweep_tolerance: float = 0.05  # rad, bisection of the first joint
     envelop_tolerance: float = 0.01  # rad, bisection of the second joint
+    envelop_step: float = 0.05  # rad between checks while closing the second joint
     pair_tries: int = 20
     max_gap: float = 0.05  # m; a grasp must come this close to the object
     min_gap: float = 0.002  # m; and stay this far away, so the transit ends free
@@ -48,9 +49,18 @@ def _bisect(free_at, a: float, b: float, tol: float) -> float:
     return a
 
 
+@dataclass(frozen=True)
+class Grasp:
+    """Robot joints near contact, and the way the sampler reached them (free by construction)."""
+
+    q: np.ndarray  # (n_robot,) the grasp
+    far: np.ndarray  # (n_robot,) first joints at their sweep start, distal joints as drawn
+    near: np.ndarray  # (n_robot,) first joints at the swept contact angle, second joints still open
+
+
 def sample_arm(cm: ContactModel, task: Task, q_obj: np.ndarray, robot: int, rng: np.random.Generator,
-               cfg: GraspConfig = GraspConfig()) -> np.ndarray | None:
-    """One arm's near-contact joints (others parked), or None if this draw finds none."""
+               cfg: GraspConfig = GraspConfig()) -> tuple[np.ndarray, np.ndarray, np.ndarray] | None:
+    """One arm's near-contact joints (others parked) with its far and near approach poses, or None."""
     sl = robot_slices(cm)[robot]
     sweeps = task.grasp_sweeps[sl]
     base = task.park.copy()
@@ -70,25 +80,31 @@ def sample_arm(cm: ContactModel, task: Task, q_obj: np.ndarray, robot: int, rng:
 
     if not clear(arm):
         return None
+    far = arm.copy()
     grid = np.linspace(sweeps[0, 0], sweeps[0, 1], cfg.sweep_samples)
     hit = next((k for k in range(1, len(grid)) if not clear(with_joint(0, grid[k]))), None)
     if hit is None:
         return None  # the sweep never meets the object
     arm[0] = _bisect(lambda v: clear(with_joint(0, v)), grid[hit - 1], grid[hit], cfg.sweep_tolerance)
+    near = arm.copy()
+    # Close the second joint toward its end, walking (not jumping: a free end can lie beyond the
+    # object, the elbow having passed through it) and bisecting at the first collision.
     end = sweeps[1, 1]
-    if clear(with_joint(1, end)):
+    walk = np.linspace(arm[1], end, max(2, int(np.ceil(abs(end - arm[1]) / cfg.envelop_step)) + 1))
+    hit = next((k for k in range(1, len(walk)) if not clear(with_joint(1, walk[k]))), None)
+    if hit is None:
         arm[1] = end
     else:
-        arm[1] = _bisect(lambda v: clear(with_joint(1, v)), arm[1], end, cfg.envelop_tolerance)
+        arm[1] = _bisect(lambda v: clear(with_joint(1, v)), walk[hit - 1], walk[hit], cfg.envelop_tolerance)
     r = base.copy()
     r[sl] = arm
     if object_clearance(cm, np.concatenate([q_obj, r]), robot) > cfg.max_gap:
         return None
-    return arm
+    return arm, far, near
 
 
 def sample_grasp(cm: ContactModel, task: Task, q_obj: np.ndarray, rng: np.random.Generator,
-                 cfg: GraspConfig = GraspConfig()) -> np.ndarray | None:
+                 cfg: GraspConfig = GraspConfig()) -> Grasp | None:
     """Robot joints (all arms) near contact with the object at q_obj, or None."""
     slices = robot_slices(cm)
     candidates = []
@@ -99,9 +115,11 @@ def sample_grasp(cm: ContactModel, task: Task, q_obj: np.ndarray, rng: np.random
             return None
         candidates.append(found)
     for _ in range(cfg.pair_tries):
-        r = np.empty(cm.n_robot)
+        g = [np.empty(cm.n_robot) for _ in range(3)]
         for sl, found in zip(slices, candidates):
-            r[sl] = found[rng.integers(len(found))]
-        if min_clearance(cm, np.concatenate([q_obj, r])) > cfg.min_gap:
-            return r
+            pick = found[rng.integers(len(found))]
+            for x, part in zip(g, pick):
+                x[sl] = part
+        if min_clearance(cm, np.concatenate([q_obj, g[0]])) > cfg.min_gap:
+            return Grasp(*g)
     return None

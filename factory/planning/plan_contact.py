@@ -25,6 +25,8 @@ import numpy as np
 
 from factory.contact import ContactModel
 from factory.contact.solvers import SolverError, solve_dense_qp
+from factory.planning.collision import min_clearance, object_clearance
+from factory.planning.grasp import robot_slices
 from factory.tasks import Task
 
 
@@ -38,12 +40,16 @@ class PlanContactConfig:
     trust_region: float = 0.08  # rad, |du|_inf at the first try
     min_trust_region: float = 0.01  # give up below this
     regularization: float = 1e-2  # rho
-    weights: tuple[float, ...] = (1.0, 1.0, 1.0)  # W on the object coordinates (m, m, rad)
+    # W on the object coordinates (m, m, rad). Position weighs 10x: with the paper's unweighted loss
+    # the yaw error (pi at the start) dominates, the cylinder drifts to the pose bounds and grasps
+    # stop reaching it (measured on 8 seeds: 3 of 8 plans reach the goal at W = 1, 8 of 8 at 10).
+    weights: tuple[float, ...] = (10.0, 10.0, 1.0)
     limit_padding: float = 0.05  # fraction of each joint range kept free at both ends
     bounds_margin: float = 0.03  # m kept between predicted object positions and the pose bounds
     min_improvement: float = 1e-4  # required decrease of the weighted error
     forward_kappa: float | None = None  # None: exact step; else a barrier step with this kappa
     kappa: float | None = None  # smoothing of B; None: the scene's contact parameters
+    approach_gap: float = 0.005  # m; an arm further than this from the object may turn back to it
     impulse_rows: bool = True  # keep the linearised barrier impulses non-negative (CTR-like)
 
 
@@ -56,6 +62,7 @@ class ContactStep:
     error: float  # weighted object error to q_des after the step
     at_joint_limit: bool  # a padded joint limit is active at the command
     trust_region: float
+    approach: bool = False  # the step only closes the gap between the arms and the object
 
 
 def padded_limits(cm: ContactModel, padding: float) -> tuple[np.ndarray, np.ndarray]:
@@ -147,7 +154,55 @@ def plan_contact(cm: ContactModel, task: Task, q: np.ndarray, q_des: np.ndarray,
             at_limit = bool(np.any((u <= lo + 1e-4) | (u >= hi - 1e-4) | (r < lo) | (r > hi)))
             return ContactStep(u, q_next, err, at_limit, s)
         s *= 0.5
-    return None
+    return _approach_step(cm, task, q, u_bar, err0, cfg, lo, hi)
+
+
+def _approach_step(cm: ContactModel, task: Task, q, u_bar, err0: float, cfg: PlanContactConfig,
+                   lo, hi) -> ContactStep | None:
+    """Turn the first joint of every arm that has lost the object back toward it (as the grasp
+    sampler's sweep does), stopping just short of contact; the object is not touched.
+
+    Needed because a pushed object slides off the arms: the smoothed B still sees it (the barrier
+    reaches 0.2 m) and predicts progress, but the exact step has no contact and nothing moves
+    (measured: the most common way a segment stalled).
+    """
+    n_o = cm.pm.n_obj_q
+    u = u_bar.copy()
+    moved = False
+    for robot, sl in enumerate(robot_slices(cm)):
+        q_try = np.concatenate([q[:n_o], u])
+        if object_clearance(cm, q_try, robot) <= cfg.approach_gap:
+            continue
+        j = sl.start
+        direction = np.sign(task.grasp_sweeps[j, 1] - task.grasp_sweeps[j, 0])
+
+        def clear(d):
+            x = u.copy()
+            x[j] = np.clip(u_bar[j] + direction * d, lo[j], hi[j])
+            return min_clearance(cm, np.concatenate([q[:n_o], x]), robot) > 0.5 * cfg.approach_gap
+
+        a, b = 0.0, cfg.trust_region
+        if clear(b):
+            a = b
+        else:
+            while b - a > 1e-3:
+                m = 0.5 * (a + b)
+                a, b = (m, b) if clear(m) else (a, m)
+        if a > 1e-3:
+            u[j] = np.clip(u_bar[j] + direction * a, lo[j], hi[j])
+            moved = True
+    if not moved:
+        return None
+    u = np.round(u, ROUND_DECIMALS)
+    try:
+        q_next = np.round(forward(cm, q, u, cfg), ROUND_DECIMALS)
+    except SolverError:
+        return None
+    if np.max(np.abs(q_next[:n_o] - q[:n_o])) > 1e-6:
+        return None  # it touched the object after all; let the caller stop here
+    r = q_next[n_o:]
+    at_limit = bool(np.any((u <= lo + 1e-4) | (u >= hi - 1e-4) | (r < lo) | (r > hi)))
+    return ContactStep(u, q_next, err0, at_limit, cfg.trust_region, approach=True)
 
 
 def _inside_or_not_further(task: Task, xy: np.ndarray, xy_next: np.ndarray) -> bool:

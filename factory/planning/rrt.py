@@ -40,6 +40,7 @@ class Tree:
 
     def __init__(self, n_obj: int, capacity: int, regularization: float):
         self.q, self.u_bar, self.lin, self.parent, self.edge_u = [], [], [], [], []
+        self.grasps = {}  # node -> Grasp, for regrasp nodes
         self.base = np.zeros((capacity, n_obj))
         self.sigma_inv = np.zeros((capacity, n_obj, n_obj))
         self.reg = regularization
@@ -91,11 +92,12 @@ def contact_rrt(cm: ContactModel, task: Task, q0: np.ndarray, rng: np.random.Gen
             grasp = sample_grasp(cm, task, q_obj, rng, cfg.grasp)
             if grasp is None:
                 continue
-            q_new = np.concatenate([q_obj, grasp])
-            lin = _linearize_or_none(cm, q_new, grasp, cfg.contact)
+            q_new = np.concatenate([q_obj, grasp.q])
+            lin = _linearize_or_none(cm, q_new, grasp.q, cfg.contact)
             if lin is None:
                 continue
-            k = tree.add(q_new, grasp, lin, i, None)
+            k = tree.add(q_new, grasp.q, lin, i, None)
+            tree.grasps[k] = grasp
         else:
             sub = task.goal if rng.random() < cfg.p_goal else rng.uniform(task.subgoal_lb, task.subgoal_ub)
             i = tree.nearest(sub)
@@ -133,7 +135,7 @@ def extract_segments(cm: ContactModel, task: Task, tree: Tree, path: list[int], 
     grasp = None  # a pending regrasp target (only the last of consecutive regrasps is kept)
     for k in path[1:]:
         if tree.edge_u[k] is None:
-            grasp = tree.q[k][n_o:]
+            grasp = tree.grasps[k]
             continue
         if grasp is not None:
             if run_u:
@@ -142,7 +144,7 @@ def extract_segments(cm: ContactModel, task: Task, tree: Tree, path: list[int], 
             if way is None:
                 return None
             segments.append(transit_segment(q, way, n_o))
-            q = np.concatenate([q[:n_o], grasp])
+            q = np.concatenate([q[:n_o], grasp.q])
             run_q, run_u, grasp = [q], [], None
         run_q.append(tree.q[k])
         run_u.append(tree.edge_u[k])

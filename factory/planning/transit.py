@@ -1,8 +1,17 @@
 """Regrasp transits: collision-free joint-space motion to a new grasp with the object held still.
 
-First a straight line, then lines through a retreat toward the park pose, and if those collide a
-small RRT-Connect in joint space; the path is a list of waypoints joined by straight lines, all
-of them checked, so a linear command ramp between waypoints executes exactly what was checked.
+A path is a list of waypoints joined by straight lines, so a linear command ramp between waypoints
+executes exactly what was checked. Candidates, first free one wins:
+1. leave the old contact (open the elbows and/or turn the first joints away from the object),
+   then go to the new grasp the way the sampler found it: its far pose (first joints at the sweep
+   start), its near pose (swept to the object), then close the elbows;
+2. the same ending after a straight line from the start;
+3. a straight line, or lines through a retreat toward the park pose;
+4. RRT-Connect to the near pose, then the close.
+Clearance: legs that leave the start or finish at the grasp may come as close as their ends are;
+every other leg keeps `margin`, because in execution the object is not exactly where the plan
+left it and an arm sliding along its surface drags it (measured: demos rejected for that). A
+straight line may only come close within `approach_radius` of its ends.
 """
 
 from __future__ import annotations
@@ -12,54 +21,115 @@ from dataclasses import dataclass
 import numpy as np
 
 from factory.contact import ContactModel
-from factory.planning.collision import min_clearance, segment_is_free
+from factory.planning.collision import min_clearance
+from factory.planning.grasp import Grasp, robot_slices
 from factory.planning.plan_contact import padded_limits
 from factory.tasks import Task
 
 
 @dataclass(frozen=True)
 class TransitConfig:
-    """Retreat fractions and the fallback search's budget."""
+    """Retreats, clearances and the fallback search's budget."""
 
-    retreats: tuple[float, ...] = (0.25, 0.5, 1.0)  # fractions of the way to the park pose
+    retreats: tuple[float, ...] = (0.5, 1.0)  # fractions of the way to the park pose
+    retreat_step: float = 0.05  # rad per gradient step of the retreat
+    retreat_steps: int = 30
+    margin: float = 0.015  # m of clearance away from the ends
+    approach_radius: float = 0.4  # rad (max-norm) around each end where the margin is waived
     resolution: float = 0.02  # rad between collision checks on a line
     rrt_iterations: int = 300
     rrt_step: float = 0.2  # rad
     limit_padding: float = 0.05
-    margin: float = 0.03  # m of clearance kept on the middle legs of a retreat path
 
 
-def _free_path(cm, q_obj, path, cfg) -> bool:
-    """Every leg is free; legs that neither leave the old grasp nor reach the new one keep a margin,
-    because in execution the object is not exactly where the plan left it."""
-    legs = list(zip(path[:-1], path[1:]))
-    relax = _end_floor(cm, q_obj, path[0], path[-1])
-    return all(segment_is_free(cm, q_obj, a, b, cfg.resolution,
-                               floor=cfg.margin if 0 < i < len(legs) - 1 else relax)
-               for i, (a, b) in enumerate(legs))
+class _Checker:
+    """Clearance tests of configurations on the way from `start` to `goal`."""
+
+    def __init__(self, cm: ContactModel, q_obj, start, goal, cfg: TransitConfig):
+        self.cm, self.q_obj, self.start, self.goal, self.cfg = cm, q_obj, start, goal, cfg
+        ends = min(self.clearance(start), self.clearance(goal))
+        self.relax = min(0.0, ends) - 1e-4
+
+    def clearance(self, x) -> float:
+        return min_clearance(self.cm, np.concatenate([self.q_obj, x]))
+
+    def free(self, x, relaxed: bool | None = None) -> bool:
+        """relaxed: True/False forces the floor; None relaxes only near the ends."""
+        if relaxed is None:
+            relaxed = min(np.max(np.abs(x - self.start)), np.max(np.abs(x - self.goal))) < self.cfg.approach_radius
+        return self.clearance(x) >= (self.relax if relaxed else self.cfg.margin)
+
+    def line(self, a, b, relaxed: bool | None = None) -> bool:
+        n = max(1, int(np.ceil(np.max(np.abs(b - a)) / self.cfg.resolution)))
+        return all(self.free(a + (b - a) * (k / n), relaxed) for k in range(n + 1))
+
+    def path(self, path, leave: int = 0, arrive: int = 0) -> bool:
+        """The first `leave` and last `arrive` legs are relaxed; the rest keep the margin (or, with
+        both 0, the near-the-ends rule applies)."""
+        legs = list(zip(path[:-1], path[1:]))
+        for i, (a, b) in enumerate(legs):
+            relaxed = None if leave == arrive == 0 else (i < leave or i >= len(legs) - arrive)
+            if not self.line(a, b, relaxed):
+                return False
+        return True
 
 
-def _end_floor(cm, q_obj, start, goal) -> float:
-    """Clearance the legs touching the path's ends must keep: 0, or as deep as an end already is
-    (the arm leaving a squeeze starts a fraction of a millimetre inside the object)."""
-    ends = min(min_clearance(cm, np.concatenate([q_obj, start])), min_clearance(cm, np.concatenate([q_obj, goal])))
-    return min(0.0, ends) - 1e-4
+def set_joint(task: Task, cm: ContactModel, r: np.ndarray, k: int, end: int) -> np.ndarray:
+    """Every arm's k-th joint set to its grasp-sweep value `end` (0: the away start, 1: the far end)."""
+    out = r.copy()
+    for sl in robot_slices(cm):
+        out[sl.start + k] = task.grasp_sweeps[sl.start + k, end]
+    return out
 
 
-def plan_transit(cm: ContactModel, task: Task, q_obj: np.ndarray, start: np.ndarray, goal: np.ndarray,
+def retreat(check: _Checker, start: np.ndarray, lo, hi, cfg: TransitConfig) -> list[np.ndarray]:
+    """Small joint steps up the clearance gradient (finite differences) until the arms stand
+    `2 margin` clear of everything: a way out of a contact that no fixed retreat direction gives."""
+    x, out = start.copy(), []
+    c = check.clearance(x)
+    for _ in range(cfg.retreat_steps):
+        if c >= 2 * cfg.margin:
+            break
+        eps = 1e-3
+        grad = np.array([(check.clearance(np.clip(x + eps * e, lo, hi)) - c) / eps for e in np.eye(len(x))])
+        if not np.any(grad):
+            break
+        x = np.clip(x + cfg.retreat_step * grad / np.max(np.abs(grad)), lo, hi)
+        c_new = check.clearance(x)
+        if c_new <= c:
+            break
+        out.append(x.copy())
+        c = c_new
+    return out
+
+
+def plan_transit(cm: ContactModel, task: Task, q_obj: np.ndarray, start: np.ndarray, grasp: Grasp,
                  rng: np.random.Generator, cfg: TransitConfig = TransitConfig()) -> list[np.ndarray] | None:
-    """Waypoints start, ..., goal of a collision-free robot path, or None."""
+    """Waypoints start, ..., grasp.q of a collision-free robot path, or None."""
     lo, hi = padded_limits(cm, cfg.limit_padding)
-    candidates = [[start, goal]]
-    for lam in cfg.retreats:
-        ra = np.clip(start + lam * (task.park - start), lo, hi)
-        rb = np.clip(goal + lam * (task.park - goal), lo, hi)
-        candidates.append([start, ra, rb, goal])
-    for path in candidates:
-        if _free_path(cm, q_obj, path, cfg):
+    goal = grasp.q
+    check = _Checker(cm, q_obj, start, goal, cfg)
+    arrive = [grasp.far, grasp.near, goal]
+    opened = np.clip(set_joint(task, cm, start, 1, 0), lo, hi)  # elbows open
+    away = np.clip(set_joint(task, cm, start, 0, 0), lo, hi)  # first joints turned away
+    both = np.clip(set_joint(task, cm, opened, 0, 0), lo, hi)
+    structured = [[start] + retreat(check, start, lo, hi, cfg) + arrive,
+                  [start, opened, both] + arrive, [start, away] + arrive, [start, away, both] + arrive,
+                  [start, opened] + arrive, [start] + arrive]
+    for path in structured:
+        if len(path) > 3 and check.path(path, leave=max(1, len(path) - 4), arrive=2):
             return _dedupe(path)
-    path = _rrt_connect(cm, q_obj, start, goal, lo, hi, rng, cfg)
-    return None if path is None else _dedupe(_shortcut(cm, q_obj, path, rng, cfg))
+    plain = [[start, goal]]
+    for lam in cfg.retreats:
+        plain.append([start, np.clip(start + lam * (task.park - start), lo, hi),
+                      np.clip(goal + lam * (task.park - goal), lo, hi), goal])
+    for path in plain:
+        if check.path(path):
+            return _dedupe(path)
+    if not check.line(grasp.near, goal, relaxed=True):
+        return None
+    path = _rrt_connect(check, start, grasp.near, lo, hi, rng, cfg)
+    return None if path is None else _dedupe(_shortcut(check, path, rng) + [goal])
 
 
 def _dedupe(path):
@@ -76,19 +146,15 @@ def _steer(a, b, step):
     return b if n <= step else a + d * (step / n)
 
 
-def _rrt_connect(cm, q_obj, start, goal, lo, hi, rng, cfg):
+def _rrt_connect(check: _Checker, start, goal, lo, hi, rng, cfg):
     """Bidirectional RRT in joint space (max-norm steps), trees grown alternately."""
     trees = [([start], [-1]), ([goal], [-1])]
-    relax = _end_floor(cm, q_obj, start, goal)
-
-    def free(x):
-        return min_clearance(cm, np.concatenate([q_obj, x])) > 0.0
 
     def extend(tree, target):
         nodes, parents = tree
         i = int(np.argmin([np.max(np.abs(n - target)) for n in nodes]))
         new = _steer(nodes[i], target, cfg.rrt_step)
-        if free(new) and segment_is_free(cm, q_obj, nodes[i], new, cfg.resolution, relax):
+        if check.line(nodes[i], new):
             nodes.append(new)
             parents.append(i)
             return len(nodes) - 1
@@ -105,8 +171,7 @@ def _rrt_connect(cm, q_obj, start, goal, lo, hi, rng, cfg):
             if j is None:
                 break
             if np.max(np.abs(b[0][j] - target)) < 1e-12:
-                pa, pb = _branch(a, k), _branch(b, j)
-                path = pa[::-1] + pb[1:]
+                path = _branch(a, k)[::-1] + _branch(b, j)[1:]
                 return path if it % 2 == 0 else path[::-1]
     return None
 
@@ -120,14 +185,13 @@ def _branch(tree, k):
     return out  # from node k back to the root
 
 
-def _shortcut(cm, q_obj, path, rng, cfg, tries: int = 50):
+def _shortcut(check: _Checker, path, rng, tries: int = 50):
     """Random shortcutting: replace a sub-path by a straight line where that line is free."""
     path = list(path)
     for _ in range(tries):
         if len(path) < 3:
             break
         i, j = sorted(rng.choice(len(path), 2, replace=False))
-        if j - i > 1 and segment_is_free(cm, q_obj, path[i], path[j], cfg.resolution,
-                                         _end_floor(cm, q_obj, path[0], path[-1])):
+        if j - i > 1 and check.line(path[i], path[j]):
             path = path[:i + 1] + path[j:]
     return path
