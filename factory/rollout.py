@@ -79,7 +79,9 @@ class Episode:
 def timeline(q: np.ndarray, u: np.ndarray, n_o: int, k_contact: int, cfg: RolloutConfig) -> np.ndarray:
     """Knot times (K + 1,) of a chunk's steps (the first k_contact in contact), starting at 0."""
     prev = np.vstack([q[:1, n_o:], u[:-1]])
-    v = np.where(np.arange(len(u)) < k_contact, cfg.v_contact, cfg.v_transit)
+    # The release of the squeeze (the first transit step) is slow too: the contact forces fall
+    # gradually instead of letting the cylinder spring away.
+    v = np.where(np.arange(len(u)) <= k_contact, cfg.v_contact, cfg.v_transit)
     dur = np.maximum(cfg.min_step, np.max(np.abs(u - prev), axis=1) / v)
     return np.concatenate([[0.0], np.cumsum(dur)])
 

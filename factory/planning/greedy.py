@@ -24,8 +24,8 @@ class GreedyConfig:
     """Budgets and tolerances of Greedy Search."""
 
     max_grasps: int = 60  # grasp samples in all, including useless ones
-    max_segments: int = 20
-    max_segment_steps: int = 60
+    max_segments: int = 40
+    max_segment_steps: int = 8
     stall_window: int = 6  # steps over which the error must drop by at least stall_progress
     stall_progress: float = 5e-3
     backtrack_after: int = 3  # transit failures in a row before the last push is undone

@@ -49,6 +49,7 @@ class PlanContactConfig:
     min_improvement: float = 1e-4  # required decrease of the weighted error
     forward_kappa: float | None = None  # None: exact step; else a barrier step with this kappa
     kappa: float | None = None  # smoothing of B; None: the scene's contact parameters
+    squeeze_weight: float = 1.0  # on |u - q_a|^2, the commanded spring offset
     approach_gap: float = 0.005  # m; an arm further than this from the object may turn back to it
     impulse_rows: bool = True  # keep the linearised barrier impulses non-negative (CTR-like)
 
@@ -114,8 +115,12 @@ def plan_contact(cm: ContactModel, task: Task, q: np.ndarray, q_des: np.ndarray,
     base = lin.base
     W = np.asarray(cfg.weights)
     WB = W[:, None] * Bo
-    H = 2.0 * (WB.T @ WB + cfg.regularization * np.eye(cm.n_robot))
-    g = 2.0 * WB.T @ (W * (base - q_des))
+    # The squeeze term: u - q_a is the spring offset that makes the contact force; penalising it
+    # keeps forces small, and a quasi-static plan held by large balanced forces squirts the
+    # cylinder out in MuJoCo when the balance shifts (measured: most rejected demos).
+    q_a = q[n_o:]
+    H = 2.0 * (WB.T @ WB + (cfg.regularization + cfg.squeeze_weight) * np.eye(cm.n_robot))
+    g = 2.0 * (WB.T @ (W * (base - q_des)) + cfg.squeeze_weight * (u_bar - q_a))
     lo, hi = padded_limits(cm, cfg.limit_padding)
     # Predicted object xy stays inside the bounds less a margin (or at least no further out).
     lb_xy = np.minimum(task.pose_lb[:2] + cfg.bounds_margin, base[:2])
