@@ -25,13 +25,13 @@ class GreedyConfig:
 
     max_grasps: int = 60  # grasp samples in all, including useless ones
     max_segments: int = 40
-    max_segment_steps: int = 8
+    max_segment_steps: int = 15
     stall_window: int = 6  # steps over which the error must drop by at least stall_progress
     stall_progress: float = 5e-3
     backtrack_after: int = 3  # transit failures in a row before the last push is undone
     max_backtracks: int = 5
     max_approach_steps: int = 4  # consecutive steps that only bring the arms back to the object
-    goal_fraction: float = 0.5  # plan until errors are below this fraction of the success thresholds
+    goal_fraction: float = 0.25  # plan until errors are below this fraction of the success thresholds
     contact: PlanContactConfig = field(default_factory=PlanContactConfig)
     grasp: GraspConfig = field(default_factory=GraspConfig)
     transit: TransitConfig = field(default_factory=TransitConfig)

@@ -49,7 +49,7 @@ class PlanContactConfig:
     min_improvement: float = 1e-4  # required decrease of the weighted error
     forward_kappa: float | None = None  # None: exact step; else a barrier step with this kappa
     kappa: float | None = None  # smoothing of B; None: the scene's contact parameters
-    squeeze_weight: float = 1.0  # on |u - q_a|^2, the commanded spring offset
+    squeeze_weight: float = 3.0  # on |u - q_a|^2, the commanded spring offset
     approach_gap: float = 0.005  # m; an arm further than this from the object may turn back to it
     impulse_rows: bool = True  # keep the linearised barrier impulses non-negative (CTR-like)
 
