@@ -16,7 +16,7 @@ from factory.planning.rrt import Tree
 from factory.rollout import chunk_plan, rollout_plan
 
 START = np.array([0.65, 0.0, 0.0])
-SMALL = GreedyConfig(max_grasps=12, max_segments=3)
+SMALL = GreedyConfig(max_grasps=20, max_segments=8)
 
 
 @pytest.fixture(scope="module")
@@ -71,7 +71,7 @@ from factory.tasks import get_task
 t = get_task("iiwa_bimanual")
 start = np.array([0.65, 0.0, 0.0])
 d = make_demo(replace(t, goal=start + [0, 0, 0.4]), "greedy", 3,
-              greedy_cfg=GreedyConfig(max_grasps=12, max_segments=3), q0=np.concatenate([start, t.park]))
+              greedy_cfg=GreedyConfig(max_grasps=20, max_segments=8), q0=np.concatenate([start, t.park]))
 h = hashlib.sha256()
 for e in d.rollout.episodes:
     for a in (e.object_pose, e.robot_q, e.action, e.plan_object_pose, e.plan_robot_q):
