@@ -134,3 +134,17 @@ def test_greedy_fails_honestly_when_no_grasp_can_move_the_object(cm, task, start
     plan = greedy_search(cm, replace(task, goal=np.array([1.6, 0.0, 0.4])), far, np.random.default_rng(0),
                          GreedyConfig(max_grasps=3))
     assert not plan.reached_goal and plan.num_contact_segments == 0
+
+
+def test_contact_rrt_reaches_a_modest_goal_and_its_plan_alternates(cm, small_task, start):
+    from factory.planning.rrt import RRTConfig, contact_rrt
+
+    plan = contact_rrt(cm, small_task, start, np.random.default_rng(0), RRTConfig(max_nodes=400))
+    assert plan.reached_goal and plan.iterations <= 400 + RRTConfig().refine_steps + 1
+    dp, dr = small_task.pose_errors(plan.final_q[:3])
+    assert dp < small_task.success_position and dr < small_task.success_orientation
+    kinds = [s.kind for s in plan.segments]
+    assert CONTACT in kinds
+    assert all(a != b for a, b in zip(kinds, kinds[1:]))  # repeated regrasps were merged
+    for prev, nxt in zip(plan.segments, plan.segments[1:]):  # segments join up
+        assert np.allclose(prev.q[-1], nxt.q[0])

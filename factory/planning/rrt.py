@@ -29,8 +29,13 @@ class RRTConfig:
     p_grasp: float = 0.3
     p_goal: float = 0.2
     regularization: float = 1e-3
-    goal_fraction: float = 0.5  # stop when a node is within this fraction of the success thresholds
-    contact: PlanContactConfig = field(default_factory=PlanContactConfig)
+    goal_fraction: float = 1.0  # the tree stops when a node meets this fraction of the success thresholds
+    refine_steps: int = 15  # then PlanContact steps toward the goal itself from that node ...
+    refine_fraction: float = 0.25  # ... until within this fraction (the greedy planner's target)
+    # The reference RRT steers toward subgoals with the plain least-squares loss (W = 1) and no
+    # squeeze penalty (with it, 3000 nodes reached the goal on 0 of 4 seeds; without, 2 of 4).
+    contact: PlanContactConfig = field(
+        default_factory=lambda: PlanContactConfig(weights=(1.0, 1.0, 1.0), squeeze_weight=0.0))
     grasp: GraspConfig = field(default_factory=GraspConfig)
     transit: TransitConfig = field(default_factory=TransitConfig)
 
@@ -82,7 +87,7 @@ def contact_rrt(cm: ContactModel, task: Task, q0: np.ndarray, rng: np.random.Gen
     """Grow the tree from q0 until a node reaches the goal or the node budget is spent."""
     n_o = cm.pm.n_obj_q
     q0 = np.asarray(q0, float)
-    tree = Tree(n_o, cfg.max_nodes, cfg.regularization)
+    tree = Tree(n_o, cfg.max_nodes + cfg.refine_steps + 1, cfg.regularization)
     tree.add(q0, q0[n_o:], linearize(cm, q0, q0[n_o:], cfg.contact), -1, None)
     goal_node = None
     while len(tree) < cfg.max_nodes and goal_node is None:
@@ -96,8 +101,13 @@ def contact_rrt(cm: ContactModel, task: Task, q0: np.ndarray, rng: np.random.Gen
             lin = _linearize_or_none(cm, q_new, grasp.q, cfg.contact)
             if lin is None:
                 continue
+            # The paper assumes every new grasp is reachable with the object held still; check it
+            # now (measured: otherwise 3 of 10 reached trees could not be turned into a plan).
+            way = plan_transit(cm, task, q_obj, tree.q[i][n_o:], grasp, rng, cfg.transit)
+            if way is None:
+                continue
             k = tree.add(q_new, grasp.q, lin, i, None)
-            tree.grasps[k] = grasp
+            tree.grasps[k] = (grasp, way)
         else:
             sub = task.goal if rng.random() < cfg.p_goal else rng.uniform(task.subgoal_lb, task.subgoal_ub)
             i = tree.nearest(sub)
@@ -112,10 +122,29 @@ def contact_rrt(cm: ContactModel, task: Task, q0: np.ndarray, rng: np.random.Gen
             goal_node = k
     if goal_node is None:  # the closest node by the task's distance still gives a partial plan
         goal_node = int(np.argmin([task.progress_distance(q[:n_o]) for q in tree.q]))
+    else:
+        goal_node = _refine(cm, task, tree, goal_node, cfg)
     segments = extract_segments(cm, task, tree, tree.path_to(goal_node), rng, cfg.transit)
-    ok = segments is not None and reached(task, tree.q[goal_node][:n_o], cfg.goal_fraction)
-    return Plan("rrt", q0, tuple(segments or ()), ok, len(tree),
-                {"nodes": len(tree), "transit_failed": segments is None})
+    # A reached goal is judged by the tree's criterion; the refinement only tightens it.
+    ok = reached(task, tree.q[goal_node][:n_o], cfg.goal_fraction)
+    return Plan("rrt", q0, tuple(segments), ok, len(tree), {"nodes": len(tree)})
+
+
+def _refine(cm: ContactModel, task: Task, tree: Tree, k: int, cfg: RRTConfig) -> int:
+    """Once the tree is near the goal, PlanContact toward the goal itself (the paper's "straightforward
+    path" at the end), as contact edges in the tree; returns the last node."""
+    n_o = cm.pm.n_obj_q
+    for _ in range(cfg.refine_steps):
+        if reached(task, tree.q[k][:n_o], cfg.refine_fraction):
+            break
+        step = plan_contact(cm, task, tree.q[k], task.goal, tree.u_bar[k], cfg.contact, lin=tree.lin[k])
+        if step is None or step.approach:
+            break
+        lin = _linearize_or_none(cm, step.q_next, step.u, cfg.contact)
+        if lin is None:
+            break
+        k = tree.add(step.q_next, step.u, lin, k, step.u)
+    return k
 
 
 def _linearize_or_none(cm, q, u_bar, cfg) -> Linearization | None:
@@ -126,26 +155,29 @@ def _linearize_or_none(cm, q, u_bar, cfg) -> Linearization | None:
 
 
 def extract_segments(cm: ContactModel, task: Task, tree: Tree, path: list[int], rng: np.random.Generator,
-                     transit_cfg: TransitConfig) -> list[Segment] | None:
+                     transit_cfg: TransitConfig) -> list[Segment]:
     """Split a root-to-goal path into contact segments and transits (repeated regrasps trimmed)."""
     n_o = cm.pm.n_obj_q
     segments: list[Segment] = []
     q = tree.q[path[0]]
     run_q, run_u = [q], []
-    grasp = None  # a pending regrasp target (only the last of consecutive regrasps is kept)
+    chain = []  # consecutive regrasps: (grasp, checked waypoints from the node before)
     for k in path[1:]:
         if tree.edge_u[k] is None:
-            grasp = tree.grasps[k]
+            chain.append(tree.grasps[k])
             continue
-        if grasp is not None:
+        if chain:
             if run_u:
                 segments.append(Segment(CONTACT, np.array(run_q), np.array(run_u)))
-            way = plan_transit(cm, task, q[:n_o], q[n_o:], grasp, rng, transit_cfg)
+            # Trim repeated regrasps: straight to the last grasp if a transit gets there, else
+            # through the checked transits of the chain.
+            last = chain[-1][0]
+            way = plan_transit(cm, task, q[:n_o], q[n_o:], last, rng, transit_cfg) if len(chain) > 1 else None
             if way is None:
-                return None
+                way = [chain[0][1][0]] + [p for _, w in chain for p in w[1:]]
             segments.append(transit_segment(q, way, n_o))
-            q = np.concatenate([q[:n_o], grasp.q])
-            run_q, run_u, grasp = [q], [], None
+            q = np.concatenate([q[:n_o], last.q])
+            run_q, run_u, chain = [q], [], []
         run_q.append(tree.q[k])
         run_u.append(tree.edge_u[k])
         q = tree.q[k]
