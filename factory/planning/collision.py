@@ -22,13 +22,3 @@ def object_clearance(cm: ContactModel, q: np.ndarray, robot: int) -> float:
     """Smallest signed distance between one robot's spheres and the object."""
     phi_o, _ = clearance(cm.pm, q)
     return float(phi_o[cm.pm.spheres.robot == robot].min())
-
-
-def random_free_robot(cm: ContactModel, q_obj: np.ndarray, rng: np.random.Generator,
-                      margin: float = 0.02, tries: int = 10000) -> np.ndarray:
-    """Robot joints drawn uniformly in the joint limits, at least `margin` from any collision."""
-    for _ in range(tries):
-        r = rng.uniform(cm.lower, cm.upper)
-        if min_clearance(cm, np.concatenate([q_obj, r])) > margin:
-            return r
-    raise RuntimeError(f"no collision-free robot configuration found in {tries} draws")

@@ -51,6 +51,3 @@ class Plan:
     @property
     def num_steps(self) -> int:
         return sum(s.num_steps for s in self.segments)
-
-    def contact_segments(self) -> list[Segment]:
-        return [s for s in self.segments if s.kind == CONTACT]
