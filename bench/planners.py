@@ -1,6 +1,6 @@
 """Planner benchmark: plan + execute one demo per seed for each planner and print the figures.
 
-    python bench/planners.py [--seeds 50] [--planners greedy,rrt] [--workers 2]
+    python bench/planners.py [--seeds 50] [--planners greedy,rrt] [--workers 2] [--rrt-nodes 3000]
 
 Each demo runs in one process (one core); `--workers` only runs several seeds side by side. The
 last line is one JSON object keyed by planner.
@@ -22,14 +22,15 @@ os.environ.setdefault("OMP_NUM_THREADS", "1")
 
 
 def _one(args):
-    planner, seed = args
+    planner, seed, rrt_nodes = args
     from factory.demo import make_demo
+    from factory.planning.rrt import RRTConfig
     from factory.planning.plan import CONTACT
     from factory.tasks import get_task
 
     task = get_task("iiwa_bimanual")
     t0 = time.perf_counter()
-    d = make_demo(task, planner, seed)
+    d = make_demo(task, planner, seed, rrt_cfg=RRTConfig(max_nodes=rrt_nodes))
     wall = time.perf_counter() - t0
     s = d.summary(task)
     # Progress per contact segment with the paper's weighted distance D (planned states).
@@ -44,10 +45,11 @@ def main(argv=None) -> int:
     p.add_argument("--seeds", type=int, default=50)
     p.add_argument("--planners", default="greedy,rrt")
     p.add_argument("--workers", type=int, default=2)
+    p.add_argument("--rrt-nodes", type=int, default=3000, help="Contact-RRT node budget")
     a = p.parse_args(argv)
     out = {}
     for planner in a.planners.split(","):
-        jobs = [(planner, s) for s in range(a.seeds)]
+        jobs = [(planner, s, a.rrt_nodes) for s in range(a.seeds)]
         with ProcessPoolExecutor(a.workers) as ex:
             rows = list(ex.map(_one, jobs))
         for r in rows:
@@ -57,6 +59,7 @@ def main(argv=None) -> int:
         prog = np.concatenate([r["segment_progress"] for r in rows if r["segment_progress"]] or [np.zeros(0)])
         out[planner] = {
             "seeds": a.seeds,
+            "rrt_nodes": a.rrt_nodes if planner == "rrt" else None,
             "plan_success_rate": float(np.mean([r["plan_success"] for r in rows])),
             "success_rate": float(np.mean([r["success"] for r in rows])),
             "accepted_rate": float(np.mean([r["accepted"] for r in rows])),
