@@ -1,6 +1,6 @@
 """Planner benchmark: plan + execute one demo per seed for each planner and print the figures.
 
-    python bench/planners.py [--seeds 50] [--planners greedy,rrt] [--workers 2] [--rrt-nodes 3000]
+    python bench/planners.py [--seeds 50] [--planners greedy,rrt] [--workers 2] [--rrt-nodes 6000]
 
 Each demo runs in one process (one core); `--workers` only runs several seeds side by side. The
 last line is one JSON object keyed by planner.
@@ -45,7 +45,7 @@ def main(argv=None) -> int:
     p.add_argument("--seeds", type=int, default=50)
     p.add_argument("--planners", default="greedy,rrt")
     p.add_argument("--workers", type=int, default=2)
-    p.add_argument("--rrt-nodes", type=int, default=3000, help="Contact-RRT node budget")
+    p.add_argument("--rrt-nodes", type=int, default=6000, help="Contact-RRT node budget")
     a = p.parse_args(argv)
     out = {}
     for planner in a.planners.split(","):
