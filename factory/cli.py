@@ -64,6 +64,117 @@ def _cmd_plan(args) -> int:
     return 0
 
 
+def _usage_error(cmd: str, message: str) -> int:
+    print(f"factory {cmd}: error: {message}", file=sys.stderr)
+    return 2
+
+
+def _job_spec(args):
+    """The JobSpec from command-line flags, or a one-line message naming the bad flag."""
+    from pydantic import ValidationError
+
+    from schemas.job import JobSpec
+
+    values = {"task": args.task, "planner": args.planner, "num_demos": args.num_demos, "seed": args.seed,
+              "workers": args.workers, "shard_size": args.shard_size,
+              "max_attempts_factor": args.max_attempts_factor, "name": args.name}
+    try:
+        return JobSpec(**{k: v for k, v in values.items() if v is not None}), None
+    except ValidationError as e:
+        err = e.errors()[0]
+        flag = "--" + str(err["loc"][0]).replace("_", "-") if err["loc"] else "spec"
+        return None, f"{flag}: {err['msg']} (got {err.get('input')!r})"
+
+
+def _cmd_generate(args) -> int:
+    spec, problem = _job_spec(args)
+    if problem:
+        return _usage_error("generate", problem)
+    from tqdm import tqdm
+
+    from factory.report import format_table, manifest_summary
+    from workers.job import JobCancelled, JobFailed, run_job
+
+    bar = tqdm(total=spec.num_demos, unit="demo", desc="accepted", file=sys.stderr, dynamic_ncols=True,
+               disable=args.quiet)
+
+    def on_progress(p):
+        bar.n = min(p.accepted, spec.num_demos)
+        bar.set_postfix_str(f"done {p.attempted}, rejected {p.rejected}, {p.demos_per_minute:.1f} demos/min")
+
+    try:
+        result = run_job(spec, args.home, on_progress=on_progress)
+    except JobFailed as e:
+        bar.close()
+        print(f"factory generate: failed, nothing published: {e}", file=sys.stderr)
+        return 1
+    except JobCancelled:
+        bar.close()
+        print("factory generate: interrupted, nothing published", file=sys.stderr)
+        return 130
+    bar.n = spec.num_demos
+    bar.close()
+    man = result.manifest
+    gen = man["generation"]
+    print(f"published {man['version']}: {man['num_demos']} demos ({man['num_demos_attempted']} attempted, "
+          f"rejected: {man['rejected'] or 'none'}), {man['num_steps']} steps, "
+          f"{gen['wall_seconds']:.1f} s, {gen['demos_per_minute']:.1f} demos/min")
+    print(format_table([manifest_summary(man)]))
+    print(man["version"])
+    return 0
+
+
+def _store(args):
+    from factory.store import Store
+
+    return Store(args.home)
+
+
+def _cmd_datasets(args) -> int:
+    from factory.report import format_list, format_table, manifest_summary
+    from factory.store import StoreError
+
+    store = _store(args)
+    try:
+        if args.action == "list":
+            mans = [store.manifest(v) for v in store.versions()]
+            if args.json:
+                print(json.dumps([manifest_summary(m) for m in mans]))
+            elif not mans:
+                print(f"no datasets in {store.datasets}")
+            else:
+                print(format_list([manifest_summary(m) for m in mans]))
+        elif args.action == "show":
+            man = store.manifest(args.version)
+            if args.json:
+                print(json.dumps(man))
+                return 0
+            print(f"{man['version']}  {store.path(args.version)}")
+            print(format_table([manifest_summary(man)]))
+            print(f"code {man['code_version']['git_commit']} (dirty: {man['code_version']['dirty']}), "
+                  f"job {json.dumps(man['job'])}")
+            print("fields:")
+            for name, st in man["fields"].items():
+                line = f"  {name:26} {str(tuple(st['shape'])):14} {st['dtype']}"
+                if "mean" in st:
+                    line += "  mean " + " ".join(f"{x:+.3f}" for x in st["mean"][:8])
+                print(line)
+        elif args.action == "verify":
+            problems = store.verify(args.version)
+            n = len(store.manifest(args.version)["files"])
+            if problems:
+                for p in problems:
+                    print(f"{args.version}: {p}")
+                print(f"{args.version}: FAILED ({len(problems)} problems in {n} files)")
+                return 1
+            print(f"{args.version}: OK ({n} files match their sha256)")
+        elif args.action == "compare":
+            print(format_table([manifest_summary(store.manifest(v)) for v in args.versions]))
+    except StoreError as e:
+        return _usage_error(f"datasets {args.action}", str(e))
+    return 0
+
+
 class _Parser(argparse.ArgumentParser):
     """argparse with one-line errors (exit status 2), as the rest of the tools print them."""
 
@@ -94,6 +205,37 @@ def build_parser() -> argparse.ArgumentParser:
     plan.add_argument("--frames", metavar="DIR", help="render the executed demo as PNG frames")
     plan.add_argument("--plot", metavar="PATH.png", help="top view of the object path, planned vs executed")
     plan.set_defaults(func=_cmd_plan)
+
+    home_help = "dataset home folder (default $FACTORY_HOME, else ./factory-data)"
+    gen = sub.add_parser("generate", help="generate N accepted demos on Ray workers and publish the next version")
+    gen.add_argument("--task", default="iiwa_bimanual", help=f"one of: {', '.join(TASKS)}")
+    gen.add_argument("--planner", default="greedy", help=f"one of: {', '.join(PLANNERS)}")
+    gen.add_argument("--num-demos", type=int, required=True, help="accepted demos to publish")
+    gen.add_argument("--seed", type=int, default=0)
+    gen.add_argument("--workers", type=int, default=None, help="shards run at once (default 2)")
+    gen.add_argument("--shard-size", type=int, default=None, help="demo attempts per shard (default 2)")
+    gen.add_argument("--max-attempts-factor", type=float, default=None,
+                     help="give up after num-demos x this many attempts (default 3)")
+    gen.add_argument("--name", default=None, help="an optional label recorded in the manifest")
+    gen.add_argument("--home", default=None, help=home_help)
+    gen.add_argument("--quiet", action="store_true", help="no progress bar")
+    gen.set_defaults(func=_cmd_generate)
+
+    ds = sub.add_parser("datasets", help="list, show, verify and compare published dataset versions")
+    ds_sub = ds.add_subparsers(dest="action", required=True, parser_class=_Parser)
+    for name, helptext in (("list", "every published version, one line each"),
+                           ("show", "one version's manifest, statistics and entropy summary"),
+                           ("verify", "check every file of a version against its sha256"),
+                           ("compare", "two or more versions side by side")):
+        a = ds_sub.add_parser(name, help=helptext)
+        if name in ("show", "verify"):
+            a.add_argument("version", help="v1, v2, ...")
+        if name == "compare":
+            a.add_argument("versions", nargs="+", metavar="version")
+        if name in ("list", "show"):
+            a.add_argument("--json", action="store_true", help="machine-readable output")
+        a.add_argument("--home", default=None, help=home_help)
+        a.set_defaults(func=_cmd_datasets)
     return p
 
 

@@ -29,6 +29,8 @@ class Task:
     success_position: float  # m
     success_orientation: float  # rad
     data_dt: float  # recording step of demonstrations (s)
+    action_horizon: int = 60  # h_a: actions a policy predicts per chunk (also the entropy lag)
+    obs_horizon: int = 3  # h_o: states a policy observes
     # Grasp sampling (per actuated joint, planner order): each arm's first joint sweeps from
     # row[0] toward row[1] until it meets the object, its second joint then closes toward row[1],
     # the others are drawn in [row[0], row[1]]; `park` points every arm away from the object.

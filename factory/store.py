@@ -1,0 +1,299 @@
+"""The versioned dataset store: immutable `datasets/vN/` folders under one home folder.
+
+Layout of the home folder:
+    datasets/vN/        published versions (Zarr v3 group + manifest.json), read-only
+    staging/<job>/      work in progress of one job; `staging/<job>.lock` is flock-ed by its owner
+    ray/                the embedded Ray's temporary files
+    .publish.lock       serialises version allocation between concurrent committers
+
+Publishing is the only way a version appears: the committer writes the manifest into the staged
+group, syncs every file, and renames the folder to `datasets/vN` (the rename is the commit point,
+atomic on POSIX). A job killed at any moment leaves at most a staging folder, which the next run
+removes once no live process holds its lock.
+"""
+
+from __future__ import annotations
+
+import fcntl
+import hashlib
+import json
+import os
+import re
+import shutil
+import signal
+import stat
+from dataclasses import dataclass
+from pathlib import Path
+
+import numpy as np
+
+FORMAT_VERSION = 1
+FIELDS = ("object_pose", "robot_q", "action")
+META_FIELDS = ("episode_ends", "episode_demo", "episode_contact_end")
+CHUNK_ROWS = 10_000  # time-chunk length of every array
+MANIFEST = "manifest.json"
+VERSION_RE = re.compile(r"^v[1-9][0-9]{0,8}$")
+HOME_ENV = "FACTORY_HOME"
+FAILPOINT_ENV = "FACTORY_FAILPOINT"
+
+
+class StoreError(Exception):
+    """A dataset store problem a user can act on (unknown version, bad name, ...)."""
+
+
+def resolve_home(home: str | os.PathLike | None = None) -> Path:
+    """--home, else $FACTORY_HOME, else ./factory-data."""
+    return Path(home or os.environ.get(HOME_ENV) or "factory-data").resolve()
+
+
+def failpoint(name: str) -> None:
+    """Kill this process with SIGKILL when $FACTORY_FAILPOINT names this point (fault-injection tests)."""
+    if os.environ.get(FAILPOINT_ENV) == name:
+        os.kill(os.getpid(), signal.SIGKILL)
+
+
+def sha256_file(path: Path) -> str:
+    h = hashlib.sha256()
+    with open(path, "rb") as f:
+        for block in iter(lambda: f.read(1 << 20), b""):
+            h.update(block)
+    return h.hexdigest()
+
+
+def _files(root: Path) -> list[Path]:
+    return sorted(p for p in root.rglob("*") if p.is_file())
+
+
+def hashed_files(root: Path) -> dict[str, str]:
+    """sha256 of every file under a version, except the two that carry the manifest itself."""
+    out = {}
+    for p in _files(root):
+        rel = p.relative_to(root).as_posix()
+        if rel not in (MANIFEST, "zarr.json"):
+            out[rel] = sha256_file(p)
+    return out
+
+
+def _fsync_path(path: Path) -> None:
+    fd = os.open(path, os.O_RDONLY)
+    try:
+        os.fsync(fd)
+    finally:
+        os.close(fd)
+
+
+def _write_json_atomic(path: Path, obj) -> None:
+    tmp = path.with_name(path.name + ".tmp")
+    with open(tmp, "w") as f:
+        json.dump(obj, f, indent=1, sort_keys=True)
+        f.write("\n")
+        f.flush()
+        os.fsync(f.fileno())
+    os.replace(tmp, path)
+
+
+def _make_writable(root: Path) -> None:
+    for p in [root, *root.rglob("*")]:
+        if p.is_dir() and not p.is_symlink():
+            p.chmod(p.stat().st_mode | stat.S_IWUSR | stat.S_IXUSR | stat.S_IRUSR)
+
+
+def remove_tree(root: Path) -> None:
+    """Delete a folder even if it was made read-only."""
+    if root.exists():
+        _make_writable(root)
+        shutil.rmtree(root)
+
+
+def write_layout(root: Path, data: dict[str, np.ndarray], meta: dict[str, np.ndarray],
+                 plan: dict[str, np.ndarray], extra_meta: dict[str, np.ndarray] | None = None) -> None:
+    """Write the arrays of one dataset as a Zarr v3 group at `root` (time-chunked, zstd)."""
+    import zarr
+
+    g = zarr.open_group(root, mode="w", zarr_format=3)
+    for group_name, arrays in (("data", data), ("meta", {**meta, **(extra_meta or {})}), ("plan", plan)):
+        sub = g.require_group(group_name)
+        for name, arr in arrays.items():
+            arr = np.ascontiguousarray(arr)
+            chunks = (CHUNK_ROWS,) + arr.shape[1:] if arr.shape[0] else (1,) + arr.shape[1:]
+            sub.create_array(name, data=arr, chunks=chunks)
+
+
+def field_stats(arr: np.ndarray) -> dict:
+    """Shape, dtype and per-dimension min, max, mean, std (the normalisation statistics)."""
+    a = np.asarray(arr, dtype=np.float64)
+    stats = {"shape": list(arr.shape), "dtype": str(arr.dtype)}
+    if a.ndim == 2 and len(a):
+        stats.update({k: [float(x) for x in f(a, axis=0)] for k, f in
+                      (("min", np.min), ("max", np.max), ("mean", np.mean), ("std", np.std))})
+    return stats
+
+
+@dataclass
+class Staging:
+    """A job's staging folder, owned (flock-ed) by this process until `release`."""
+
+    path: Path
+    lock_path: Path
+    _fd: int | None = None
+
+    @property
+    def dataset(self) -> Path:
+        return self.path / "dataset"
+
+    @property
+    def shards(self) -> Path:
+        return self.path / "shards"
+
+    def release(self, remove: bool = True) -> None:
+        if remove:
+            remove_tree(self.path)
+            self.lock_path.unlink(missing_ok=True)
+        if self._fd is not None:
+            os.close(self._fd)
+            self._fd = None
+
+
+class Store:
+    """All dataset versions under one home folder."""
+
+    def __init__(self, home: str | os.PathLike | None = None):
+        self.home = resolve_home(home)
+        self.datasets = self.home / "datasets"
+        self.staging_root = self.home / "staging"
+
+    # --- reading -----------------------------------------------------------------------------
+    def versions(self) -> list[str]:
+        """Published versions, oldest first."""
+        if not self.datasets.is_dir():
+            return []
+        vs = [p.name for p in self.datasets.iterdir()
+              if VERSION_RE.match(p.name) and (p / MANIFEST).is_file()]
+        return sorted(vs, key=lambda v: int(v[1:]))
+
+    def path(self, version: str) -> Path:
+        """The folder of a published version; StoreError if the name is bad or it does not exist."""
+        if not isinstance(version, str) or not VERSION_RE.match(version):
+            raise StoreError(f"bad dataset version {version!r}: versions are named v1, v2, ...")
+        p = self.datasets / version
+        if not (p / MANIFEST).is_file():
+            known = ", ".join(self.versions()) or "none"
+            raise StoreError(f"dataset {version} not found in {self.datasets} (published versions: {known})")
+        return p
+
+    def manifest(self, version: str) -> dict:
+        with open(self.path(version) / MANIFEST) as f:
+            return json.load(f)
+
+    def manifest_sha256(self, version: str) -> str:
+        return sha256_file(self.path(version) / MANIFEST)
+
+    def open(self, version: str):
+        """The version's Zarr group, read-only."""
+        import zarr
+
+        return zarr.open_group(self.path(version), mode="r")
+
+    def verify(self, version: str) -> list[str]:
+        """Every problem found: changed, missing or unexpected files, attributes that disagree."""
+        root = self.path(version)
+        man = self.manifest(version)
+        expected = man.get("files", {})
+        actual = hashed_files(root)
+        problems = [f"{rel}: sha256 mismatch" for rel in sorted(expected) if rel in actual and actual[rel] != expected[rel]]
+        problems += [f"{rel}: missing" for rel in sorted(set(expected) - set(actual))]
+        problems += [f"{rel}: not in the manifest" for rel in sorted(set(actual) - set(expected))]
+        try:
+            with open(root / "zarr.json") as f:
+                attrs = json.load(f).get("attributes", {})
+            if attrs != {k: v for k, v in man.items() if k != "files"}:
+                problems.append("zarr.json: group attributes differ from manifest.json")
+        except (OSError, ValueError) as e:
+            problems.append(f"zarr.json: unreadable ({e})")
+        return problems
+
+    # --- writing -----------------------------------------------------------------------------
+    def create_staging(self, job_id: str) -> Staging:
+        """A staging folder for `job_id`, locked by this process (kept if it already exists: resume)."""
+        self.staging_root.mkdir(parents=True, exist_ok=True)
+        lock_path = self.staging_root / f"{job_id}.lock"
+        fd = os.open(lock_path, os.O_RDWR | os.O_CREAT, 0o644)
+        try:
+            fcntl.flock(fd, fcntl.LOCK_EX | fcntl.LOCK_NB)
+        except BlockingIOError:
+            os.close(fd)
+            raise StoreError(f"job {job_id} is already running in another process")
+        st = Staging(self.staging_root / job_id, lock_path, fd)
+        st.path.mkdir(exist_ok=True)
+        return st
+
+    def clean_staging(self, keep: set[str] = frozenset()) -> list[str]:
+        """Remove staging folders no live process owns (except those in `keep`); returns their names."""
+        if not self.staging_root.is_dir():
+            return []
+        removed = []
+        for p in sorted(self.staging_root.iterdir()):
+            if not p.is_dir() or p.name in keep:
+                continue
+            lock_path = self.staging_root / f"{p.name}.lock"
+            fd = os.open(lock_path, os.O_RDWR | os.O_CREAT, 0o644)
+            try:
+                fcntl.flock(fd, fcntl.LOCK_EX | fcntl.LOCK_NB)
+            except BlockingIOError:
+                os.close(fd)
+                continue  # a live job owns it
+            try:
+                remove_tree(p)
+                lock_path.unlink(missing_ok=True)
+                removed.append(p.name)
+            finally:
+                os.close(fd)
+        return removed
+
+    def publish(self, staging: Staging, manifest: dict) -> str:
+        """Commit the staged group as the next version and return its name ("vN").
+
+        `manifest` is completed here with `version`, `format_version` and the file hashes.
+        """
+        src = staging.dataset
+        files = hashed_files(src)
+        size = sum(p.stat().st_size for p in _files(src))
+        self.datasets.mkdir(parents=True, exist_ok=True)
+        lock_fd = os.open(self.home / ".publish.lock", os.O_RDWR | os.O_CREAT, 0o644)
+        try:
+            fcntl.flock(lock_fd, fcntl.LOCK_EX)  # one committer at a time picks the next number
+            existing = [int(p.name[1:]) for p in self.datasets.iterdir() if VERSION_RE.match(p.name)]
+            version = f"v{max(existing, default=0) + 1}"
+            man = {**manifest, "format_version": FORMAT_VERSION, "version": version, "size_bytes": size}
+            failpoint("publish:before_manifest")
+            _write_zarr_attrs(src, man)
+            _write_json_atomic(src / MANIFEST, {**man, "files": files})
+            failpoint("publish:after_manifest")
+            for p in _files(src):
+                _fsync_path(p)
+                p.chmod(0o444)
+            for d in sorted({p.parent for p in _files(src)} | {src}, key=lambda d: -len(d.parts)):
+                _fsync_path(d)
+            dst = self.datasets / version
+            os.rename(src, dst)
+            _fsync_path(self.datasets)
+            failpoint("publish:after_rename")
+            for d in sorted([dst, *(p for p in dst.rglob("*") if p.is_dir())], key=lambda d: -len(d.parts)):
+                d.chmod(0o555)
+            return version
+        finally:
+            os.close(lock_fd)
+
+
+def _write_zarr_attrs(root: Path, attrs: dict) -> None:
+    """Replace the root group's attributes (zarr.json) atomically."""
+    path = root / "zarr.json"
+    with open(path) as f:
+        meta = json.load(f)
+    meta["attributes"] = attrs
+    tmp = path.with_name("zarr.json.tmp")
+    with open(tmp, "w") as f:
+        json.dump(meta, f, indent=2)
+        f.flush()
+        os.fsync(f.fileno())
+    os.replace(tmp, path)

@@ -1,0 +1,326 @@
+"""Run a generation job on Ray: shards of demo attempts in parallel, then one atomic publish.
+
+Determinism: shard k always holds attempts [k * shard_size, (k + 1) * shard_size) with seeds
+spawned from the job seed, and the dataset takes the first `num_demos` accepted attempts in
+attempt order. Workers only change how fast shards finish, never which demos are published,
+so the data is byte-identical for any number of workers and after any retries.
+"""
+
+from __future__ import annotations
+
+import json
+import math
+import os
+import platform
+import subprocess
+import sys
+import threading
+import time
+import uuid
+from collections import Counter
+from dataclasses import dataclass, field
+from datetime import datetime, timezone
+from importlib import metadata
+from pathlib import Path
+from typing import Callable
+
+import numpy as np
+
+from factory.entropy import Grid, entropy_report
+from factory.store import FAILPOINT_ENV, Store, StoreError, field_stats, write_layout
+from schemas.job import JobSpec
+from workers.ray_runtime import ensure_ray
+from workers.shard import load_shard, run_shard, shard_path
+
+PACKAGES = ("numpy", "mujoco", "pin", "coal", "proxsuite", "zarr", "ray", "pydantic", "torch", "scipy")
+SEED_RULE = ("shard k = SeedSequence(seed).spawn(k + 1)[k]; attempt j of shard k has seed "
+             "int(child_j.generate_state(1, uint64)[0] >> 1) for child_j = shard.spawn(shard_size)[j]; "
+             "replay one with `factory plan --seed <meta/demo_seed[i]>`")
+CURVE_POINTS = 51  # samples of each demo's normalised distance-to-goal curve kept in the manifest
+MAX_CURVES = 500
+
+
+class JobFailed(Exception):
+    """The job ended without publishing (cap reached, shard error); the message says why."""
+
+
+class JobCancelled(Exception):
+    """The job was cancelled or interrupted; nothing was published."""
+
+
+@dataclass
+class Progress:
+    """Live counters of a job (what the progress bar and the service show)."""
+
+    attempted: int = 0
+    accepted: int = 0
+    rejected: int = 0
+    shards_done: int = 0
+    elapsed_s: float = 0.0
+    target: int = 0
+    reasons: Counter = field(default_factory=Counter)
+
+    @property
+    def demos_per_minute(self) -> float:
+        return 60.0 * self.attempted / self.elapsed_s if self.elapsed_s > 0 else 0.0
+
+    def to_dict(self) -> dict:
+        return {"attempted": self.attempted, "accepted": self.accepted, "rejected": self.rejected,
+                "shards_done": self.shards_done, "elapsed_s": round(self.elapsed_s, 3),
+                "demos_per_minute": round(self.demos_per_minute, 3), "target": self.target}
+
+
+@dataclass(frozen=True)
+class JobResult:
+    version: str
+    manifest: dict
+    progress: Progress
+
+
+def code_version() -> dict:
+    """Git commit of the source tree and whether it had uncommitted changes."""
+    src = Path(__file__).resolve().parent.parent
+    try:
+        commit = subprocess.run(["git", "rev-parse", "HEAD"], cwd=src, capture_output=True, text=True,
+                                check=True, timeout=10).stdout.strip()
+        dirty = bool(subprocess.run(["git", "status", "--porcelain", "--untracked-files=no"], cwd=src,
+                                    capture_output=True, text=True, check=True, timeout=10).stdout.strip())
+        return {"git_commit": commit, "dirty": dirty}
+    except (OSError, subprocess.SubprocessError):
+        return {"git_commit": None, "dirty": None}
+
+
+def package_versions() -> dict:
+    out = {}
+    for name in PACKAGES:
+        try:
+            out[name] = metadata.version(name)
+        except metadata.PackageNotFoundError:
+            pass
+    return out
+
+
+def _reason_kind(reason: str) -> str:
+    """Group reject reasons: 'chunk 3: the object left the pose bounds at sample 12' -> 'left the pose bounds'."""
+    if reason.startswith("error:"):
+        return reason.split(":")[1].strip()
+    text = reason.split(":", 1)[-1].strip()
+    return text.split(" at sample")[0].split(" (")[0].removeprefix("the object ")
+
+
+def _schedule(spec: JobSpec, staging, progress: Progress, on_progress, cancel, t0) -> dict[int, list]:
+    """Run shards until the first num_demos accepted attempts are known; returns shard -> summaries."""
+    import ray
+
+    remote = ray.remote(num_cpus=1, max_retries=3)(run_shard)
+    fp = os.environ.get(FAILPOINT_ENV, "")
+    failpoint = fp if fp.startswith("kill_shard:") else None
+    spec_json = spec.model_dump_json()
+    max_shards = math.ceil(spec.max_attempts / spec.shard_size)
+    done: dict[int, list] = {}
+
+    def record(shard, summaries):
+        done[shard] = summaries
+        progress.shards_done += 1
+        for s in summaries:
+            progress.attempted += 1
+            if s["accepted"]:
+                progress.accepted += 1
+            else:
+                progress.rejected += 1
+                progress.reasons[_reason_kind(s["reject_reason"])] += 1
+
+    # Resume: shards already written to staging by an earlier run of this job are reused.
+    for k in range(max_shards):
+        p = shard_path(staging.shards, k)
+        if not p.exists():
+            break
+        record(k, load_shard(p)["summaries"])
+
+    def prefix_accepted() -> int:
+        n, k = 0, 0
+        while k in done:
+            n += sum(s["accepted"] for s in done[k])
+            k += 1
+        return n
+
+    inflight: dict = {}
+    next_shard = max(done, default=-1) + 1
+    try:
+        while prefix_accepted() < spec.num_demos:
+            # Submit while workers are free and the optimistic count (every running attempt
+            # accepted) still falls short: no shard is started that cannot be needed.
+            while (len(inflight) < spec.workers and next_shard < max_shards and
+                   progress.accepted + spec.shard_size * len(inflight) < spec.num_demos):
+                inflight[remote.remote(spec_json, next_shard, str(staging.shards), failpoint)] = next_shard
+                next_shard += 1
+            if not inflight:
+                break  # the cap is reached
+            ready, _ = ray.wait(list(inflight), num_returns=1, timeout=0.5)
+            if cancel is not None and cancel.is_set():
+                raise JobCancelled("cancelled")
+            for ref in ready:
+                shard = inflight.pop(ref)
+                try:
+                    record(shard, ray.get(ref)["summaries"])
+                except ray.exceptions.RayError as e:
+                    raise JobFailed(f"shard {shard} failed: {e}") from e
+            progress.elapsed_s = time.monotonic() - t0
+            if on_progress and ready:
+                on_progress(progress)
+    finally:
+        for ref in inflight:
+            ray.cancel(ref, force=True)
+    if prefix_accepted() < spec.num_demos:
+        reasons = ", ".join(f"{n} {r}" for r, n in progress.reasons.most_common()) or "none"
+        raise JobFailed(f"only {progress.accepted} of {spec.num_demos} demos accepted after "
+                        f"{progress.attempted} attempts, the cap for this job (num_demos x "
+                        f"max_attempts_factor {spec.max_attempts_factor:g}); rejected: {reasons}")
+    return done
+
+
+def _select(spec: JobSpec, done: dict[int, list]) -> tuple[list[dict], list[dict]]:
+    """The first num_demos accepted attempts (in attempt order) and every attempt up to the last one."""
+    taken, attempted = [], []
+    for k in sorted(done):
+        for s in done[k]:
+            if len(taken) == spec.num_demos:
+                return taken, attempted
+            attempted.append(s)
+            if s["accepted"]:
+                taken.append(s)
+    return taken, attempted
+
+
+def _assemble(spec: JobSpec, staging, taken: list[dict]) -> tuple[dict, dict, dict, dict]:
+    """Concatenate the chosen demos' episodes from the shard files into the published layout."""
+    index = {s["attempt"]: i for i, s in enumerate(taken)}
+    last_shard = taken[-1]["attempt"] // spec.shard_size
+    parts = {k: [] for k in ("object_pose", "robot_q", "action", "plan_object_pose", "plan_robot_q")}
+    lengths, demo, contact_off = [], [], []
+    for k in range(last_shard + 1):
+        sh = load_shard(shard_path(staging.shards, k))
+        ends = sh["episode_ends"]
+        starts = np.concatenate([[0], ends[:-1]]).astype(np.int64)
+        for e, att in enumerate(sh["episode_attempt"]):
+            if int(att) not in index:
+                continue
+            a, b = starts[e], ends[e]
+            for name in parts:
+                parts[name].append(sh[name][a:b])
+            lengths.append(int(b - a))
+            demo.append(index[int(att)])
+            contact_off.append(int(sh["episode_contact_end"][e] - a))
+    ends = np.cumsum(lengths).astype(np.int64)
+    starts = ends - np.array(lengths, np.int64)
+    cat = {k: np.concatenate(v).astype(np.float32) for k, v in parts.items()}
+    data = {"object_pose": cat["object_pose"], "robot_q": cat["robot_q"], "action": cat["action"]}
+    meta = {"episode_ends": ends, "episode_demo": np.array(demo, np.int64),
+            "episode_contact_end": starts + np.array(contact_off, np.int64)}
+    plan = {"object_pose": cat["plan_object_pose"], "robot_q": cat["plan_robot_q"],
+            "action": cat["action"], "episode_ends": ends.copy()}
+    extra = {"demo_seed": np.array([s["demo_seed"] for s in taken], np.int64),
+             "demo_attempt": np.array([s["attempt"] for s in taken], np.int64)}
+    return data, meta, plan, extra
+
+
+def _demo_curves(task, data, meta) -> list[dict]:
+    """Per demo (first MAX_CURVES): distance to goal over normalised time, for the dashboard."""
+    from factory.entropy import demo_slices
+
+    out = []
+    pose = data["object_pose"].astype(np.float64)
+    for d, (a, b, idx) in enumerate(demo_slices(meta["episode_ends"], meta["episode_demo"])[:MAX_CURVES]):
+        t = np.linspace(0, b - a - 1, CURVE_POINTS).round().astype(int)
+        dist = np.array([task.progress_distance(p) for p in pose[a:b][t]])
+        d0 = dist[0] if dist[0] > 0 else 1.0
+        out.append({"demo": d, "distance": [round(float(x / d0), 4) for x in dist]})
+    return out
+
+
+def build_manifest(spec: JobSpec, task, data, meta, plan, extra, taken, attempted, job_id, wall_s) -> dict:
+    """Everything a reader needs to trust and use the version, except `version` and `files`."""
+    grid = Grid.covering(task.pose_lb, task.pose_ub)
+    ent = entropy_report(data["object_pose"], meta["episode_ends"], meta["episode_demo"],
+                         meta["episode_contact_end"], task.progress_distance, grid, task.action_horizon)
+    n_att = len(attempted)
+    fields = {f"data/{k}": field_stats(v) for k, v in data.items()}
+    fields.update({f"plan/{k}": field_stats(v) for k, v in plan.items()})
+    fields.update({f"meta/{k}": field_stats(v) for k, v in {**meta, **extra}.items()})
+    reasons = Counter(_reason_kind(s["reject_reason"]) for s in attempted if not s["accepted"])
+    keep = ("attempt", "demo_seed", "plan_success", "success", "position_error", "orientation_error",
+            "num_segments", "num_regrasps", "num_steps", "num_episodes", "plan_seconds", "rollout_seconds")
+    demos = [{k: s.get(k) for k in keep} for s in taken]
+    for d, c in zip(demos, _demo_curves(task, data, meta)):
+        d["distance_curve"] = c["distance"]
+    return {
+        "task": spec.task,
+        "planner": spec.planner,
+        "created_at": datetime.now(timezone.utc).isoformat(timespec="seconds"),
+        "code_version": code_version(),
+        "packages": package_versions(),
+        "python": sys.version.split()[0],
+        "platform": platform.platform(),
+        "job": spec.model_dump(),
+        "job_sha256": spec.sha256(),
+        "job_id": job_id,
+        "seed": spec.seed,
+        "seed_rule": SEED_RULE,
+        "num_demos": len(taken),
+        "num_demos_attempted": n_att,
+        "num_episodes": int(len(meta["episode_ends"])),
+        "num_steps": int(len(data["action"])),
+        "dt": task.data_dt,
+        "h_o": task.obs_horizon,
+        "h_a": task.action_horizon,
+        "goal": [float(x) for x in task.goal],
+        "state": "[object_pose (x, y, yaw unwrapped), robot_q]; action = commanded robot_q at the next step",
+        "fields": fields,
+        "entropy": ent,
+        "rates": {
+            "plan_success": sum(s["plan_success"] for s in attempted) / n_att,
+            "accepted": len(taken) / n_att,
+            "execution_success": sum(s["success"] for s in attempted) / n_att,
+            "execution_success_published": sum(s["success"] for s in taken) / len(taken),
+        },
+        "rejected": dict(reasons.most_common()),
+        "demos": demos,
+        "generation": {"wall_seconds": round(wall_s, 3), "workers": spec.workers,
+                       "demos_per_minute": round(60 * n_att / wall_s, 3) if wall_s > 0 else None},
+    }
+
+
+def run_job(spec: JobSpec, home=None, job_id: str | None = None,
+            on_progress: Callable[[Progress], None] | None = None,
+            cancel: threading.Event | None = None) -> JobResult:
+    """Generate and publish one dataset version; raises JobFailed / JobCancelled, publishing nothing."""
+    from factory.tasks import get_task
+
+    task = get_task(spec.task)
+    store = Store(home)
+    store.clean_staging()
+    job_id = job_id or f"job-{datetime.now(timezone.utc):%Y%m%dT%H%M%S}-{uuid.uuid4().hex[:8]}"
+    staging = store.create_staging(job_id)
+    try:
+        spec_file = staging.path / "spec.json"
+        if spec_file.exists():
+            old = JobSpec.model_validate_json(spec_file.read_text())
+            if old.data_identity() != spec.data_identity():
+                raise StoreError(f"staging of job {job_id} belongs to a different job spec")
+        spec_file.write_text(spec.model_dump_json())
+        staging.shards.mkdir(exist_ok=True)
+        ensure_ray(store.home)
+        t0 = time.monotonic()
+        progress = Progress(target=spec.num_demos)
+        done = _schedule(spec, staging, progress, on_progress, cancel, t0)
+        taken, attempted = _select(spec, done)
+        data, meta, plan, extra = _assemble(spec, staging, taken)
+        write_layout(staging.dataset, data, meta, plan, extra)
+        wall = time.monotonic() - t0
+        manifest = build_manifest(spec, task, data, meta, plan, extra, taken, attempted, job_id, wall)
+        version = store.publish(staging, manifest)
+        return JobResult(version, store.manifest(version), progress)
+    except KeyboardInterrupt as e:
+        raise JobCancelled("interrupted") from e
+    finally:
+        staging.release()

@@ -1,0 +1,113 @@
+"""One shard of a generation job: a fixed run of demo attempts, planned, executed and saved.
+
+A shard is a pure function of (job spec, shard index): its demo seeds are spawned from the job
+seed with numpy's SeedSequence, and its output file is written to a temporary name and renamed
+into place, so a shard that Ray re-runs after a worker died writes exactly the same bytes and a
+half-written shard is never read.
+"""
+
+from __future__ import annotations
+
+import json
+import os
+import signal
+from pathlib import Path
+
+import numpy as np
+
+from schemas.job import JobSpec
+
+_MODELS: dict[str, tuple] = {}  # task name -> (task, contact model, MuJoCo world), built once per worker
+
+
+def shard_seed(job_seed: int, shard: int) -> np.random.SeedSequence:
+    """Shard k's seed: the k-th child of SeedSequence(job_seed) (what `.spawn(n)[k]` returns for any n > k)."""
+    return np.random.SeedSequence(job_seed, spawn_key=(shard,))
+
+
+def demo_seeds(job_seed: int, shard: int, shard_size: int) -> list[int]:
+    """The integer seeds of the shard's demo attempts (63-bit, so `factory plan --seed` replays one)."""
+    children = shard_seed(job_seed, shard).spawn(shard_size)
+    return [int(c.generate_state(1, np.uint64)[0] >> np.uint64(1)) for c in children]
+
+
+def shard_path(shards_dir: Path, shard: int) -> Path:
+    return Path(shards_dir) / f"shard-{shard:06d}.npz"
+
+
+def _models(task_name: str):
+    if task_name not in _MODELS:
+        from factory.contact import ContactModel
+        from factory.mujoco_model import build_mujoco_world
+        from factory.tasks import get_task
+
+        task = get_task(task_name)
+        _MODELS[task_name] = (task, ContactModel(task.scene), build_mujoco_world(task.scene))
+    return _MODELS[task_name]
+
+
+def _maybe_die(failpoint: str | None, shard: int, shards_dir: Path) -> None:
+    """Fault injection: `kill_shard:K` SIGKILLs the worker in shard K's first run (a marker file remembers)."""
+    if failpoint != f"kill_shard:{shard}":
+        return
+    marker = Path(shards_dir) / f".killed-{shard}"
+    if not marker.exists():
+        marker.touch()
+        os.kill(os.getpid(), signal.SIGKILL)
+
+
+def run_shard(spec_json: str, shard: int, shards_dir: str, failpoint: str | None = None) -> dict:
+    """Plan and execute the shard's attempts; write its npz; return the per-attempt summaries."""
+    from factory.demo import make_demo
+
+    spec = JobSpec.model_validate_json(spec_json)
+    task, cm, world = _models(spec.task)
+    first = shard * spec.shard_size
+    arrays = {k: [] for k in ("object_pose", "robot_q", "action", "plan_object_pose", "plan_robot_q")}
+    ends, attempt_of, contact_end, summaries = [], [], [], []
+    n = 0
+    for j, seed in enumerate(demo_seeds(spec.seed, shard, spec.shard_size)):
+        attempt = first + j
+        try:
+            demo = make_demo(task, spec.planner, seed, cm=cm, world=world)
+            s = demo.summary(task)
+        except Exception as e:  # a planner failure is a rejected attempt, not a failed job
+            demo, s = None, {"accepted": False, "reject_reason": f"error: {type(e).__name__}: {e}",
+                             "plan_success": False, "success": False}
+        s.update(attempt=attempt, demo_seed=seed)
+        summaries.append(s)
+        if j == 0:
+            _maybe_die(failpoint, shard, Path(shards_dir))
+        if demo is None or not s["accepted"]:
+            continue
+        for e in demo.rollout.episodes:
+            arrays["object_pose"].append(e.object_pose)
+            arrays["robot_q"].append(e.robot_q)
+            arrays["action"].append(e.action)
+            arrays["plan_object_pose"].append(e.plan_object_pose)
+            arrays["plan_robot_q"].append(e.plan_robot_q)
+            contact_end.append(n + e.contact_end)
+            n += len(e)
+            ends.append(n)
+            attempt_of.append(attempt)
+    out = {k: (np.concatenate(v) if v else np.zeros((0, 3 if "pose" in k else cm.n_robot))).astype(np.float32)
+           for k, v in arrays.items()}
+    out.update(episode_ends=np.array(ends, np.int64), episode_attempt=np.array(attempt_of, np.int64),
+               episode_contact_end=np.array(contact_end, np.int64),
+               summaries=np.array(json.dumps(summaries, sort_keys=True)))
+    path = shard_path(Path(shards_dir), shard)
+    tmp = path.with_name(f".{path.name}.{os.getpid()}.tmp")
+    with open(tmp, "wb") as f:
+        np.savez(f, **out)
+        f.flush()
+        os.fsync(f.fileno())
+    os.replace(tmp, path)
+    return {"shard": shard, "summaries": summaries}
+
+
+def load_shard(path: Path) -> dict:
+    """A shard file's arrays and its summaries (list of dicts)."""
+    with np.load(path, allow_pickle=False) as z:
+        out = {k: z[k] for k in z.files}
+    out["summaries"] = json.loads(str(out["summaries"]))
+    return out
