@@ -1,0 +1,169 @@
+"""Generation on a real local Ray: byte-identical data for any worker count and after a killed
+worker, the published layout read with plain zarr, and the command line."""
+
+import json
+import os
+import signal
+import subprocess
+import sys
+import time
+
+import numpy as np
+import pytest
+import zarr
+
+from factory.store import Store
+from schemas.job import JobSpec
+from workers.job import run_job
+from workers.shard import demo_seeds, shard_seed
+
+SPEC = dict(task="iiwa_bimanual", planner="greedy", num_demos=2, seed=3, shard_size=1)
+
+
+@pytest.fixture(scope="module")
+def ray_home(tmp_path_factory):
+    from workers.ray_runtime import ensure_ray, shutdown_ray
+
+    home = tmp_path_factory.mktemp("rayhome")
+    info = ensure_ray(home, num_cpus=2)
+    yield info
+    shutdown_ray()
+
+
+def data_bytes(store, version):
+    """Every published file except the manifest (which records time, workers and code version)."""
+    root = store.path(version)
+    return {p.relative_to(root).as_posix(): p.read_bytes() for p in sorted(root.rglob("*"))
+            if p.is_file() and p.name != "manifest.json" and p.relative_to(root).as_posix() != "zarr.json"}
+
+
+@pytest.fixture(scope="module")
+def one_worker(ray_home, tmp_path_factory):
+    store = Store(tmp_path_factory.mktemp("w1"))
+    res = run_job(JobSpec(**SPEC, workers=1), store.home)
+    return store, res
+
+
+def test_embedded_ray_is_bound_to_loopback(ray_home):
+    assert ray_home["address"] == "embedded"
+    assert ray_home["nodes"] == ["127.0.0.1"]
+
+
+def test_shard_seeds_are_spawned_from_the_job_seed():
+    assert shard_seed(7, 4).generate_state(4).tolist() == np.random.SeedSequence(7).spawn(5)[4].generate_state(4).tolist()
+    assert demo_seeds(7, 4, 3) != demo_seeds(7, 5, 3)
+    assert len(set(demo_seeds(7, 0, 50))) == 50
+
+
+def test_layout_contract_with_plain_zarr(one_worker):
+    store, res = one_worker
+    assert res.version == "v1"
+    g = zarr.open_group(store.path("v1"), mode="r")
+    man = store.manifest("v1")
+    pose, q, act = g["data/object_pose"][:], g["data/robot_q"][:], g["data/action"][:]
+    ends, demo, cend = g["meta/episode_ends"][:], g["meta/episode_demo"][:], g["meta/episode_contact_end"][:]
+    assert pose.dtype == np.float32 and pose.shape[1] == 3 and q.shape == act.shape == (len(pose), 6)
+    assert ends.dtype == np.int64 and ends[-1] == len(pose) == man["num_steps"]
+    assert np.all(np.diff(ends) > 0) and len(ends) == man["num_episodes"]
+    assert demo.tolist() == sorted(demo.tolist()) and set(demo.tolist()) == {0, 1}
+    starts = np.concatenate([[0], ends[:-1]])
+    assert np.all((cend >= starts) & (cend <= ends))
+    assert g["plan/episode_ends"][:].tolist() == ends.tolist() and g["plan/object_pose"].shape == pose.shape
+    # Yaw is unwrapped along time within each episode: no jumps of anything like 2 pi.
+    for a, b in zip(starts, ends):
+        assert np.max(np.abs(np.diff(pose[a:b, 2])), initial=0) < 1.0
+    # Normalisation statistics describe the stored arrays.
+    st = man["fields"]["data/robot_q"]
+    assert st["shape"] == [len(pose), 6]
+    assert np.allclose(st["mean"], q.mean(0), atol=1e-5) and np.allclose(st["max"], q.max(0))
+    assert man["num_demos"] == 2 and man["num_demos_attempted"] >= 2 and man["seed"] == 3
+    assert man["job"]["workers"] == 1 and man["code_version"]["git_commit"]
+    assert set(man["entropy"]) >= {"velocity_linear", "velocity_angular", "progress", "regrasp", "h_a"}
+    assert man["entropy"]["h_a"] == 60 and len(man["entropy"]["regrasp"]["p"]) == 25
+    assert store.verify("v1") == []
+
+
+def test_identical_bytes_with_one_and_two_workers(one_worker, tmp_path):
+    store1, _ = one_worker
+    store2 = Store(tmp_path)
+    res = run_job(JobSpec(**SPEC, workers=2), store2.home)
+    assert data_bytes(store2, res.version) == data_bytes(store1, "v1")
+    m1, m2 = store1.manifest("v1"), res.manifest
+    assert m1["files"] == m2["files"] and m1["entropy"] == m2["entropy"]
+
+
+def test_worker_killed_mid_shard_loses_and_duplicates_nothing(one_worker, tmp_path, monkeypatch):
+    store1, _ = one_worker
+    monkeypatch.setenv("FACTORY_FAILPOINT", "kill_shard:0")  # SIGKILL the worker during shard 0's first run
+    store2 = Store(tmp_path)
+    res = run_job(JobSpec(**SPEC, workers=2), store2.home)
+    assert (tmp_path / "staging").exists() and not any((tmp_path / "staging").iterdir())
+    assert data_bytes(store2, res.version) == data_bytes(store1, "v1")
+
+
+def test_a_demo_replays_from_its_recorded_seed(one_worker):
+    from factory.demo import make_demo
+    from factory.tasks import get_task
+
+    store, _ = one_worker
+    g = store.open("v1")
+    seed = int(g["meta/demo_seed"][1])
+    ends, demo = g["meta/episode_ends"][:], g["meta/episode_demo"][:]
+    a = int(ends[np.flatnonzero(demo == 1)[0] - 1])
+    replay = make_demo(get_task("iiwa_bimanual"), "greedy", seed)
+    pose = np.concatenate([e.object_pose for e in replay.rollout.episodes]).astype(np.float32)
+    assert np.array_equal(pose, g["data/object_pose"][a:a + len(pose)])
+
+
+def cli(*args, home, **kw):
+    return subprocess.run([sys.executable, "-m", "factory.cli", *args, "--home", str(home)],
+                          capture_output=True, text=True, **kw)
+
+
+@pytest.mark.parametrize("args, field", [
+    (["--num-demos", "0"], "--num-demos"), (["--num-demos", "-3"], "--num-demos"),
+    (["--num-demos", "1000000000"], "--num-demos"), (["--num-demos", "2", "--task", "allegro"], "--task"),
+    (["--num-demos", "2", "--planner", "prm"], "--planner"), (["--num-demos", "2", "--workers", "0"], "--workers"),
+    (["--num-demos", "2", "--seed", "-1"], "--seed"), (["--num-demos", "x"], "--num-demos"),
+])
+def test_generate_refuses_bad_input_before_any_work(tmp_path, args, field):
+    r = cli("generate", *args, home=tmp_path)
+    assert r.returncode == 2, r.stderr
+    assert field in r.stderr and len(r.stderr.strip().splitlines()) == 1
+    assert not tmp_path.exists() or not any(tmp_path.iterdir())  # nothing created, Ray never started
+
+
+def test_datasets_commands(one_worker, tmp_path):
+    store, _ = one_worker
+    home = store.home
+    r = cli("datasets", "list", home=home)
+    assert r.returncode == 0 and "v1" in r.stdout and "greedy" in r.stdout
+    r = cli("datasets", "show", "v1", "--json", home=home)
+    assert json.loads(r.stdout) == store.manifest("v1")
+    r = cli("datasets", "show", "v1", home=home)
+    assert "velocity entropy, linear" in r.stdout and "data/object_pose" in r.stdout
+    r = cli("datasets", "verify", "v1", home=home)
+    assert r.returncode == 0 and "OK" in r.stdout
+    r = cli("datasets", "compare", "v1", "v1", home=home)
+    assert r.returncode == 0 and r.stdout.count("v1") == 2
+    for args in (("show", "v99"), ("verify", "v0"), ("compare", "v1", "v7")):
+        r = cli("datasets", *args, home=home)
+        assert r.returncode == 2 and "error" in r.stderr
+
+
+def test_generate_prints_the_version_last_and_ctrl_c_publishes_nothing(tmp_path):
+    r = cli("generate", "--num-demos", "1", "--seed", "5", "--workers", "1", "--quiet", home=tmp_path, timeout=300)
+    assert r.returncode == 0, r.stderr
+    assert r.stdout.strip().splitlines()[-1] == "v1"
+    # Ctrl-C in the middle of a job: no new version, staging removed.
+    p = subprocess.Popen([sys.executable, "-m", "factory.cli", "generate", "--num-demos", "20", "--workers", "1",
+                          "--quiet", "--home", str(tmp_path)], stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
+    deadline = time.monotonic() + 120
+    while time.monotonic() < deadline and not list((tmp_path / "staging").glob("*/shards")):
+        time.sleep(0.2)
+    time.sleep(2.0)
+    p.send_signal(signal.SIGINT)
+    out, err = p.communicate(timeout=120)
+    assert p.returncode == 130, err
+    assert Store(tmp_path).versions() == ["v1"]
+    assert not [d for d in (tmp_path / "staging").iterdir() if d.is_dir()]
