@@ -4,7 +4,7 @@ VENV := .venv
 BIN := $(VENV)/bin
 STAMP := $(VENV)/.installed
 
-.PHONY: demo test bench install clean
+.PHONY: demo stop test bench install clean
 
 $(BIN)/python:
 	$(PYTHON) -m venv $(VENV)
@@ -17,8 +17,10 @@ $(STAMP): $(BIN)/python pyproject.toml
 install: $(STAMP)
 
 demo: $(STAMP)
-	mkdir -p factory-data
-	$(BIN)/factory plan --task iiwa_bimanual --planner greedy --seed 0 --plot factory-data/demo-greedy-seed0.png
+	$(BIN)/python -m api.demo_client --home factory-data --port 8000 --num-demos 4 --seed 0
+
+stop: $(STAMP)
+	$(BIN)/python -m api.demo_client --home factory-data --stop
 
 test: $(STAMP)
 	$(BIN)/python -m pytest
@@ -26,6 +28,7 @@ test: $(STAMP)
 bench: $(STAMP)
 	$(BIN)/python bench/contact_step.py
 	$(BIN)/python bench/planners.py --seeds 50
+	$(BIN)/python bench/generate.py
 
 clean:
 	rm -rf $(VENV)

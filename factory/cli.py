@@ -175,6 +175,25 @@ def _cmd_datasets(args) -> int:
     return 0
 
 
+def _cmd_serve(args) -> int:
+    import uvicorn
+
+    from api.app import create_app
+    from workers.ray_runtime import shutdown_ray
+
+    try:
+        app = create_app(args.home, host=args.host, max_running=args.max_jobs)
+    except RuntimeError as e:
+        return _usage_error("serve", str(e))
+    print(f"contact-factory service on http://{args.host}:{args.port}/ (API docs at /docs), home {app.state.store.home}",
+          file=sys.stderr, flush=True)
+    try:
+        uvicorn.run(app, host=args.host, port=args.port, log_level=args.log_level, timeout_graceful_shutdown=10)
+    finally:
+        shutdown_ray()
+    return 0
+
+
 class _Parser(argparse.ArgumentParser):
     """argparse with one-line errors (exit status 2), as the rest of the tools print them."""
 
@@ -220,6 +239,14 @@ def build_parser() -> argparse.ArgumentParser:
     gen.add_argument("--home", default=None, help=home_help)
     gen.add_argument("--quiet", action="store_true", help="no progress bar")
     gen.set_defaults(func=_cmd_generate)
+
+    srv = sub.add_parser("serve", help="the job service and dashboard (FastAPI on uvicorn, embedded Ray or $RAY_ADDRESS)")
+    srv.add_argument("--host", default="127.0.0.1", help="bind address; anything but loopback needs $FACTORY_API_TOKEN")
+    srv.add_argument("--port", type=int, default=8000)
+    srv.add_argument("--home", default=None, help=home_help)
+    srv.add_argument("--max-jobs", type=int, default=4, help="jobs run at once; more wait queued")
+    srv.add_argument("--log-level", default="warning")
+    srv.set_defaults(func=_cmd_serve)
 
     ds = sub.add_parser("datasets", help="list, show, verify and compare published dataset versions")
     ds_sub = ds.add_subparsers(dest="action", required=True, parser_class=_Parser)

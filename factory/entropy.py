@@ -136,15 +136,37 @@ def grid_report(counts: np.ndarray, base: int, grid: Grid) -> dict:
     }
 
 
-def demo_slices(episode_ends: np.ndarray, episode_demo: np.ndarray) -> list[tuple[int, int, np.ndarray]]:
-    """(start, end, episode indices) of each demo in the concatenated layout, in demo order."""
+@dataclass(frozen=True)
+class DemoEvents:
+    """Where one demo sits in the concatenated layout, its contact segments and its regrasps."""
+
+    start: int
+    end: int
+    segments: tuple[tuple[int, int], ...]  # (first sample, contact end) of each contact segment
+    regrasps: tuple[int, ...]  # absolute sample indices
+
+
+def demo_events(episode_ends, episode_demo, episode_contact_end) -> list[DemoEvents]:
+    """Each demo's span, contact segments and regrasps, in demo order.
+
+    A contact segment runs from its chunk's first sample to the chunk's contact end; a regrasp
+    happens where a chunk's contact segment hands over to collision-free motion and a later chunk
+    of the same demo makes contact again (the approach from the start and the retreat after the
+    last push are not regrasps).
+    """
     ends = np.asarray(episode_ends, dtype=np.int64)
     starts = np.concatenate([[0], ends[:-1]])
+    cend = np.asarray(episode_contact_end, dtype=np.int64)
     demo = np.asarray(episode_demo, dtype=np.int64)
     out = []
     for d in np.unique(demo):
         idx = np.flatnonzero(demo == d)
-        out.append((int(starts[idx[0]]), int(ends[idx[-1]]), idx))
+        has_contact = cend[idx] > starts[idx]
+        segs = tuple((int(starts[e]), int(min(cend[e], ends[e] - 1))) for e in idx[has_contact])
+        later = np.cumsum(has_contact[::-1])[::-1] - has_contact  # contact chunks after each chunk
+        regr = tuple(int(cend[e]) for k, e in enumerate(idx)
+                     if has_contact[k] and cend[e] < ends[e] and later[k] > 0)
+        out.append(DemoEvents(int(starts[idx[0]]), int(ends[idx[-1]]), segs, regr))
     return out
 
 
@@ -152,31 +174,20 @@ def entropy_report(object_pose: np.ndarray, episode_ends: np.ndarray, episode_de
                    episode_contact_end: np.ndarray, distance, grid: Grid, h_a: int) -> dict:
     """The three measures over every demo of a dataset in the published layout.
 
-    A demo's trajectory is its chunks concatenated in order. A contact segment runs from its
-    chunk's first sample to the chunk's contact end; a regrasp happens where a chunk's contact
-    segment hands over to collision-free motion and a later chunk of the same demo makes contact
-    again (the approach from the start and the retreat after the last push are not regrasps).
+    A demo's trajectory is its chunks concatenated in order; segments and regrasps as in `demo_events`.
     """
     pose = np.asarray(object_pose, dtype=float)
-    ends = np.asarray(episode_ends, dtype=np.int64)
-    starts = np.concatenate([[0], ends[:-1]])
-    cend = np.asarray(episode_contact_end, dtype=np.int64)
     lin = np.zeros(grid.shape + (LINEAR_BINS,), dtype=np.int64)
     ang = np.zeros(grid.shape + (ANGULAR_BINS,), dtype=np.int64)
     progress: list[float] = []
     events = np.zeros(REGRASP_INTERVALS, dtype=np.int64)
-    demos = demo_slices(ends, episode_demo)
-    for a, b, idx in demos:
-        l_, a_ = velocity_counts(pose[a:b], h_a, grid)
+    demos = demo_events(episode_ends, episode_demo, episode_contact_end)
+    for d in demos:
+        l_, a_ = velocity_counts(pose[d.start:d.end], h_a, grid)
         lin += l_
         ang += a_
-        has_contact = cend[idx] > starts[idx]
-        segs = [(int(starts[e]), int(min(cend[e], ends[e] - 1))) for e in idx[has_contact]]
-        progress += segment_progress(pose, segs, distance)
-        later_contact = np.cumsum(has_contact[::-1])[::-1] - has_contact  # contact chunks after each chunk
-        regrasps = [int(cend[e]) - a for k, e in enumerate(idx)
-                    if has_contact[k] and cend[e] < ends[e] and later_contact[k] > 0]
-        events += regrasp_events(regrasps, b - a)
+        progress += segment_progress(pose, d.segments, distance)
+        events += regrasp_events([t - d.start for t in d.regrasps], d.end - d.start)
     return {
         "h_a": int(h_a),
         "velocity_linear": grid_report(lin, LINEAR_BINS, grid),

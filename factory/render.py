@@ -11,8 +11,8 @@ from factory.rollout import Rollout
 from factory.tasks import Task
 
 
-def _frames(task: Task, ro: Rollout, width: int, height: int):
-    """Render every recorded sample from the recorded state (the planar pose and joints)."""
+def _frames(task: Task, ro: Rollout, width: int, height: int, stride: int = 1):
+    """Render every `stride`-th recorded sample from the recorded state (the planar pose and joints)."""
     os.environ.setdefault("MUJOCO_GL", "egl")  # headless: EGL, no display needed
     import mujoco
 
@@ -24,20 +24,21 @@ def _frames(task: Task, ro: Rollout, width: int, height: int):
     cam.distance, cam.elevation, cam.azimuth = 2.6, -60.0, 180.0
     with mujoco.Renderer(world.model, height, width) as r:
         for e in ro.episodes:
-            for pose, joints in zip(e.object_pose, e.robot_q):
+            for pose, joints in zip(e.object_pose[::stride], e.robot_q[::stride]):
                 world.set_plan_state(np.concatenate([pose, joints]))
                 r.update_scene(world.data, camera=cam)
                 yield r.render()
 
 
-def write_video(task: Task, ro: Rollout, path: str | Path, width: int = 640, height: int = 480) -> int:
-    """An MP4 of the executed demo at its recording rate; returns the number of frames."""
+def write_video(task: Task, ro: Rollout, path: str | Path, width: int = 640, height: int = 480,
+                stride: int = 1) -> int:
+    """An MP4 of the executed demo at its recording rate (`stride` times real time); returns the frame count."""
     import imageio.v2 as imageio
 
     fps = int(round(1.0 / task.data_dt))
     n = 0
     with imageio.get_writer(str(path), fps=fps, codec="libx264", macro_block_size=1) as w:
-        for frame in _frames(task, ro, width, height):
+        for frame in _frames(task, ro, width, height, stride):
             w.append_data(frame)
             n += 1
     return n

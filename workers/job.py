@@ -38,6 +38,8 @@ SEED_RULE = ("shard k = SeedSequence(seed).spawn(k + 1)[k]; attempt j of shard k
              "replay one with `factory plan --seed <meta/demo_seed[i]>`")
 CURVE_POINTS = 51  # samples of each demo's normalised distance-to-goal curve kept in the manifest
 MAX_CURVES = 500
+EXAMPLES = 4  # demos whose executed and planned paths the manifest keeps (for top-view plots)
+EXAMPLE_POINTS = 300
 
 
 class JobFailed(Exception):
@@ -46,6 +48,13 @@ class JobFailed(Exception):
 
 class JobCancelled(Exception):
     """The job was cancelled or interrupted; nothing was published."""
+
+
+class CancelToken(threading.Event):
+    """Set to stop a job; `keep_staging=True` keeps its finished shards for a later resume
+    (a service shutting down), otherwise the staging is removed (a user's cancel)."""
+
+    keep_staging = False
 
 
 @dataclass
@@ -224,18 +233,35 @@ def _assemble(spec: JobSpec, staging, taken: list[dict]) -> tuple[dict, dict, di
     return data, meta, plan, extra
 
 
-def _demo_curves(task, data, meta) -> list[dict]:
-    """Per demo (first MAX_CURVES): distance to goal over normalised time, for the dashboard."""
-    from factory.entropy import demo_slices
+def _downsample(n: int, points: int) -> np.ndarray:
+    return np.unique(np.linspace(0, n - 1, min(points, n)).round().astype(int))
 
-    out = []
+
+def _demo_views(task, data, meta, plan) -> tuple[list[dict], list[dict]]:
+    """What the dashboard draws without touching chunk data: per demo (first MAX_CURVES) the
+    normalised distance to goal against completion with its regrasps, and for the first
+    EXAMPLES demos the executed and planned object paths."""
+    from factory.entropy import demo_events
+
+    curves, examples = [], []
     pose = data["object_pose"].astype(np.float64)
-    for d, (a, b, idx) in enumerate(demo_slices(meta["episode_ends"], meta["episode_demo"])[:MAX_CURVES]):
-        t = np.linspace(0, b - a - 1, CURVE_POINTS).round().astype(int)
-        dist = np.array([task.progress_distance(p) for p in pose[a:b][t]])
-        d0 = dist[0] if dist[0] > 0 else 1.0
-        out.append({"demo": d, "distance": [round(float(x / d0), 4) for x in dist]})
-    return out
+    ppose = plan["object_pose"].astype(np.float64)
+    for i, d in enumerate(demo_events(meta["episode_ends"], meta["episode_demo"], meta["episode_contact_end"])):
+        n = d.end - d.start
+        if i < MAX_CURVES:
+            t = _downsample(n, CURVE_POINTS)
+            dist = np.array([task.progress_distance(p) for p in pose[d.start:d.end][t]])
+            d0 = dist[0] if dist[0] > 0 else 1.0
+            curves.append({"completion": [round(float(x / max(n - 1, 1)), 4) for x in t],
+                           "distance": [round(float(x / d0), 4) for x in dist],
+                           "regrasps": [round((r - d.start) / n, 4) for r in d.regrasps]})
+        if i < EXAMPLES:
+            t = _downsample(n, EXAMPLE_POINTS)
+            examples.append({"demo": i,
+                             "executed": np.round(pose[d.start:d.end][t], 4).tolist(),
+                             "planned": np.round(ppose[d.start:d.end][t], 4).tolist(),
+                             "segment_starts": [round((a - d.start) / n, 4) for a, _ in d.segments]})
+    return curves, examples
 
 
 def build_manifest(spec: JobSpec, task, data, meta, plan, extra, taken, attempted, job_id, wall_s) -> dict:
@@ -251,8 +277,9 @@ def build_manifest(spec: JobSpec, task, data, meta, plan, extra, taken, attempte
     keep = ("attempt", "demo_seed", "plan_success", "success", "position_error", "orientation_error",
             "num_segments", "num_regrasps", "num_steps", "num_episodes", "plan_seconds", "rollout_seconds")
     demos = [{k: s.get(k) for k in keep} for s in taken]
-    for d, c in zip(demos, _demo_curves(task, data, meta)):
-        d["distance_curve"] = c["distance"]
+    curves, examples = _demo_views(task, data, meta, plan)
+    for d, c in zip(demos, curves):
+        d.update(c)
     return {
         "task": spec.task,
         "planner": spec.planner,
@@ -285,6 +312,7 @@ def build_manifest(spec: JobSpec, task, data, meta, plan, extra, taken, attempte
         },
         "rejected": dict(reasons.most_common()),
         "demos": demos,
+        "examples": examples,
         "generation": {"wall_seconds": round(wall_s, 3), "workers": spec.workers,
                        "demos_per_minute": round(60 * n_att / wall_s, 3) if wall_s > 0 else None},
     }
@@ -292,13 +320,18 @@ def build_manifest(spec: JobSpec, task, data, meta, plan, extra, taken, attempte
 
 def run_job(spec: JobSpec, home=None, job_id: str | None = None,
             on_progress: Callable[[Progress], None] | None = None,
-            cancel: threading.Event | None = None) -> JobResult:
-    """Generate and publish one dataset version; raises JobFailed / JobCancelled, publishing nothing."""
+            cancel: CancelToken | None = None, clean: bool = True) -> JobResult:
+    """Generate and publish one dataset version; raises JobFailed / JobCancelled, publishing nothing.
+
+    A `job_id` whose staging holds finished shards resumes from them. `clean` first removes
+    staging that no live process owns (the service does this itself, keeping jobs it resumes).
+    """
     from factory.tasks import get_task
 
     task = get_task(spec.task)
     store = Store(home)
-    store.clean_staging()
+    if clean:
+        store.clean_staging()
     job_id = job_id or f"job-{datetime.now(timezone.utc):%Y%m%dT%H%M%S}-{uuid.uuid4().hex[:8]}"
     staging = store.create_staging(job_id)
     try:
@@ -323,4 +356,4 @@ def run_job(spec: JobSpec, home=None, job_id: str | None = None,
     except KeyboardInterrupt as e:
         raise JobCancelled("interrupted") from e
     finally:
-        staging.release()
+        staging.release(remove=not (cancel is not None and cancel.is_set() and cancel.keep_staging))

@@ -22,6 +22,20 @@ def ray_temp_dir(home: Path) -> Path:
     return Path(tempfile.gettempdir()) / f"cf-ray-{digest}"
 
 
+def _remove_dead_sessions(temp: Path) -> None:
+    """Delete session folders of embedded Rays whose driver is gone (the name ends in its pid)."""
+    import shutil
+
+    for d in temp.glob("session_2*"):
+        try:
+            pid = int(d.name.rsplit("_", 1)[1])
+            os.kill(pid, 0)
+        except ProcessLookupError:
+            shutil.rmtree(d, ignore_errors=True)
+        except (ValueError, IndexError, PermissionError):
+            continue
+
+
 def ensure_ray(home: Path, num_cpus: int | None = None) -> dict:
     """Start (or join) Ray once per process; returns a description of what it connected to."""
     # Must be set before Ray is imported: without it the node registers on the machine's
@@ -36,6 +50,7 @@ def ensure_ray(home: Path, num_cpus: int | None = None) -> dict:
         else:
             temp = ray_temp_dir(Path(home))
             temp.mkdir(parents=True, exist_ok=True)
+            _remove_dead_sessions(temp)  # keeps the temp folder bounded across many runs
             # Keep Ray's auth token in the home folder too, not in ~/.ray.
             token = temp / "auth_token"
             if not token.exists():

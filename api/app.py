@@ -1,0 +1,186 @@
+"""The job service: REST API for generation jobs and datasets, plus the dashboard.
+
+State lives in SQLite (`<home>/jobs.sqlite3`); jobs run on the embedded Ray (or $RAY_ADDRESS)
+through `api.jobs.JobManager`. Dataset statistics come from manifests only.
+"""
+
+from __future__ import annotations
+
+import asyncio
+import ipaddress
+import os
+import secrets
+from contextlib import asynccontextmanager
+from pathlib import Path
+from typing import Annotated
+
+from fastapi import Depends, FastAPI, Header, HTTPException, Path as PathParam, Query, Request, Response
+from fastapi.responses import JSONResponse
+from fastapi.sse import EventSourceResponse, ServerSentEvent
+
+from api.db import TERMINAL, JobDB, KeyConflict
+from api.jobs import JobManager
+from factory.report import manifest_summary
+from factory.store import Store, StoreError
+from schemas.api import DatasetList, DatasetSummary, DemoTrajectories, Health, Job, JobEvent, JobList
+from schemas.job import JobSpec
+
+TOKEN_ENV = "FACTORY_API_TOKEN"
+MAX_BODY = 64 * 1024  # bytes; a job spec is a few hundred
+VersionParam = Annotated[str, PathParam(pattern=r"^v[1-9][0-9]{0,8}$", description="v1, v2, ...")]
+JobIdParam = Annotated[str, PathParam(pattern=r"^job-[0-9a-f]{12}$", max_length=16)]
+KeyHeader = Annotated[str | None, Header(alias="Idempotency-Key", max_length=200, pattern=r"^[\x21-\x7e]+$")]
+
+
+def is_loopback(host: str) -> bool:
+    if host == "localhost":
+        return True
+    try:
+        return ipaddress.ip_address(host).is_loopback
+    except ValueError:
+        return False
+
+
+def _job_out(row: dict) -> Job:
+    return Job(**{k: v for k, v in row.items() if k not in ("spec_sha256", "idempotency_key")})
+
+
+def create_app(home=None, host: str = "127.0.0.1", token: str | None = None, max_running: int = 4) -> FastAPI:
+    """The FastAPI app; refuses to build without a token when it will listen beyond loopback."""
+    token = token or os.environ.get(TOKEN_ENV) or None
+    if not is_loopback(host) and not token:
+        raise RuntimeError(f"binding to {host} needs a bearer token: set {TOKEN_ENV}")
+    store = Store(home)
+
+    @asynccontextmanager
+    async def lifespan(app: FastAPI):
+        from workers.ray_runtime import ensure_ray
+
+        db = JobDB(store.home / "jobs.sqlite3")
+        app.state.ray = await asyncio.to_thread(ensure_ray, store.home)
+        app.state.db = db
+        app.state.jobs = JobManager(store, db, max_running=max_running)
+        app.state.recovery = app.state.jobs.recover()
+        try:
+            yield
+        finally:
+            await asyncio.to_thread(app.state.jobs.shutdown)
+            db.close()
+
+    app = FastAPI(title="contact-factory", version="0.1.0", lifespan=lifespan,
+                  description="Generation jobs for planner-made demonstrations, versioned datasets, dashboard.")
+    app.state.store = store
+
+    @app.middleware("http")
+    async def limit_body(request: Request, call_next):
+        length = request.headers.get("content-length")
+        if length is not None and (not length.isdigit() or int(length) > MAX_BODY):
+            return JSONResponse({"detail": [{"loc": ["body"], "msg": f"request body larger than {MAX_BODY} bytes",
+                                             "type": "too_large"}]}, status_code=413)
+        return await call_next(request)
+
+    def require_token(authorization: Annotated[str | None, Header()] = None) -> None:
+        """Mutating routes need `Authorization: Bearer <token>` when a token is configured."""
+        if token is None:
+            return
+        given = authorization[7:] if authorization and authorization.startswith("Bearer ") else ""
+        if not secrets.compare_digest(given.encode(), token.encode()):
+            raise HTTPException(401, "missing or wrong bearer token", headers={"WWW-Authenticate": "Bearer"})
+
+    def get_job(request: Request, job_id: str) -> dict:
+        row = request.app.state.db.get(job_id)
+        if row is None:
+            raise HTTPException(404, f"job {job_id} not found")
+        return row
+
+    def get_manifest(version: str) -> dict:
+        try:
+            return store.manifest(version)
+        except StoreError as e:
+            raise HTTPException(404, str(e))
+
+    # --- jobs --------------------------------------------------------------------------------
+    @app.post("/jobs", status_code=202, response_model=Job, dependencies=[Depends(require_token)],
+              responses={200: {"model": Job, "description": "replay of an earlier submission with this Idempotency-Key"},
+                         401: {"description": "bearer token required"}, 413: {"description": "body too large"}})
+    def submit_job(spec: JobSpec, request: Request, response: Response, idempotency_key: KeyHeader = None) -> Job:
+        """Queue a generation job; the same Idempotency-Key returns the same job."""
+        try:
+            row, created = request.app.state.jobs.submit(spec, idempotency_key)
+        except KeyConflict:
+            raise HTTPException(422, [{"loc": ["header", "Idempotency-Key"], "type": "idempotency_conflict",
+                                       "msg": "this Idempotency-Key was used with a different job spec"}])
+        response.headers["Location"] = f"/jobs/{row['id']}"
+        if not created:
+            response.status_code = 200
+        return _job_out(row)
+
+    @app.get("/jobs", response_model=JobList)
+    def list_jobs(request: Request, state: Annotated[str | None, Query(pattern=r"^(queued|running|succeeded|failed|cancelled)$")] = None,
+                  limit: Annotated[int, Query(ge=1, le=1000)] = 100,
+                  offset: Annotated[int, Query(ge=0, le=10**9)] = 0) -> JobList:
+        """Jobs, newest first."""
+        return JobList(jobs=[_job_out(r) for r in request.app.state.db.list(limit, offset, state)])
+
+    @app.get("/jobs/{job_id}", response_model=Job, responses={404: {"description": "unknown job"}})
+    def read_job(job_id: JobIdParam, request: Request) -> Job:
+        return _job_out(get_job(request, job_id))
+
+    @app.post("/jobs/{job_id}/cancel", status_code=202, response_model=Job, dependencies=[Depends(require_token)],
+              responses={404: {"description": "unknown job"}, 401: {"description": "bearer token required"}})
+    def cancel_job(job_id: JobIdParam, request: Request) -> Job:
+        """Stop a queued or running job; nothing is published. A finished job is returned unchanged."""
+        get_job(request, job_id)
+        return _job_out(request.app.state.jobs.cancel(job_id))
+
+    @app.get("/jobs/{job_id}/events", response_class=EventSourceResponse,
+             responses={404: {"description": "unknown job"}})
+    async def job_events(job_id: JobIdParam, request: Request,
+                         last_event_id: Annotated[int | None, Header(alias="Last-Event-ID", ge=0, le=2**62)] = None):
+        """Server-sent events of the job's state and progress; resume with Last-Event-ID. Ends when the job does."""
+        get_job(request, job_id)
+        db = request.app.state.db
+        after = last_event_id or 0
+        while True:
+            events = await asyncio.to_thread(db.events, job_id, after)
+            for ev in events:
+                after = ev["id"]
+                yield ServerSentEvent(data=JobEvent(**ev).model_dump(), event=ev["type"], id=str(ev["id"]))
+            if not events:
+                job = await asyncio.to_thread(db.get, job_id)
+                if job["state"] in TERMINAL and not await asyncio.to_thread(db.events, job_id, after):
+                    return
+                if await request.is_disconnected():
+                    return
+                await asyncio.sleep(0.25)
+
+    # --- datasets ----------------------------------------------------------------------------
+    @app.get("/datasets", response_model=DatasetList)
+    def list_datasets() -> DatasetList:
+        """Published versions, oldest first, with their headline figures."""
+        return DatasetList(datasets=[DatasetSummary(**manifest_summary(store.manifest(v))) for v in store.versions()])
+
+    @app.get("/datasets/{version}", responses={404: {"description": "unknown version"}})
+    def read_dataset(version: VersionParam) -> dict:
+        """The version's whole manifest."""
+        return get_manifest(version)
+
+    @app.get("/datasets/{version}/demos/{demo}", response_model=DemoTrajectories,
+             responses={404: {"description": "unknown version or demo"}})
+    def read_demo(version: VersionParam, demo: Annotated[int, PathParam(ge=0, le=10**7)]) -> DemoTrajectories:
+        """One demo's executed and planned trajectories."""
+        from api.demo_data import demo_trajectories
+
+        man = get_manifest(version)
+        if demo >= man["num_demos"]:
+            raise HTTPException(404, f"{version} has {man['num_demos']} demos (0 to {man['num_demos'] - 1})")
+        return demo_trajectories(store, version, demo, man)
+
+    @app.get("/healthz", response_model=Health)
+    def health(request: Request) -> Health:
+        return Health(status="ok", ray=request.app.state.ray, home=str(store.home))
+
+    from api.dashboard import add_dashboard
+
+    add_dashboard(app, store)
+    return app

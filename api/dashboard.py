@@ -1,0 +1,147 @@
+"""Server-rendered dashboard pages (Jinja2) with Plotly served by the app itself."""
+
+from __future__ import annotations
+
+import functools
+import json
+import threading
+from pathlib import Path
+from typing import Annotated
+
+from fastapi import FastAPI, HTTPException, Path as PathParam, Query, Request
+from fastapi.responses import FileResponse, HTMLResponse, JSONResponse, Response
+from fastapi.templating import Jinja2Templates
+
+from api.figures import dataset_figures
+from factory.report import ROWS, manifest_summary
+from factory.store import Store, StoreError
+
+TEMPLATES = Jinja2Templates(directory=str(Path(__file__).parent / "templates"))
+VersionParam = Annotated[str, PathParam(pattern=r"^v[1-9][0-9]{0,8}$")]
+VersionQuery = Annotated[str, Query(pattern=r"^v[1-9][0-9]{0,8}$")]
+PLOTS = (("velocity_linear", "Linear velocity-direction entropy per 5 cm cell (white: no data)"),
+         ("velocity_angular", "Angular velocity-direction entropy per 5 cm cell"),
+         ("distance", "Normalised distance to goal against completion; dots are regrasps, bars the regrasp entropy"),
+         ("progress", "Progress per contact segment"),
+         ("examples", "Example demos, top view"))
+
+
+@functools.lru_cache(maxsize=1)
+def plotly_js() -> bytes:
+    """plotly.min.js from the installed plotly package (no CDN)."""
+    from plotly.offline import get_plotlyjs
+
+    return get_plotlyjs().encode()
+
+
+def _fmt(v, spec=".3f"):
+    return "–" if v is None else format(v, spec)
+
+
+def _size(n):
+    if n is None:
+        return "–"
+    for unit in ("B", "kB", "MB", "GB"):
+        if n < 1024 or unit == "GB":
+            return f"{n:.0f} {unit}" if unit == "B" else f"{n:.1f} {unit}"
+        n /= 1024
+
+
+class Previews:
+    """Rendered clips of demo 0, made once per version in a background thread, outside the version."""
+
+    def __init__(self, store: Store):
+        self.store = store
+        self._busy: set[str] = set()
+        self._lock = threading.Lock()
+
+    def path(self, version: str) -> Path:
+        return self.store.home / "previews" / f"{version}-demo0.mp4"
+
+    def request(self, version: str) -> Path | None:
+        p = self.path(version)
+        if p.exists():
+            return p
+        with self._lock:
+            if version not in self._busy:
+                self._busy.add(version)
+                threading.Thread(target=self._render, args=(version,), daemon=True).start()
+        return None
+
+    def _render(self, version: str) -> None:
+        from api.demo_data import demo_span
+        from factory.render import write_video
+        from factory.tasks import get_task
+
+        try:
+            man = self.store.manifest(version)
+            g = self.store.open(version)
+            a, b, _ = demo_span(g, 0)
+            clip = _Recorded(g["data/object_pose"][a:b], g["data/robot_q"][a:b])
+            out = self.path(version)
+            out.parent.mkdir(parents=True, exist_ok=True)
+            tmp = out.with_name(out.stem + ".tmp.mp4")
+            write_video(get_task(man["task"]), clip, tmp, width=480, height=360, stride=4)
+            tmp.replace(out)
+        finally:
+            with self._lock:
+                self._busy.discard(version)
+
+
+class _Recorded:
+    """A recorded demo shaped like a Rollout for the renderer: one episode of poses and joints."""
+
+    def __init__(self, object_pose, robot_q):
+        ep = type("Ep", (), {})()
+        ep.object_pose, ep.robot_q = object_pose, robot_q
+        self.episodes = (ep,)
+
+
+def add_dashboard(app: FastAPI, store: Store) -> None:
+    previews = Previews(store)
+
+    def manifest(version: str) -> dict:
+        try:
+            return store.manifest(version)
+        except StoreError as e:
+            raise HTTPException(404, str(e))
+
+    def page(request: Request, versions: list[str]) -> HTMLResponse:
+        mans = [manifest(v) for v in versions]
+        sums = [manifest_summary(m) for m in mans]
+        rows = []
+        for key, label, spec in ROWS:
+            rows.append((label, [(_fmt(s[key], spec) if spec and s[key] is not None else ("–" if s[key] is None else s[key]))
+                                 for s in sums]))
+        rows.append(("size", [_size(s["size_bytes"]) for s in sums]))
+        figs = {m["version"]: dataset_figures(m) for m in mans}
+        return TEMPLATES.TemplateResponse(request, "dataset.html", {
+            "versions": versions, "rows": rows, "plots": PLOTS, "figures_json": json.dumps(figs)})
+
+    @app.get("/", response_class=HTMLResponse, include_in_schema=False)
+    def index(request: Request):
+        sums = [manifest_summary(store.manifest(v)) for v in store.versions()]
+        return TEMPLATES.TemplateResponse(request, "index.html", {
+            "datasets": sums, "fmt": _fmt, "pct": lambda v: _fmt(v, ".0%"), "size": _size})
+
+    @app.get("/ui/datasets/{version}", response_class=HTMLResponse, include_in_schema=False)
+    def dataset_page(request: Request, version: VersionParam):
+        return page(request, [version])
+
+    @app.get("/ui/compare", response_class=HTMLResponse, include_in_schema=False)
+    def compare_page(request: Request, a: VersionQuery, b: VersionQuery):
+        return page(request, [a, b])
+
+    @app.get("/ui/datasets/{version}/preview.mp4", include_in_schema=False)
+    def preview(version: VersionParam):
+        manifest(version)
+        p = previews.request(version)
+        if p is None:
+            return JSONResponse({"detail": "rendering; try again in a few seconds"}, status_code=202,
+                                headers={"Retry-After": "5"})
+        return FileResponse(p, media_type="video/mp4")
+
+    @app.get("/static/plotly.min.js", include_in_schema=False)
+    def plotly():
+        return Response(plotly_js(), media_type="application/javascript",
+                        headers={"Cache-Control": "public, max-age=86400"})

@@ -1,0 +1,92 @@
+"""Response models of the job service (what `/docs` shows)."""
+
+from __future__ import annotations
+
+from typing import Any, Literal
+
+from pydantic import BaseModel
+
+from schemas.job import JobSpec
+
+JobState = Literal["queued", "running", "succeeded", "failed", "cancelled"]
+
+
+class Job(BaseModel):
+    """A generation job and its progress."""
+
+    id: str
+    state: JobState
+    spec: JobSpec
+    created_at: float
+    started_at: float | None = None
+    finished_at: float | None = None
+    attempted: int = 0
+    accepted: int = 0
+    rejected: int = 0
+    demos_per_minute: float = 0.0
+    error: str | None = None
+    version: str | None = None
+
+
+class JobList(BaseModel):
+    jobs: list[Job]
+
+
+class JobEvent(BaseModel):
+    id: int
+    created_at: float
+    type: str
+    data: dict[str, Any]
+
+
+class DatasetSummary(BaseModel):
+    """One version's headline figures, straight from its manifest."""
+
+    version: str
+    task: str
+    planner: str
+    seed: int
+    demos: int
+    attempted: int
+    episodes: int
+    steps: int
+    plan_success: float
+    accepted: float
+    execution_success: float
+    velocity_linear_entropy: float | None
+    velocity_angular_entropy: float | None
+    progress_entropy: float | None
+    progress_negative_fraction: float | None
+    contact_segments: int
+    regrasp_entropy: float | None
+    size_bytes: int | None
+    created_at: str
+
+
+class DatasetList(BaseModel):
+    datasets: list[DatasetSummary]
+
+
+class Trajectory(BaseModel):
+    object_pose: list[list[float]]
+    robot_q: list[list[float]]
+    action: list[list[float]]
+    episode_ends: list[int]  # relative to the demo's first sample
+    episode_contact_end: list[int]
+
+
+class DemoTrajectories(BaseModel):
+    """One demo's executed and planned trajectories (its chunks in order)."""
+
+    version: str
+    demo: int
+    seed: int
+    dt: float
+    executed: Trajectory
+    planned: Trajectory
+
+
+class Health(BaseModel):
+    status: Literal["ok"]
+    ray: dict[str, Any]
+    home: str

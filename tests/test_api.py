@@ -1,0 +1,160 @@
+"""The job service against the real app, a real local Ray and tiny jobs."""
+
+import json
+import threading
+import time
+
+import pytest
+from fastapi.testclient import TestClient
+
+from api.app import create_app
+from factory.store import Store
+
+TINY = {"task": "iiwa_bimanual", "planner": "greedy", "num_demos": 1, "seed": 11, "workers": 1, "shard_size": 1}
+
+
+def wait_for(client, job_id, states=("succeeded", "failed", "cancelled"), timeout=240):
+    deadline = time.monotonic() + timeout
+    while time.monotonic() < deadline:
+        job = client.get(f"/jobs/{job_id}").json()
+        if job["state"] in states:
+            return job
+        time.sleep(0.2)
+    raise AssertionError(f"job {job_id} still {job['state']} after {timeout} s")
+
+
+@pytest.fixture(scope="module")
+def service(tmp_path_factory):
+    home = tmp_path_factory.mktemp("svc")
+    with TestClient(create_app(home)) as client:
+        r = client.post("/jobs", json=TINY)
+        assert r.status_code == 202, r.text
+        job = wait_for(client, r.json()["id"])
+        assert job["state"] == "succeeded", job
+        yield client, job, Store(home)
+
+
+def test_job_runs_to_a_published_version(service):
+    client, job, store = service
+    assert job["version"] == "v1" and job["accepted"] >= 1 and job["spec"]["num_demos"] == 1
+    assert store.verify("v1") == []
+    listed = client.get("/datasets").json()["datasets"]
+    assert [d["version"] for d in listed] == ["v1"] and listed[0]["planner"] == "greedy"
+    man = client.get("/datasets/v1").json()
+    assert man == store.manifest("v1")
+    demo = client.get("/datasets/v1/demos/0").json()
+    ex, pl = demo["executed"], demo["planned"]
+    assert len(ex["object_pose"]) == len(pl["object_pose"]) == ex["episode_ends"][-1] == man["num_steps"]
+    assert len(ex["robot_q"][0]) == 6 and demo["seed"] == man["demos"][0]["demo_seed"]
+    assert client.get("/jobs").json()["jobs"][0]["id"] == job["id"]
+
+
+def test_location_header_and_unknown_ids(service):
+    client, job, _ = service
+    assert client.get(f"/jobs/{job['id']}").json()["version"] == "v1"
+    assert client.get("/jobs/job-000000000000").status_code == 404
+    assert client.get("/jobs/not-a-job").status_code == 422
+    assert client.get("/datasets/v9").status_code == 404
+    assert client.get("/datasets/v0").status_code == 422
+    assert client.get("/datasets/v1/demos/1").status_code == 404
+    assert client.post("/jobs/job-000000000000/cancel").status_code == 404
+
+
+@pytest.mark.parametrize("body, field", [
+    ({**TINY, "num_demos": 0}, "num_demos"), ({**TINY, "num_demos": -1}, "num_demos"),
+    ({**TINY, "num_demos": 10**9}, "num_demos"), ({**TINY, "bogus": 1}, "bogus"),
+    ({**TINY, "task": "allegro"}, "task"), ({**TINY, "name": "../x"}, "name"), ({**TINY, "name": "a/b"}, "name"),
+    ({**TINY, "name": "caf\u00e9"}, "name"), ({**TINY, "seed": 1.5}, "seed"), ({**TINY, "workers": "many"}, "workers"),
+])
+def test_bad_specs_are_422_naming_the_field(service, body, field):
+    client, _, store = service
+    r = client.post("/jobs", json=body)
+    assert r.status_code == 422
+    assert field in [str(x) for d in r.json()["detail"] for x in d["loc"]]
+    assert store.versions() == ["v1"]
+
+
+def test_malformed_and_oversized_bodies(service):
+    client, _, _ = service
+    r = client.post("/jobs", content=b"{not json", headers={"content-type": "application/json"})
+    assert r.status_code == 422
+    r = client.post("/jobs", content=b"x" * 10_000_000, headers={"content-type": "application/json"})
+    assert r.status_code == 413
+
+
+def test_idempotency_key(tmp_path):
+    # A paused service (no job slots) keeps the jobs queued, so nothing runs while we look.
+    with TestClient(create_app(tmp_path, max_running=0)) as client:
+        spec = {**TINY, "num_demos": 3}
+        a = client.post("/jobs", json=spec, headers={"Idempotency-Key": "k-1"})
+        b = client.post("/jobs", json=spec, headers={"Idempotency-Key": "k-1"})
+        assert a.status_code == 202 and b.status_code == 200 and a.json()["id"] == b.json()["id"]
+        assert a.headers["location"] == f"/jobs/{a.json()['id']}"
+        c = client.post("/jobs", json={**spec, "seed": 99}, headers={"Idempotency-Key": "k-1"})
+        assert c.status_code == 422 and c.json()["detail"][0]["loc"] == ["header", "Idempotency-Key"]
+        # Concurrent retries with one key make exactly one job.
+        ids, barrier = [], threading.Barrier(8)
+
+        def post():
+            barrier.wait()
+            ids.append(client.post("/jobs", json=spec, headers={"Idempotency-Key": "k-2"}).json()["id"])
+
+        threads = [threading.Thread(target=post) for _ in range(8)]
+        [t.start() for t in threads]
+        [t.join() for t in threads]
+        assert len(set(ids)) == 1
+        assert len(client.get("/jobs").json()["jobs"]) == 2
+        # Cancelling a queued job is immediate.
+        r = client.post(f"/jobs/{ids[0]}/cancel")
+        assert r.status_code == 202 and r.json()["state"] == "cancelled"
+
+
+def test_events_stream_and_resume(service):
+    client, job, _ = service
+    with client.stream("GET", f"/jobs/{job['id']}/events") as r:
+        assert r.status_code == 200 and r.headers["content-type"].startswith("text/event-stream")
+        text = "".join(r.iter_text())
+    events = [json.loads(line[6:]) for line in text.splitlines() if line.startswith("data: ")]
+    ids = [e["id"] for e in events]
+    assert ids == sorted(ids) and events[0]["data"] == {"state": "queued"}
+    assert events[-1]["data"]["state"] == "succeeded" and events[-1]["data"]["version"] == "v1"
+    assert any(e["type"] == "progress" for e in events)
+    with client.stream("GET", f"/jobs/{job['id']}/events", headers={"Last-Event-ID": str(ids[1])}) as r:
+        later = [json.loads(line[6:])["id"] for line in "".join(r.iter_text()).splitlines() if line.startswith("data: ")]
+    assert later == ids[2:]
+
+
+def test_cancel_stops_a_running_job_and_publishes_nothing(service):
+    client, _, store = service
+    job = client.post("/jobs", json={**TINY, "num_demos": 30, "seed": 12}).json()
+    wait_for(client, job["id"], states=("running",), timeout=60)
+    time.sleep(1.0)
+    t0 = time.monotonic()
+    client.post(f"/jobs/{job['id']}/cancel")
+    done = wait_for(client, job["id"], timeout=30)
+    assert done["state"] == "cancelled" and time.monotonic() - t0 < 10
+    assert store.versions() == ["v1"]
+    assert not (store.staging_root / job["id"]).exists()
+
+
+def test_token_required_beyond_loopback(tmp_path, monkeypatch):
+    monkeypatch.delenv("FACTORY_API_TOKEN", raising=False)
+    with pytest.raises(RuntimeError, match="FACTORY_API_TOKEN"):
+        create_app(tmp_path, host="0.0.0.0")
+    with TestClient(create_app(tmp_path, host="0.0.0.0", token="s3cret", max_running=0)) as client:
+        assert client.post("/jobs", json=TINY).status_code == 401
+        assert client.post("/jobs", json=TINY, headers={"Authorization": "Bearer wrong"}).status_code == 401
+        assert client.post("/jobs", json=TINY, headers={"Authorization": "Bearer s3cret"}).status_code == 202
+        assert client.get("/jobs").status_code == 200  # reads stay open
+
+
+def test_dashboard_pages_come_from_manifests(service):
+    client, _, _ = service
+    r = client.get("/")
+    assert r.status_code == 200 and 'href="/ui/datasets/v1"' in r.text and "/static/plotly.min.js" in r.text
+    r = client.get("/ui/datasets/v1")
+    assert r.status_code == 200 and 'data-plot="velocity_linear"' in r.text and 'data-plot="examples"' in r.text
+    assert client.get("/ui/compare", params={"a": "v1", "b": "v1"}).status_code == 200
+    assert client.get("/ui/datasets/v7").status_code == 404
+    js = client.get("/static/plotly.min.js")
+    assert js.status_code == 200 and len(js.content) > 1_000_000

@@ -1,0 +1,150 @@
+"""`factory serve` as a real process: SIGKILL and restart mid-job, a separately started Ray
+cluster through RAY_ADDRESS, and the dashboard opened in headless Chromium."""
+
+import json
+import os
+import shutil
+import signal
+import socket
+import subprocess
+import sys
+import time
+import urllib.request
+from pathlib import Path
+
+import pytest
+
+from factory.store import Store
+
+TINY = {"task": "iiwa_bimanual", "planner": "greedy", "num_demos": 1, "seed": 11, "workers": 1, "shard_size": 1}
+
+
+def free_port() -> int:
+    with socket.socket() as s:
+        s.bind(("127.0.0.1", 0))
+        return s.getsockname()[1]
+
+
+def http(method, url, body=None, timeout=10):
+    data = json.dumps(body).encode() if body is not None else None
+    req = urllib.request.Request(url, data=data, method=method, headers={"content-type": "application/json"})
+    with urllib.request.urlopen(req, timeout=timeout) as r:
+        return r.status, json.loads(r.read() or b"null")
+
+
+class Service:
+    """`factory serve` in its own process group (so a SIGKILL takes its embedded Ray along)."""
+
+    def __init__(self, home: Path, env=None):
+        self.port = free_port()
+        self.url = f"http://127.0.0.1:{self.port}"
+        self.proc = subprocess.Popen([sys.executable, "-m", "factory.cli", "serve", "--port", str(self.port),
+                                      "--home", str(home)], env={**os.environ, **(env or {})},
+                                     stdout=subprocess.PIPE, stderr=subprocess.STDOUT, start_new_session=True)
+        deadline = time.monotonic() + 90
+        while time.monotonic() < deadline:
+            try:
+                http("GET", self.url + "/healthz")
+                return
+            except OSError:
+                if self.proc.poll() is not None:
+                    raise AssertionError(self.proc.stdout.read().decode())
+                time.sleep(0.3)
+        raise AssertionError("service did not start")
+
+    def wait(self, job_id, states=("succeeded", "failed", "cancelled"), timeout=240):
+        deadline = time.monotonic() + timeout
+        while time.monotonic() < deadline:
+            job = http("GET", f"{self.url}/jobs/{job_id}")[1]
+            if job["state"] in states:
+                return job
+            time.sleep(0.3)
+        raise AssertionError(f"{job_id}: {job}")
+
+    def kill(self):
+        os.killpg(self.proc.pid, signal.SIGKILL)
+        self.proc.wait()
+
+    def stop(self):
+        if self.proc.poll() is None:
+            self.proc.send_signal(signal.SIGTERM)
+            try:
+                self.proc.wait(60)
+            except subprocess.TimeoutExpired:
+                self.kill()
+        try:
+            os.killpg(self.proc.pid, signal.SIGKILL)  # Ray helpers left behind, if any
+        except ProcessLookupError:
+            pass
+
+
+def test_service_killed_mid_job_resumes_after_restart(tmp_path):
+    svc = Service(tmp_path)
+    try:
+        job = http("POST", svc.url + "/jobs", {**TINY, "num_demos": 3, "seed": 21})[1]
+        shards = tmp_path / "staging" / job["id"] / "shards"
+        deadline = time.monotonic() + 180
+        while time.monotonic() < deadline and len(list(shards.glob("shard-*.npz"))) < 1:
+            time.sleep(0.2)
+        assert list(shards.glob("shard-*.npz")), "no shard finished"
+    finally:
+        svc.kill()  # SIGKILL: the service and its embedded Ray die mid-job
+    assert Store(tmp_path).versions() == []
+    finished = {p.name for p in shards.glob("shard-*.npz")}
+    svc = Service(tmp_path)
+    try:
+        done = svc.wait(job["id"])
+        assert done["state"] == "succeeded" and done["version"] == "v1", done
+        events = urllib.request.urlopen(f"{svc.url}/jobs/{job['id']}/events", timeout=30).read().decode()
+        assert "resumed" in events
+        assert Store(tmp_path).verify("v1") == [] and Store(tmp_path).manifest("v1")["num_demos"] == 3
+        assert len(finished) >= 1
+    finally:
+        svc.stop()
+
+
+def test_job_on_a_separately_started_ray_cluster(tmp_path):
+    ray_bin = Path(sys.executable).with_name("ray")
+    port = free_port()
+    temp = Path("/tmp") / f"cf-rt-{port}"
+    env = {**os.environ, "RAY_ENABLE_WINDOWS_OR_OSX_CLUSTER": "0", "HOME": str(tmp_path)}
+    subprocess.run([str(ray_bin), "start", "--head", f"--port={port}", "--node-ip-address=127.0.0.1",
+                    "--num-cpus=1", "--include-dashboard=false", f"--temp-dir={temp}", "--disable-usage-stats"],
+                   env=env, check=True, capture_output=True, timeout=120)
+    svc = None
+    try:
+        svc = Service(tmp_path / "home", env={**env, "RAY_ADDRESS": f"127.0.0.1:{port}"})
+        health = http("GET", svc.url + "/healthz")[1]
+        assert health["ray"]["address"] == f"127.0.0.1:{port}" and health["ray"]["nodes"] == ["127.0.0.1"]
+        job = http("POST", svc.url + "/jobs", TINY)[1]
+        assert svc.wait(job["id"])["state"] == "succeeded"
+        assert Store(tmp_path / "home").versions() == ["v1"]
+    finally:
+        if svc:
+            svc.stop()
+        subprocess.run([str(ray_bin), "stop", "--force"], env=env, capture_output=True, timeout=120)
+        shutil.rmtree(temp, ignore_errors=True)
+
+
+CHROMIUM = shutil.which("chromium") or shutil.which("chromium-browser") or shutil.which("google-chrome")
+
+
+@pytest.mark.skipif(CHROMIUM is None, reason="needs Debian's chromium (.ci/run installs it)")
+def test_dashboard_renders_its_plots_in_headless_chromium(tmp_path):
+    svc = Service(tmp_path)
+    try:
+        job = http("POST", svc.url + "/jobs", TINY)[1]
+        assert svc.wait(job["id"])["state"] == "succeeded"
+        for path, n_plots in (("/ui/datasets/v1", 5), ("/ui/compare?a=v1&b=v1", 10)):
+            dom = subprocess.run([CHROMIUM, "--headless", "--no-sandbox", "--disable-gpu", "--no-first-run",
+                                  f"--user-data-dir={tmp_path / 'chrome'}", "--virtual-time-budget=15000",
+                                  "--dump-dom", svc.url + path], capture_output=True, text=True, timeout=120).stdout
+            # Plotly replaces each empty plot div with an SVG figure once it has drawn.
+            assert dom.count('class="main-svg"') >= n_plots, dom[:2000]
+            assert dom.count("plot-container") == n_plots
+        dom = subprocess.run([CHROMIUM, "--headless", "--no-sandbox", "--disable-gpu", f"--user-data-dir={tmp_path / 'chrome'}",
+                              "--virtual-time-budget=8000", "--dump-dom", svc.url + "/"],
+                             capture_output=True, text=True, timeout=120).stdout
+        assert job["id"] in dom and "succeeded" in dom  # the live jobs table filled in by its script
+    finally:
+        svc.stop()
