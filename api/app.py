@@ -57,7 +57,7 @@ def create_app(home=None, host: str = "127.0.0.1", token: str | None = None, max
         from workers.ray_runtime import ensure_ray
 
         db = JobDB(store.home / "jobs.sqlite3")
-        app.state.ray = await asyncio.to_thread(ensure_ray, store.home)
+        app.state.ray = ensure_ray(store.home)  # in the main thread, where Ray installs its signal handlers
         app.state.db = db
         app.state.jobs = JobManager(store, db, max_running=max_running)
         app.state.recovery = app.state.jobs.recover()

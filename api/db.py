@@ -135,6 +135,11 @@ class JobDB:
                 raise
         return changed
 
+    def add_event(self, job_id: str, type_: str, data: dict) -> None:
+        with self._lock:
+            self._con.execute("INSERT INTO events (job_id, created_at, type, data) VALUES (?,?,?,?)",
+                              (job_id, time.time(), type_, json.dumps(data)))
+
     def events(self, job_id: str, after: int = 0, limit: int = 1000) -> list[dict]:
         with self._lock:
             rows = self._con.execute("SELECT id, created_at, type, data FROM events WHERE job_id=? AND id>? "

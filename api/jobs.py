@@ -34,9 +34,9 @@ class JobManager:
         pending = self.db.in_states((QUEUED, RUNNING))
         removed = self.store.clean_staging(keep={j["id"] for j in pending})
         for job in pending:
-            self._start(job["id"], JobSpec.model_validate(job["spec"]))
             if job["state"] == RUNNING:
-                self.db.update(job["id"], event="resumed", note="service restarted; resuming from finished shards")
+                self.db.add_event(job["id"], "resumed", {"note": "service restarted; resuming from finished shards"})
+            self._start(job["id"], JobSpec.model_validate(job["spec"]))
         return {"resumed": [j["id"] for j in pending], "staging_removed": removed}
 
     def shutdown(self, timeout: float = 30.0) -> None:

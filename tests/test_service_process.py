@@ -108,6 +108,8 @@ def test_job_on_a_separately_started_ray_cluster(tmp_path):
     port = free_port()
     temp = Path("/tmp") / f"cf-rt-{port}"
     env = {**os.environ, "RAY_ENABLE_WINDOWS_OR_OSX_CLUSTER": "0", "HOME": str(tmp_path)}
+    # Ray >= 2.61 clusters require token auth: the head and every client share ~/.ray/auth_token.
+    subprocess.run([str(ray_bin), "get-auth-token", "--generate"], env=env, check=True, capture_output=True, timeout=60)
     subprocess.run([str(ray_bin), "start", "--head", f"--port={port}", "--node-ip-address=127.0.0.1",
                     "--num-cpus=1", "--include-dashboard=false", f"--temp-dir={temp}", "--disable-usage-stats"],
                    env=env, check=True, capture_output=True, timeout=120)
