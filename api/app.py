@@ -133,14 +133,17 @@ def create_app(home=None, host: str = "127.0.0.1", token: str | None = None, max
         get_job(request, job_id)
         return _job_out(request.app.state.jobs.cancel(job_id))
 
+    def existing_job(job_id: JobIdParam, request: Request) -> str:
+        get_job(request, job_id)  # a 404 must happen before the event stream starts
+        return job_id
+
     @app.get("/jobs/{job_id}/events", response_class=EventSourceResponse,
              responses={404: {"description": "unknown job"}})
-    async def job_events(job_id: JobIdParam, request: Request,
-                         last_event_id: Annotated[int | None, Header(alias="Last-Event-ID", ge=0, le=2**62)] = None):
+    async def job_events(request: Request, job_id: str = Depends(existing_job),
+                         last_event_id: Annotated[str, Header(alias="Last-Event-ID", pattern=r"^[0-9]{0,18}$")] = ""):
         """Server-sent events of the job's state and progress; resume with Last-Event-ID. Ends when the job does."""
-        get_job(request, job_id)
         db = request.app.state.db
-        after = last_event_id or 0
+        after = int(last_event_id or 0)
         while True:
             events = await asyncio.to_thread(db.events, job_id, after)
             for ev in events:
