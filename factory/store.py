@@ -161,6 +161,7 @@ class Store:
         self.home = resolve_home(home)
         self.datasets = self.home / "datasets"
         self.staging_root = self.home / "staging"
+        self._manifests: dict[str, tuple[int, dict]] = {}  # version -> (mtime_ns, parsed manifest)
 
     # --- reading -----------------------------------------------------------------------------
     def versions(self) -> list[str]:
@@ -182,8 +183,15 @@ class Store:
         return p
 
     def manifest(self, version: str) -> dict:
-        with open(self.path(version) / MANIFEST) as f:
-            return json.load(f)
+        """The parsed manifest (cached while the file is unchanged; treat it as read-only)."""
+        path = self.path(version) / MANIFEST
+        mtime = path.stat().st_mtime_ns
+        hit = self._manifests.get(version)
+        if hit is None or hit[0] != mtime:
+            with open(path) as f:
+                hit = (mtime, json.load(f))
+            self._manifests[version] = hit
+        return hit[1]
 
     def manifest_sha256(self, version: str) -> str:
         return sha256_file(self.path(version) / MANIFEST)

@@ -32,3 +32,12 @@ def arms_away(cm):
     q[:3] = [0.65, 0.0, 0.0]
     q[3], q[6] = 1.6, -1.6
     return q
+
+
+@pytest.fixture(scope="session", autouse=True)
+def _shutdown_ray_at_exit():
+    """Tests that start an embedded Ray share one per session; stop it (and its agents) at the end."""
+    yield
+    from workers.ray_runtime import shutdown_ray
+
+    shutdown_ray()

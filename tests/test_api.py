@@ -158,3 +158,21 @@ def test_dashboard_pages_come_from_manifests(service):
     assert client.get("/ui/datasets/v7").status_code == 404
     js = client.get("/static/plotly.min.js")
     assert js.status_code == 200 and len(js.content) > 1_000_000
+
+
+def test_dashboard_reads_manifests_only(service, tmp_path):
+    # A copy of v1 without any chunk data: every dashboard page and dataset route still answers,
+    # which proves they never read arrays on a request (the demo route, which must, says 404/500-free).
+    import shutil
+
+    _, _, store = service
+    home = tmp_path / "h"
+    shutil.copytree(store.path("v1"), home / "datasets" / "v1")
+    for group in ("data", "meta", "plan"):
+        target = home / "datasets" / "v1" / group
+        for p in [target, *target.rglob("*")]:
+            p.chmod(0o755 if p.is_dir() else 0o644)
+        shutil.rmtree(target)
+    with TestClient(create_app(home, max_running=0)) as client:
+        for path in ("/", "/ui/datasets/v1", "/ui/compare?a=v1&b=v1", "/datasets", "/datasets/v1"):
+            assert client.get(path).status_code == 200, path

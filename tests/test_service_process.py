@@ -110,11 +110,21 @@ def test_job_on_a_separately_started_ray_cluster(tmp_path):
     env = {**os.environ, "RAY_ENABLE_WINDOWS_OR_OSX_CLUSTER": "0", "HOME": str(tmp_path)}
     # Ray >= 2.61 clusters require token auth: the head and every client share ~/.ray/auth_token.
     subprocess.run([str(ray_bin), "get-auth-token", "--generate"], env=env, check=True, capture_output=True, timeout=60)
-    subprocess.run([str(ray_bin), "start", "--head", f"--port={port}", "--node-ip-address=127.0.0.1",
-                    "--num-cpus=1", "--include-dashboard=false", f"--temp-dir={temp}", "--disable-usage-stats"],
-                   env=env, check=True, capture_output=True, timeout=120)
+    # `ray start --block` in its own process group: stopping it must not touch any other Ray on
+    # this machine (`ray stop` kills every Ray process of the user, a running service included).
+    head = subprocess.Popen([str(ray_bin), "start", "--head", "--block", f"--port={port}", "--node-ip-address=127.0.0.1",
+                             "--num-cpus=1", "--include-dashboard=false", f"--temp-dir={temp}", "--disable-usage-stats"],
+                            env=env, stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL, start_new_session=True)
     svc = None
     try:
+        deadline = time.monotonic() + 60
+        while time.monotonic() < deadline:
+            try:
+                socket.create_connection(("127.0.0.1", port), timeout=1).close()
+                break
+            except OSError:
+                time.sleep(0.3)
+        time.sleep(2.0)  # the raylet registers shortly after the GCS port opens
         svc = Service(tmp_path / "home", env={**env, "RAY_ADDRESS": f"127.0.0.1:{port}"})
         health = http("GET", svc.url + "/healthz")[1]
         assert health["ray"]["address"] == f"127.0.0.1:{port}" and health["ray"]["nodes"] == ["127.0.0.1"]
@@ -124,7 +134,15 @@ def test_job_on_a_separately_started_ray_cluster(tmp_path):
     finally:
         if svc:
             svc.stop()
-        subprocess.run([str(ray_bin), "stop", "--force"], env=env, capture_output=True, timeout=120)
+        os.killpg(head.pid, signal.SIGTERM)
+        try:
+            head.wait(30)
+        except subprocess.TimeoutExpired:
+            os.killpg(head.pid, signal.SIGKILL)
+        try:
+            os.killpg(head.pid, signal.SIGKILL)  # helpers that ignored SIGTERM
+        except ProcessLookupError:
+            pass
         shutil.rmtree(temp, ignore_errors=True)
 
 

@@ -18,6 +18,7 @@ import numpy as np
 from schemas.job import JobSpec
 
 _MODELS: dict[str, tuple] = {}  # task name -> (task, contact model, MuJoCo world), built once per worker
+WORKER_NICE = 10  # planning yields the CPU to the service's request handling on the same machine
 
 
 def shard_seed(job_seed: int, shard: int) -> np.random.SeedSequence:
@@ -37,6 +38,10 @@ def shard_path(shards_dir: Path, shard: int) -> Path:
 
 def _models(task_name: str):
     if task_name not in _MODELS:
+        try:
+            os.nice(max(0, WORKER_NICE - os.nice(0)))
+        except OSError:
+            pass
         from factory.contact import ContactModel
         from factory.mujoco_model import build_mujoco_world
         from factory.tasks import get_task
