@@ -117,11 +117,15 @@ def main() -> int:
               f"p50 {out['submissions']['p50_ms']} ms, p95 {out['submissions']['p95_ms']} ms")
         request("POST", f"{url}/jobs/{running['id']}/cancel")
     finally:
-        os.killpg(proc.pid, signal.SIGTERM)
+        proc.send_signal(signal.SIGTERM)  # the service stops its own Ray on the way out
         try:
             proc.wait(60)
         except subprocess.TimeoutExpired:
-            os.killpg(proc.pid, signal.SIGKILL)
+            pass
+        try:
+            os.killpg(proc.pid, signal.SIGKILL)  # anything of its process group left behind
+        except ProcessLookupError:
+            pass
     out["reads_p95_ms"] = out.get("reads", {}).get("p95_ms")
     out["errors"] = out.get("reads", {}).get("errors", 0) + out.get("submissions", {}).get("errors", 0)
     print(json.dumps(out))

@@ -162,7 +162,7 @@ def test_dashboard_pages_come_from_manifests(service):
 
 def test_dashboard_reads_manifests_only(service, tmp_path):
     # A copy of v1 without any chunk data: every dashboard page and dataset route still answers,
-    # which proves they never read arrays on a request (the demo route, which must, says 404/500-free).
+    # which proves they never read arrays on a request.
     import shutil
 
     _, _, store = service
