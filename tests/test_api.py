@@ -27,10 +27,17 @@ def wait_for(client, job_id, states=("succeeded", "failed", "cancelled"), timeou
 def service(tmp_path_factory):
     home = tmp_path_factory.mktemp("svc")
     with TestClient(create_app(home)) as client:
-        r = client.post("/jobs", json=TINY)
-        assert r.status_code == 202, r.text
-        job = wait_for(client, r.json()["id"])
-        assert job["state"] == "succeeded", job
+        # Two jobs at once: both run, each publishes its own version.
+        ids = []
+        for seed in (11, 13):
+            r = client.post("/jobs", json={**TINY, "seed": seed})
+            assert r.status_code == 202, r.text
+            ids.append(r.json()["id"])
+        jobs = [wait_for(client, i) for i in ids]
+        assert [j["state"] for j in jobs] == ["succeeded", "succeeded"], jobs
+        assert sorted(j["version"] for j in jobs) == ["v1", "v2"]
+        assert max(j["started_at"] for j in jobs) < min(j["finished_at"] for j in jobs)  # they overlapped
+        job = next(j for j in jobs if j["version"] == "v1")
         yield client, job, Store(home)
 
 
@@ -39,14 +46,14 @@ def test_job_runs_to_a_published_version(service):
     assert job["version"] == "v1" and job["accepted"] >= 1 and job["spec"]["num_demos"] == 1
     assert store.verify("v1") == []
     listed = client.get("/datasets").json()["datasets"]
-    assert [d["version"] for d in listed] == ["v1"] and listed[0]["planner"] == "greedy"
+    assert [d["version"] for d in listed] == ["v1", "v2"] and listed[0]["planner"] == "greedy"
     man = client.get("/datasets/v1").json()
     assert man == store.manifest("v1")
     demo = client.get("/datasets/v1/demos/0").json()
     ex, pl = demo["executed"], demo["planned"]
     assert len(ex["object_pose"]) == len(pl["object_pose"]) == ex["episode_ends"][-1] == man["num_steps"]
     assert len(ex["robot_q"][0]) == 6 and demo["seed"] == man["demos"][0]["demo_seed"]
-    assert client.get("/jobs").json()["jobs"][0]["id"] == job["id"]
+    assert job["id"] in [j["id"] for j in client.get("/jobs").json()["jobs"]]
 
 
 def test_location_header_and_unknown_ids(service):
@@ -71,7 +78,7 @@ def test_bad_specs_are_422_naming_the_field(service, body, field):
     r = client.post("/jobs", json=body)
     assert r.status_code == 422
     assert field in [str(x) for d in r.json()["detail"] for x in d["loc"]]
-    assert store.versions() == ["v1"]
+    assert store.versions() == ["v1", "v2"]
 
 
 def test_malformed_and_oversized_bodies(service):
@@ -133,7 +140,7 @@ def test_cancel_stops_a_running_job_and_publishes_nothing(service):
     client.post(f"/jobs/{job['id']}/cancel")
     done = wait_for(client, job["id"], timeout=30)
     assert done["state"] == "cancelled" and time.monotonic() - t0 < 10
-    assert store.versions() == ["v1"]
+    assert store.versions() == ["v1", "v2"]
     assert not (store.staging_root / job["id"]).exists()
 
 
@@ -151,7 +158,7 @@ def test_token_required_beyond_loopback(tmp_path, monkeypatch):
 def test_dashboard_pages_come_from_manifests(service):
     client, _, _ = service
     r = client.get("/")
-    assert r.status_code == 200 and 'href="/ui/datasets/v1"' in r.text and "/static/plotly.min.js" in r.text
+    assert r.status_code == 200 and 'href="/ui/datasets/v2"' in r.text and "/static/plotly.min.js" in r.text
     r = client.get("/ui/datasets/v1")
     assert r.status_code == 200 and 'data-plot="velocity_linear"' in r.text and 'data-plot="examples"' in r.text
     assert client.get("/ui/compare", params={"a": "v1", "b": "v1"}).status_code == 200
