@@ -34,6 +34,16 @@ def arms_away(cm):
     return q
 
 
+@pytest.fixture(scope="session")
+def ray_info(tmp_path_factory):
+    """One embedded Ray for the session, started here in the main thread: Ray's helper processes
+    die with the thread that started them, and a TestClient runs the app's lifespan in a
+    short-lived thread."""
+    from workers.ray_runtime import ensure_ray
+
+    return ensure_ray(tmp_path_factory.mktemp("ray"), num_cpus=2)
+
+
 @pytest.fixture(scope="session", autouse=True)
 def _shutdown_ray_at_exit():
     """Tests that start an embedded Ray share one per session; stop it (and its agents) at the end."""

@@ -10,6 +10,9 @@ from fastapi.testclient import TestClient
 from api.app import create_app
 from factory.store import Store
 
+pytestmark = pytest.mark.usefixtures("ray_info")
+
+
 TINY = {"task": "iiwa_bimanual", "planner": "greedy", "num_demos": 1, "seed": 11, "workers": 1, "shard_size": 1}
 
 

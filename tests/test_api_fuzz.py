@@ -9,6 +9,9 @@ from hypothesis import HealthCheck, given, settings
 from api.app import create_app
 from schemathesis.specs.openapi.checks import positive_data_acceptance
 
+pytestmark = pytest.mark.usefixtures("ray_info")
+
+
 
 @schemathesis.check
 def valid_specs_accepted(ctx, response, case):
@@ -21,9 +24,7 @@ def valid_specs_accepted(ctx, response, case):
 
 
 def _is_negative(case) -> bool:
-    meta = getattr(case, "meta", None)
-    mode = getattr(getattr(meta, "generation", None), "mode", None)
-    return str(mode).lower().endswith("negative")
+    return case.meta is not None and case.meta.generation.mode.is_negative
 
 
 @pytest.fixture(scope="module")

@@ -21,13 +21,8 @@ SPEC = dict(task="iiwa_bimanual", planner="greedy", num_demos=2, seed=3, shard_s
 
 
 @pytest.fixture(scope="module")
-def ray_home(tmp_path_factory):
-    from workers.ray_runtime import ensure_ray, shutdown_ray
-
-    home = tmp_path_factory.mktemp("rayhome")
-    info = ensure_ray(home, num_cpus=2)
-    yield info
-    shutdown_ray()
+def ray_home(ray_info):
+    return ray_info
 
 
 def data_bytes(store, version):

@@ -6,6 +6,8 @@ import hashlib
 import os
 import secrets
 import tempfile
+import threading
+import warnings
 from pathlib import Path
 
 # AF_UNIX socket paths are limited to 107 bytes and Ray appends about 62 characters
@@ -37,7 +39,11 @@ def _remove_dead_sessions(temp: Path) -> None:
 
 
 def ensure_ray(home: Path, num_cpus: int | None = None) -> dict:
-    """Start (or join) Ray once per process; returns a description of what it connected to."""
+    """Start (or join) Ray once per process; returns a description of what it connected to.
+
+    Call it from the main (or another long-lived) thread: Ray's GCS and raylet are started with
+    a parent-death signal and die with the thread that started them.
+    """
     # Must be set before Ray is imported: without it the node registers on the machine's
     # external address instead of 127.0.0.1 (notes/feasibility.md §6).
     os.environ.setdefault("RAY_ENABLE_WINDOWS_OR_OSX_CLUSTER", "0")
@@ -45,6 +51,8 @@ def ensure_ray(home: Path, num_cpus: int | None = None) -> dict:
 
     address = os.environ.get("RAY_ADDRESS") or None
     if not ray.is_initialized():
+        if threading.current_thread() is not threading.main_thread():
+            warnings.warn("starting Ray outside the main thread: it stops when this thread ends", stacklevel=2)
         if address:
             ray.init(address=address, logging_level="WARNING", log_to_driver=False)
         else:
