@@ -225,11 +225,8 @@ class Store:
         """A staging folder for `job_id`, locked by this process (kept if it already exists: resume)."""
         self.staging_root.mkdir(parents=True, exist_ok=True)
         lock_path = self.staging_root / f"{job_id}.lock"
-        fd = os.open(lock_path, os.O_RDWR | os.O_CREAT, 0o644)
-        try:
-            fcntl.flock(fd, fcntl.LOCK_EX | fcntl.LOCK_NB)
-        except BlockingIOError:
-            os.close(fd)
+        fd = _try_lock(lock_path)
+        if fd is None:
             raise StoreError(f"job {job_id} is already running in another process")
         st = Staging(self.staging_root / job_id, lock_path, fd)
         st.path.mkdir(exist_ok=True)
@@ -244,11 +241,8 @@ class Store:
             if not p.is_dir() or p.name in keep:
                 continue
             lock_path = self.staging_root / f"{p.name}.lock"
-            fd = os.open(lock_path, os.O_RDWR | os.O_CREAT, 0o644)
-            try:
-                fcntl.flock(fd, fcntl.LOCK_EX | fcntl.LOCK_NB)
-            except BlockingIOError:
-                os.close(fd)
+            fd = _try_lock(lock_path)
+            if fd is None:
                 continue  # a live job owns it
             try:
                 remove_tree(p)
@@ -291,6 +285,20 @@ class Store:
             return version
         finally:
             os.close(lock_fd)
+
+
+def _try_lock(path: Path) -> int | None:
+    """An exclusive flock on `path` (the open fd), or None if another process holds it.
+
+    The kernel drops the lock when its holder dies, SIGKILL included, so a held lock means a live owner.
+    """
+    fd = os.open(path, os.O_RDWR | os.O_CREAT, 0o644)
+    try:
+        fcntl.flock(fd, fcntl.LOCK_EX | fcntl.LOCK_NB)
+        return fd
+    except BlockingIOError:
+        os.close(fd)
+        return None
 
 
 def _write_zarr_attrs(root: Path, attrs: dict) -> None:
