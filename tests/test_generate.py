@@ -162,3 +162,27 @@ def test_generate_prints_the_version_last_and_ctrl_c_publishes_nothing(tmp_path)
     assert p.returncode == 130, err
     assert Store(tmp_path).versions() == ["v1"]
     assert not [d for d in (tmp_path / "staging").iterdir() if d.is_dir()]
+
+
+def test_resume_reuses_finished_shards_even_with_gaps(one_worker, tmp_path):
+    # A job stopped with only shard 1 finished: running it again under the same id computes the
+    # missing shard 0, reuses shard 1 untouched, and publishes the same bytes as a clean run.
+    from workers.shard import run_shard, shard_path
+
+    store1, _ = one_worker
+    store2 = Store(tmp_path)
+    spec = JobSpec(**SPEC, workers=2)
+    shards = tmp_path / "staging" / "job-resume" / "shards"
+    shards.mkdir(parents=True)
+    run_shard(spec.model_dump_json(), 1, str(shards))
+    inode = shard_path(shards, 1).stat().st_ino
+    seen = []
+
+    def on_progress(p):
+        seen.append((p.attempted, shard_path(shards, 1).stat().st_ino))
+
+    res = run_job(spec, store2.home, job_id="job-resume", on_progress=on_progress)
+    assert data_bytes(store2, res.version) == data_bytes(store1, "v1")
+    assert seen[0] == (1, inode)  # reported before any work: the reused shard's attempt
+    assert all(ino == inode for _, ino in seen)  # shard 1's file was never rewritten
+    assert not shards.exists()  # staging removed after publishing

@@ -140,28 +140,37 @@ def _schedule(spec: JobSpec, staging, progress: Progress, on_progress, cancel, t
                 progress.reasons[_reason_kind(s["reject_reason"])] += 1
 
     # Resume: shards already written to staging by an earlier run of this job are reused.
-    for k in range(max_shards):
-        p = shard_path(staging.shards, k)
-        if not p.exists():
-            break
-        record(k, load_shard(p)["summaries"])
+    for p in sorted(staging.shards.glob("shard-*.npz")):
+        k = int(p.stem.split("-")[1])
+        if k < max_shards:
+            record(k, load_shard(p)["summaries"])
+    if done and on_progress:
+        on_progress(progress)
 
-    def prefix_accepted() -> int:
-        n, k = 0, 0
-        while k in done:
-            n += sum(s["accepted"] for s in done[k])
-            k += 1
-        return n
+    def accepted(k: int) -> int:
+        return sum(s["accepted"] for s in done[k])
 
+    # `optimistic` counts the accepted attempts in shards below `next_shard`, taking every shard
+    # still running as fully accepted: while it falls short of num_demos, the next shard may be
+    # needed; once it does not, starting more would only make work the dataset will not use.
     inflight: dict = {}
-    next_shard = max(done, default=-1) + 1
+    next_shard, optimistic = 0, 0
+    prefix, prefix_accepted = 0, 0  # the contiguous run of finished shards from 0, and its count
     try:
-        while prefix_accepted() < spec.num_demos:
-            # Submit while workers are free and the optimistic count (every running attempt
-            # accepted) still falls short: no shard is started that cannot be needed.
-            while (len(inflight) < spec.workers and next_shard < max_shards and
-                   progress.accepted + spec.shard_size * len(inflight) < spec.num_demos):
+        while True:
+            while prefix in done:
+                prefix_accepted += accepted(prefix)
+                prefix += 1
+            if prefix_accepted >= spec.num_demos:
+                break
+            while len(inflight) < spec.workers:
+                while next_shard in done and next_shard < max_shards:  # finished before a resume
+                    optimistic += accepted(next_shard)
+                    next_shard += 1
+                if next_shard >= max_shards or optimistic >= spec.num_demos:
+                    break
                 inflight[remote.remote(spec_json, next_shard, str(staging.shards), failpoint)] = next_shard
+                optimistic += spec.shard_size
                 next_shard += 1
             if not inflight:
                 break  # the cap is reached
@@ -174,13 +183,14 @@ def _schedule(spec: JobSpec, staging, progress: Progress, on_progress, cancel, t
                     record(shard, ray.get(ref)["summaries"])
                 except ray.exceptions.RayError as e:
                     raise JobFailed(f"shard {shard} failed: {e}") from e
+                optimistic -= spec.shard_size - accepted(shard)
             progress.elapsed_s = time.monotonic() - t0
             if on_progress and ready:
                 on_progress(progress)
     finally:
         for ref in inflight:
             ray.cancel(ref, force=True)
-    if prefix_accepted() < spec.num_demos:
+    if prefix_accepted < spec.num_demos:
         reasons = ", ".join(f"{n} {r}" for r, n in progress.reasons.most_common()) or "none"
         raise JobFailed(f"only {progress.accepted} of {spec.num_demos} demos accepted after "
                         f"{progress.attempted} attempts, the cap for this job (num_demos x "
@@ -331,7 +341,7 @@ def run_job(spec: JobSpec, home=None, job_id: str | None = None,
     task = get_task(spec.task)
     store = Store(home)
     if clean:
-        store.clean_staging()
+        store.clean_staging(keep={job_id} if job_id else set())  # never the staging this job resumes
     job_id = job_id or f"job-{datetime.now(timezone.utc):%Y%m%dT%H%M%S}-{uuid.uuid4().hex[:8]}"
     staging = store.create_staging(job_id)
     try:
