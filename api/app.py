@@ -11,7 +11,6 @@ import ipaddress
 import os
 import secrets
 from contextlib import asynccontextmanager
-from pathlib import Path
 from typing import Annotated
 
 from fastapi import Depends, FastAPI, Header, HTTPException, Path as PathParam, Query, Request, Response

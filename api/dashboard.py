@@ -70,14 +70,14 @@ class Previews:
 
     def _render(self, version: str) -> None:
         from api.demo_data import demo_span
-        from factory.render import write_video
+        from factory.render import Recorded, write_video
         from factory.tasks import get_task
 
         try:
             man = self.store.manifest(version)
             g = self.store.open(version)
             a, b, _ = demo_span(g, 0)
-            clip = _Recorded(g["data/object_pose"][a:b], g["data/robot_q"][a:b])
+            clip = Recorded(g["data/object_pose"][a:b], g["data/robot_q"][a:b])
             out = self.path(version)
             out.parent.mkdir(parents=True, exist_ok=True)
             tmp = out.with_name(out.stem + ".tmp.mp4")
@@ -86,15 +86,6 @@ class Previews:
         finally:
             with self._lock:
                 self._busy.discard(version)
-
-
-class _Recorded:
-    """A recorded demo shaped like a Rollout for the renderer: one episode of poses and joints."""
-
-    def __init__(self, object_pose, robot_q):
-        ep = type("Ep", (), {})()
-        ep.object_pose, ep.robot_q = object_pose, robot_q
-        self.episodes = (ep,)
 
 
 def add_dashboard(app: FastAPI, store: Store) -> None:

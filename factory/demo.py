@@ -20,14 +20,16 @@ PLANNERS = ("greedy", "rrt")
 START_SPREAD = 0.5  # rad: start joints are drawn within this of the park pose
 
 
-def start_state(cm: ContactModel, task: Task, rng: np.random.Generator, margin: float = 0.02) -> np.ndarray:
-    """Seeded start: object pose from the task's initial box, arms collision-free near the park pose.
+def start_state(cm: ContactModel, task: Task, rng: np.random.Generator, margin: float = 0.02,
+                box=None) -> np.ndarray:
+    """Seeded start: object pose from the task's initial box (or a box of side lengths `box` around
+    its centre), arms collision-free near the park pose.
 
     The arms start out of the way (drawn within START_SPREAD of the park pose, not anywhere in the
     joint ranges), as a robot does at the start of a task; fully random arms are often folded
     across each other, which costs transit search without changing the contact data.
     """
-    q_obj = task.sample_object_pose(rng)
+    q_obj = task.sample_object_pose(rng, box)
     for _ in range(10000):
         r = np.clip(task.park + rng.uniform(-START_SPREAD, START_SPREAD, cm.n_robot), cm.lower, cm.upper)
         q = np.concatenate([q_obj, r])

@@ -11,6 +11,15 @@ from factory.rollout import Rollout
 from factory.tasks import Task
 
 
+class Recorded:
+    """Recorded states shaped like a Rollout for the renderer: one episode of poses and joints."""
+
+    def __init__(self, object_pose, robot_q):
+        ep = type("Episode", (), {})()
+        ep.object_pose, ep.robot_q = object_pose, robot_q
+        self.episodes = (ep,)
+
+
 def _frames(task: Task, ro: Rollout, width: int, height: int, stride: int = 1):
     """Render every `stride`-th recorded sample from the recorded state (the planar pose and joints)."""
     os.environ.setdefault("MUJOCO_GL", "egl")  # headless: EGL, no display needed

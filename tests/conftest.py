@@ -1,5 +1,10 @@
 import numpy as np
 import pytest
+import torch
+
+# One intra-op thread: on a shared 2-core machine torch's OpenMP threads spin against other
+# processes and a tiny model's step slows from ~60 ms to ~1.5 s (measured).
+torch.set_num_threads(1)
 
 from factory.contact import ContactModel
 from factory.tasks import get_task
@@ -51,3 +56,15 @@ def _shutdown_ray_at_exit():
     from workers.ray_runtime import shutdown_ray
 
     shutdown_ray()
+
+
+@pytest.fixture(scope="session")
+def tiny_dataset(ray_info, tmp_path_factory):
+    """A published 2-demo greedy dataset: (store, version)."""
+    from factory.store import Store
+    from schemas.job import JobSpec
+    from workers.job import run_job
+
+    store = Store(tmp_path_factory.mktemp("tinyds"))
+    res = run_job(JobSpec(num_demos=2, seed=3, shard_size=1, workers=2), store.home)
+    return store, res.version

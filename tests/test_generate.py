@@ -2,7 +2,6 @@
 worker, the published layout read with plain zarr, and the command line."""
 
 import json
-import os
 import signal
 import subprocess
 import sys

@@ -8,11 +8,9 @@ so the data is byte-identical for any number of workers and after any retries.
 
 from __future__ import annotations
 
-import json
 import math
 import os
 import platform
-import subprocess
 import sys
 import threading
 import time
@@ -20,19 +18,17 @@ import uuid
 from collections import Counter
 from dataclasses import dataclass, field
 from datetime import datetime, timezone
-from importlib import metadata
-from pathlib import Path
 from typing import Callable
 
 import numpy as np
 
 from factory.entropy import Grid, entropy_report
+from factory.provenance import code_version, package_versions
 from factory.store import FAILPOINT_ENV, Store, StoreError, field_stats, write_layout
 from schemas.job import JobSpec
 from workers.ray_runtime import ensure_ray
 from workers.shard import load_shard, run_shard, shard_path
 
-PACKAGES = ("numpy", "mujoco", "pin", "coal", "proxsuite", "zarr", "ray", "pydantic", "torch", "scipy")
 SEED_RULE = ("shard k = SeedSequence(seed).spawn(k + 1)[k]; attempt j of shard k has seed "
              "int(child_j.generate_state(1, uint64)[0] >> 1) for child_j = shard.spawn(shard_size)[j]; "
              "replay one with `factory plan --seed <meta/demo_seed[i]>`")
@@ -84,29 +80,6 @@ class JobResult:
     version: str
     manifest: dict
     progress: Progress
-
-
-def code_version() -> dict:
-    """Git commit of the source tree and whether it had uncommitted changes."""
-    src = Path(__file__).resolve().parent.parent
-    try:
-        commit = subprocess.run(["git", "rev-parse", "HEAD"], cwd=src, capture_output=True, text=True,
-                                check=True, timeout=10).stdout.strip()
-        dirty = bool(subprocess.run(["git", "status", "--porcelain", "--untracked-files=no"], cwd=src,
-                                    capture_output=True, text=True, check=True, timeout=10).stdout.strip())
-        return {"git_commit": commit, "dirty": dirty}
-    except (OSError, subprocess.SubprocessError):
-        return {"git_commit": None, "dirty": None}
-
-
-def package_versions() -> dict:
-    out = {}
-    for name in PACKAGES:
-        try:
-            out[name] = metadata.version(name)
-        except metadata.PackageNotFoundError:
-            pass
-    return out
 
 
 def _reason_kind(reason: str) -> str:

@@ -1,0 +1,136 @@
+"""The `trainer` command: train a policy on a dataset version; `trainer eval` runs it closed loop."""
+
+from __future__ import annotations
+
+import argparse
+import json
+import os
+import sys
+from pathlib import Path
+
+os.environ.setdefault("MUJOCO_GL", "egl")
+
+
+class _Parser(argparse.ArgumentParser):
+    def error(self, message):
+        self.exit(2, f"{self.prog}: error: {message}\n")
+
+
+def _train(argv) -> int:
+    p = _Parser(prog="trainer", description="train a goal-conditioned diffusion policy on a dataset version")
+    p.add_argument("--dataset", required=True, help="dataset version, e.g. v3")
+    p.add_argument("--preset", default="paper", help="paper, cpu or tiny")
+    p.add_argument("--epochs", type=int, default=None)
+    p.add_argument("--out", default=None, help="run folder (default <home>/runs/<version>-<preset>-seed<S>)")
+    p.add_argument("--seed", type=int, default=0)
+    p.add_argument("--resume", action="store_true", help="continue from the run folder's latest.pt")
+    p.add_argument("--home", default=None, help="dataset home (default $FACTORY_HOME, else ./factory-data)")
+    p.add_argument("--threads", type=int, default=None, help="torch CPU threads")
+    args = p.parse_args(argv)
+    if args.epochs is not None and args.epochs < 1:
+        p.error("--epochs must be at least 1")
+
+    import torch
+    from tqdm import tqdm
+
+    from factory.store import Store, StoreError
+    from trainer.config import preset
+    from trainer.train import Trainer
+    from factory.provenance import code_version
+
+    try:
+        cfg = preset(args.preset, epochs=args.epochs, seed=args.seed)
+    except ValueError as e:
+        p.error(str(e))
+    if args.threads:
+        torch.set_num_threads(args.threads)
+    store = Store(args.home)
+    out = Path(args.out) if args.out else store.home / "runs" / f"{args.dataset}-{cfg.preset}-seed{cfg.seed}"
+    try:
+        tr = Trainer(store, args.dataset, cfg, out, {"code_version": code_version()})
+    except StoreError as e:
+        print(f"trainer: error: {e}", file=sys.stderr)
+        return 2
+    latest = out / "latest.pt"
+    if args.resume:
+        if not latest.exists():
+            print(f"trainer: error: --resume: no {latest}", file=sys.stderr)
+            return 2
+        tr.load(latest)
+    elif latest.exists():
+        print(f"trainer: error: {out} already holds a run; pass --resume or another --out", file=sys.stderr)
+        return 2
+    n_params = sum(p.numel() for p in tr.model.parameters())
+    print(f"{args.dataset} ({tr.manifest['planner']}, {tr.manifest['num_demos']} demos, {tr.train.num_windows} train windows); "
+          f"preset {cfg.preset}, {n_params / 1e6:.2f} M parameters, {cfg.epochs} epochs x {tr.steps_per_epoch} steps; "
+          f"run folder {out}", file=sys.stderr)
+    bar = tqdm(total=tr.total_steps, initial=tr.step, unit="step", file=sys.stderr, dynamic_ncols=True)
+    last = {"t": None}
+
+    def progress(t, loss):
+        import time
+
+        now = time.perf_counter()
+        rate = t.cfg.batch_size / (now - last["t"]) if last["t"] else 0.0
+        last["t"] = now
+        bar.update(1)
+        bar.set_postfix_str(f"epoch {t.epoch + 1}/{t.cfg.epochs}, loss {loss:.4f}, lr {t.opt.param_groups[0]['lr']:.2e}, "
+                            f"{rate:.0f} samples/s")
+
+    out.mkdir(parents=True, exist_ok=True)
+    with open(out / "train_log.jsonl", "a") as log:
+        best = tr.run(progress, log)
+    bar.close()
+    print(best)
+    return 0
+
+
+def _eval(argv) -> int:
+    p = _Parser(prog="trainer eval", description="closed-loop evaluation of a checkpoint in MuJoCo")
+    p.add_argument("--checkpoint", required=True)
+    p.add_argument("--episodes", type=int, default=100)
+    p.add_argument("--seed", type=int, default=0)
+    p.add_argument("--time-limit", type=float, default=60.0, help="seconds per episode")
+    p.add_argument("--json", action="store_true", help="last line: one JSON object of the metrics")
+    p.add_argument("--video", default=None, help="MP4 of the first episode")
+    args = p.parse_args(argv)
+    if args.episodes < 1:
+        p.error("--episodes must be at least 1")
+    if not Path(args.checkpoint).is_file():
+        p.error(f"--checkpoint: no such file {args.checkpoint}")
+
+    from trainer.evaluate import evaluate
+    from trainer.policy import load_policy
+
+    policy = load_policy(args.checkpoint)
+    res = evaluate(policy, args.episodes, args.seed, args.time_limit)
+    m = {**res.metrics(), "checkpoint": str(args.checkpoint), "seed": args.seed,
+         "dataset_version": policy.meta.get("dataset_version")}
+    if args.video:
+        from factory.render import Recorded, write_video
+        from factory.tasks import get_task
+
+        s = res.trajectories[0]
+        write_video(get_task(policy.meta["task"]), Recorded(s[:, :3], s[:, 3:]), args.video, stride=2)
+    if not args.json:
+        def f(a, b):
+            return "-" if a is None else f"{a:.3f} ± {b:.3f}"
+
+        print(f"{m['episodes']} episodes, success rate {m['success_rate']:.1%}")
+        print(f"  all:        position error {f(m['position_error_mean'], m['position_error_std'])} m, "
+              f"orientation error {f(m['orientation_error_mean'], m['orientation_error_std'])} rad")
+        print(f"  successful: position error {f(m['success_position_error_mean'], m['success_position_error_std'])} m, "
+              f"orientation error {f(m['success_orientation_error_mean'], m['success_orientation_error_std'])} rad")
+    print(json.dumps(m))
+    return 0
+
+
+def main(argv=None) -> int:
+    argv = sys.argv[1:] if argv is None else argv
+    if argv[:1] == ["eval"]:
+        return _eval(argv[1:])
+    return _train(argv)
+
+
+if __name__ == "__main__":
+    sys.exit(main())

@@ -1,0 +1,149 @@
+"""The goal-conditioned denoiser: a 1D temporal U-Net with FiLM, conditioned on an observation
+history and a goal that MLP encoders embed and cross-attention fuses, plus the DDPM schedule."""
+
+from __future__ import annotations
+
+import math
+
+import torch
+from torch import nn
+
+from trainer.config import ModelConfig
+
+
+class StepEmbedding(nn.Module):
+    """Sinusoidal embedding of the diffusion step, then an MLP."""
+
+    def __init__(self, dim: int):
+        super().__init__()
+        self.dim = dim
+        self.mlp = nn.Sequential(nn.Linear(dim, dim * 4), nn.Mish(), nn.Linear(dim * 4, dim))
+
+    def forward(self, k: torch.Tensor) -> torch.Tensor:
+        half = self.dim // 2
+        freq = torch.exp(-math.log(10000.0) * torch.arange(half, device=k.device) / max(half - 1, 1))
+        ang = k.float()[:, None] * freq[None]
+        return self.mlp(torch.cat([ang.sin(), ang.cos()], dim=-1))
+
+
+class ConvBlock(nn.Sequential):
+    """Conv1d, GroupNorm, Mish; keeps the length."""
+
+    def __init__(self, c_in: int, c_out: int, k: int, groups: int):
+        super().__init__(nn.Conv1d(c_in, c_out, k, padding=k // 2), nn.GroupNorm(groups, c_out), nn.Mish())
+
+
+class FiLMResBlock(nn.Module):
+    """Two conv blocks; the condition sets a per-channel scale and bias after the first."""
+
+    def __init__(self, c_in: int, c_out: int, cond_dim: int, k: int, groups: int):
+        super().__init__()
+        self.b1, self.b2 = ConvBlock(c_in, c_out, k, groups), ConvBlock(c_out, c_out, k, groups)
+        self.film = nn.Sequential(nn.Mish(), nn.Linear(cond_dim, 2 * c_out))
+        self.skip = nn.Conv1d(c_in, c_out, 1) if c_in != c_out else nn.Identity()
+
+    def forward(self, x: torch.Tensor, cond: torch.Tensor) -> torch.Tensor:
+        scale, bias = self.film(cond).unsqueeze(-1).chunk(2, dim=1)
+        return self.b2(self.b1(x) * scale + bias) + self.skip(x)
+
+
+class ConditionEncoder(nn.Module):
+    """Embeds each observed state and the goal with MLPs; the goal token attends to all tokens."""
+
+    def __init__(self, state_dim: int, goal_dim: int, h_o: int, dim: int, heads: int):
+        super().__init__()
+        self.obs = nn.Sequential(nn.Linear(state_dim, dim), nn.Mish(), nn.Linear(dim, dim))
+        self.goal = nn.Sequential(nn.Linear(goal_dim, dim), nn.Mish(), nn.Linear(dim, dim))
+        self.pos = nn.Parameter(torch.zeros(1, h_o + 1, dim))  # which history slot (or the goal) a token is
+        self.attn = nn.MultiheadAttention(dim, heads, batch_first=True)
+        self.norm = nn.LayerNorm(dim)
+
+    def forward(self, obs: torch.Tensor, goal: torch.Tensor) -> torch.Tensor:
+        g = self.goal(goal).unsqueeze(1)
+        tokens = torch.cat([self.obs(obs), g], dim=1) + self.pos
+        fused, _ = self.attn(tokens[:, -1:], tokens, tokens)
+        return self.norm(fused[:, 0] + g[:, 0])
+
+
+class GoalConditionedUnet(nn.Module):
+    """Predicts the noise in an action sequence (B, h_a, A) given step k, observations and goal."""
+
+    def __init__(self, action_dim: int, state_dim: int, goal_dim: int, h_o: int, cfg: ModelConfig):
+        super().__init__()
+        self.encoder = ConditionEncoder(state_dim, goal_dim, h_o, cfg.cond_dim, cfg.attn_heads)
+        self.step = StepEmbedding(cfg.step_embed_dim)
+        cond = cfg.cond_dim + cfg.step_embed_dim
+        k, g = cfg.kernel_size, cfg.n_groups
+        dims = [action_dim, *cfg.down_dims]
+        self.down = nn.ModuleList()
+        for i, (a, b) in enumerate(zip(dims[:-1], dims[1:])):
+            last = i == len(dims) - 2
+            self.down.append(nn.ModuleList([FiLMResBlock(a, b, cond, k, g), FiLMResBlock(b, b, cond, k, g),
+                                            nn.Conv1d(b, b, 3, 2, 1) if not last else nn.Identity()]))
+        mid = dims[-1]
+        self.mid = nn.ModuleList([FiLMResBlock(mid, mid, cond, k, g), FiLMResBlock(mid, mid, cond, k, g)])
+        self.up = nn.ModuleList()
+        for i, (a, b) in enumerate(zip(reversed(dims[2:]), reversed(dims[1:-1]))):
+            self.up.append(nn.ModuleList([FiLMResBlock(a * 2, b, cond, k, g), FiLMResBlock(b, b, cond, k, g),
+                                          nn.ConvTranspose1d(b, b, 4, 2, 1)]))
+        self.out = nn.Sequential(ConvBlock(dims[1], dims[1], k, g), nn.Conv1d(dims[1], action_dim, 1))
+
+    def forward(self, x: torch.Tensor, k: torch.Tensor, obs: torch.Tensor, goal: torch.Tensor) -> torch.Tensor:
+        cond = torch.cat([self.encoder(obs, goal), self.step(k)], dim=-1)
+        h = x.transpose(1, 2)  # (B, A, h_a): convolve along time
+        skips = []
+        for r1, r2, down in self.down:
+            h = r2(r1(h, cond), cond)
+            skips.append(h)
+            h = down(h)
+        for r in self.mid:
+            h = r(h, cond)
+        for r1, r2, up in self.up:
+            h = torch.cat([h, skips.pop()], dim=1)
+            h = up(r2(r1(h, cond), cond))
+        return self.out(h).transpose(1, 2)
+
+
+class DDPM:
+    """Cosine-schedule DDPM: noising for training and a strided ancestral sampler for inference."""
+
+    def __init__(self, train_steps: int = 100):
+        self.T = train_steps
+        s = 0.008
+        t = torch.linspace(0, train_steps, train_steps + 1, dtype=torch.float64) / train_steps
+        f = torch.cos((t + s) / (1 + s) * math.pi / 2) ** 2
+        betas = torch.clamp(1 - f[1:] / f[:-1], max=0.999)
+        self.alpha_bar = torch.cumprod(1 - betas, 0).float()  # (T,)
+
+    def add_noise(self, x0: torch.Tensor, noise: torch.Tensor, k: torch.Tensor) -> torch.Tensor:
+        ab = self.alpha_bar.to(x0.device)[k].view(-1, 1, 1)
+        return ab.sqrt() * x0 + (1 - ab).sqrt() * noise
+
+    def timesteps(self, steps: int) -> list[int]:
+        """`steps` evenly strided steps from T-1 down to 0."""
+        return [int(round(x)) for x in torch.linspace(self.T - 1, 0, steps).tolist()]
+
+    @torch.no_grad()
+    def sample(self, model: nn.Module, shape, obs, goal, steps: int, generator: torch.Generator | None = None,
+               init: torch.Tensor | None = None) -> torch.Tensor:
+        """Denoise from Gaussian noise (or `init` noised to the first step) in `steps` strided steps."""
+        ab = self.alpha_bar.to(obs.device)
+        ks = self.timesteps(steps)
+        x = torch.randn(shape, generator=generator, device=obs.device)
+        if init is not None:
+            x = ab[ks[0]].sqrt() * init + (1 - ab[ks[0]]).sqrt() * x
+        for i, k in enumerate(ks):
+            kk = torch.full((shape[0],), k, device=obs.device, dtype=torch.long)
+            eps = model(x, kk, obs, goal)
+            a_t = ab[k]
+            a_prev = ab[ks[i + 1]] if i + 1 < len(ks) else torch.tensor(1.0, device=obs.device)
+            x0 = ((x - (1 - a_t).sqrt() * eps) / a_t.sqrt()).clamp(-1.0, 1.0)
+            if i + 1 == len(ks):
+                x = x0
+                break
+            # Posterior q(x_prev | x_t, x0) across the stride.
+            beta = 1 - a_t / a_prev
+            mean = (a_prev.sqrt() * beta / (1 - a_t)) * x0 + ((1 - beta).sqrt() * (1 - a_prev) / (1 - a_t)) * x
+            var = beta * (1 - a_prev) / (1 - a_t)
+            x = mean + var.clamp(min=1e-20).sqrt() * torch.randn(shape, generator=generator, device=obs.device)
+        return x

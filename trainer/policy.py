@@ -1,0 +1,59 @@
+"""A trained policy: the EMA denoiser with its normaliser, loaded from a checkpoint."""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+from pathlib import Path
+
+import numpy as np
+import torch
+
+from trainer.config import TrainConfig
+from trainer.data import Normalizer
+from trainer.model import DDPM, GoalConditionedUnet
+
+
+def build_model(cfg: TrainConfig, state_dim: int, action_dim: int) -> GoalConditionedUnet:
+    return GoalConditionedUnet(action_dim, state_dim, 3, cfg.obs_horizon, cfg.model)
+
+
+@dataclass
+class Policy:
+    """Observation history and goal in (physical units), an action chunk out (physical units)."""
+
+    model: GoalConditionedUnet
+    normalizer: Normalizer
+    cfg: TrainConfig
+    meta: dict  # what the checkpoint records: dataset version, manifest hash, code version, seed, ...
+
+    @property
+    def state_dim(self) -> int:
+        return len(self.normalizer.lo["state"])
+
+    @property
+    def action_dim(self) -> int:
+        return len(self.normalizer.lo["action"])
+
+    @torch.no_grad()
+    def act(self, obs: np.ndarray, goal: np.ndarray, generator: torch.Generator | None = None,
+            init: np.ndarray | None = None) -> np.ndarray:
+        """obs (B, h_o, S), goal (B, 3) -> actions (B, h_a, A); `init` warm-starts the denoising."""
+        n = self.normalizer
+        o = torch.as_tensor(n.normalize("state", np.asarray(obs, np.float32)), dtype=torch.float32)
+        g = torch.as_tensor(n.normalize("goal", np.asarray(goal, np.float32)), dtype=torch.float32)
+        x0 = None if init is None else torch.as_tensor(n.normalize("action", np.asarray(init, np.float32)),
+                                                        dtype=torch.float32)
+        shape = (o.shape[0], self.cfg.action_horizon, self.action_dim)
+        x = DDPM(self.cfg.train_steps).sample(self.model, shape, o, g, self.cfg.inference_steps, generator, x0)
+        return n.unnormalize("action", x.numpy())
+
+
+def load_policy(path: str | Path) -> Policy:
+    """The EMA policy stored in a checkpoint written by the trainer."""
+    ck = torch.load(path, map_location="cpu", weights_only=True)  # plain data and tensors only: no pickle code
+    cfg = TrainConfig.from_dict(ck["config"])
+    norm = Normalizer.from_dict(ck["normalizer"])
+    model = build_model(cfg, len(norm.lo["state"]), len(norm.lo["action"]))
+    model.load_state_dict(ck["ema"])
+    model.eval()
+    return Policy(model, norm, cfg, ck["meta"])

@@ -1,0 +1,166 @@
+"""Training loop: AdamW, cosine schedule with warm-up, EMA weights, latest and best checkpoints,
+exact resume (model, optimiser, schedule, EMA and every random generator are saved)."""
+
+from __future__ import annotations
+
+import copy
+import json
+import math
+import time
+from dataclasses import dataclass
+from pathlib import Path
+
+import numpy as np
+import torch
+
+from factory.store import Store
+from trainer.config import TrainConfig
+from trainer.data import Normalizer, WindowSampler, load_version, split_episodes
+from trainer.model import DDPM
+from trainer.policy import build_model
+
+CHECKPOINT_FORMAT = 1
+
+
+class EMA:
+    """Exponential moving average of the weights with the warm-up decay of Diffusion Policy."""
+
+    def __init__(self, model: torch.nn.Module, power: float, max_decay: float):
+        self.model = copy.deepcopy(model).eval().requires_grad_(False)
+        self.power, self.max_decay, self.step = power, max_decay, 0
+
+    def decay(self) -> float:
+        return min(self.max_decay, max(0.0, 1 - (1 + self.step) ** -self.power))
+
+    @torch.no_grad()
+    def update(self, model: torch.nn.Module) -> None:
+        d = self.decay()
+        for e, p in zip(self.model.parameters(), model.parameters()):
+            e.mul_(d).add_(p.detach(), alpha=1 - d)
+        self.step += 1
+
+
+def lr_factor(step: int, warmup: int, total: int) -> float:
+    """Linear warm-up, then cosine decay to 0."""
+    if step < warmup:
+        return (step + 1) / warmup
+    return 0.5 * (1 + math.cos(math.pi * min(1.0, (step - warmup) / max(1, total - warmup))))
+
+
+@dataclass
+class Batch:
+    obs: torch.Tensor
+    actions: torch.Tensor
+    goal: torch.Tensor
+
+
+def make_batch(sampler: WindowSampler, norm: Normalizer, rng: np.random.Generator, size: int, index=None) -> Batch:
+    o, a, g, _ = sampler.sample(rng, size, index)
+    return Batch(torch.from_numpy(norm.normalize("state", o)).float(), torch.from_numpy(norm.normalize("action", a)).float(),
+                 torch.from_numpy(norm.normalize("goal", g)).float())
+
+
+def diffusion_loss(model, ddpm: DDPM, batch: Batch, gen: torch.Generator) -> torch.Tensor:
+    """Noise-prediction MSE at random diffusion steps."""
+    noise = torch.randn(batch.actions.shape, generator=gen)
+    k = torch.randint(0, ddpm.T, (batch.actions.shape[0],), generator=gen)
+    return torch.nn.functional.mse_loss(model(ddpm.add_noise(batch.actions, noise, k), k, batch.obs, batch.goal), noise)
+
+
+class Trainer:
+    """One training run of one dataset version into one output folder."""
+
+    def __init__(self, store: Store, version: str, cfg: TrainConfig, out: Path, meta: dict):
+        self.cfg, self.out = cfg, Path(out)
+        episodes, self.manifest, self.manifest_sha = load_version(store, version)
+        self.norm = Normalizer.from_manifest(self.manifest)
+        train_ep, val_ep = split_episodes(episodes.num_episodes, cfg.val_fraction, cfg.seed)
+        self.train = WindowSampler(episodes.subset(train_ep), cfg.obs_horizon, cfg.action_horizon)
+        self.val = WindowSampler(episodes.subset(val_ep), cfg.obs_horizon, cfg.action_horizon) if len(val_ep) else None
+        torch.manual_seed(cfg.seed)
+        self.model = build_model(cfg, episodes.states.shape[1], episodes.actions.shape[1])
+        self.ema = EMA(self.model, cfg.ema_power, cfg.ema_max_decay)
+        self.opt = torch.optim.AdamW(self.model.parameters(), lr=cfg.lr, betas=(0.95, 0.999), weight_decay=cfg.weight_decay)
+        self.ddpm = DDPM(cfg.train_steps)
+        self.windows = cfg.windows_per_epoch or self.train.num_windows
+        self.steps_per_epoch = max(1, self.windows // cfg.batch_size)
+        self.total_steps = self.steps_per_epoch * cfg.epochs
+        self.rng = np.random.default_rng(cfg.seed)
+        self.gen = torch.Generator().manual_seed(cfg.seed)
+        self.step, self.epoch, self.best = 0, 0, math.inf
+        self.meta = {**meta, "dataset_version": version, "manifest_sha256": self.manifest_sha,
+                     "task": self.manifest["task"], "planner": self.manifest["planner"], "dt": self.manifest["dt"],
+                     "seed": cfg.seed}
+
+    # --- checkpoints -------------------------------------------------------------------------
+    def state(self) -> dict:
+        return {"format": CHECKPOINT_FORMAT, "config": self.cfg.to_dict(), "normalizer": self.norm.to_dict(),
+                "meta": self.meta, "model": self.model.state_dict(), "ema": self.ema.model.state_dict(),
+                "ema_step": self.ema.step, "optimizer": self.opt.state_dict(), "step": self.step,
+                "epoch": self.epoch, "best": self.best, "rng": self.rng.bit_generator.state,
+                "gen": self.gen.get_state(), "torch_rng": torch.get_rng_state()}
+
+    def save(self, name: str) -> Path:
+        self.out.mkdir(parents=True, exist_ok=True)
+        path = self.out / name
+        tmp = path.with_name(path.name + ".tmp")
+        torch.save(self.state(), tmp)
+        tmp.replace(path)  # a reader never sees half a checkpoint
+        return path
+
+    def load(self, path: Path) -> None:
+        ck = torch.load(path, map_location="cpu", weights_only=True)
+        if ck["meta"]["manifest_sha256"] != self.manifest_sha:
+            raise ValueError(f"{path} was trained on another dataset (manifest hash differs)")
+        self.model.load_state_dict(ck["model"])
+        self.ema.model.load_state_dict(ck["ema"])
+        self.ema.step = ck["ema_step"]
+        self.opt.load_state_dict(ck["optimizer"])
+        self.step, self.epoch, self.best = ck["step"], ck["epoch"], ck["best"]
+        self.rng.bit_generator.state = ck["rng"]
+        self.gen.set_state(ck["gen"])
+        torch.set_rng_state(ck["torch_rng"])
+
+    # --- training ----------------------------------------------------------------------------
+    def train_step(self) -> float:
+        for group in self.opt.param_groups:
+            group["lr"] = self.cfg.lr * lr_factor(self.step, self.cfg.warmup_steps, self.total_steps)
+        self.model.train()
+        loss = diffusion_loss(self.model, self.ddpm, make_batch(self.train, self.norm, self.rng, self.cfg.batch_size),
+                              self.gen)
+        self.opt.zero_grad(set_to_none=True)
+        loss.backward()
+        self.opt.step()
+        self.ema.update(self.model)
+        self.step += 1
+        return float(loss)
+
+    @torch.no_grad()
+    def validation_loss(self, n: int = 512) -> float:
+        """EMA model's loss on a fixed set of held-out windows (same windows and noise every epoch)."""
+        sampler = self.val or self.train
+        rng, gen = np.random.default_rng(12345), torch.Generator().manual_seed(12345)
+        idx = rng.integers(0, sampler.num_windows, n)
+        return float(diffusion_loss(self.ema.model, self.ddpm, make_batch(sampler, self.norm, rng, n, idx), gen))
+
+    def run(self, progress=None, log=None) -> Path:
+        """Train to the configured epoch count; returns the best checkpoint's path."""
+        while self.epoch < self.cfg.epochs:
+            t0, losses = time.perf_counter(), []
+            for _ in range(self.steps_per_epoch):
+                losses.append(self.train_step())
+                if progress:
+                    progress(self, losses[-1])
+            self.epoch += 1
+            val = self.validation_loss()
+            rate = self.steps_per_epoch * self.cfg.batch_size / (time.perf_counter() - t0)
+            record = {"epoch": self.epoch, "step": self.step, "loss": float(np.mean(losses)), "val_loss": val,
+                      "lr": self.opt.param_groups[0]["lr"], "samples_per_s": round(rate, 1)}
+            if val < self.best:
+                self.best = val
+                self.save("best.pt")
+            self.save("latest.pt")
+            if log:
+                log.write(json.dumps(record) + "\n")
+                log.flush()
+        return self.out / "best.pt"
