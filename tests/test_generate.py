@@ -152,10 +152,9 @@ def test_generate_prints_the_version_last_and_ctrl_c_publishes_nothing(tmp_path)
     # Ctrl-C in the middle of a job: no new version, staging removed.
     p = subprocess.Popen([sys.executable, "-m", "factory.cli", "generate", "--num-demos", "20", "--workers", "1",
                           "--quiet", "--home", str(tmp_path)], stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
-    deadline = time.monotonic() + 120
-    while time.monotonic() < deadline and not list((tmp_path / "staging").glob("*/shards")):
-        time.sleep(0.2)
-    time.sleep(2.0)
+    deadline = time.monotonic() + 180
+    while time.monotonic() < deadline and not list((tmp_path / "staging").glob("*/shards/shard-*.npz")):
+        time.sleep(0.2)  # the first shard is written: Ray is up and the job is mid-way
     p.send_signal(signal.SIGINT)
     out, err = p.communicate(timeout=120)
     assert p.returncode == 130, err

@@ -133,7 +133,7 @@ class Trainer:
         self.opt.step()
         self.ema.update(self.model)
         self.step += 1
-        return float(loss)
+        return loss.item()
 
     @torch.no_grad()
     def validation_loss(self, n: int = 512) -> float:
