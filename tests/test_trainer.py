@@ -28,7 +28,8 @@ def test_goals_are_future_states_of_the_same_episode(episodes):
     e = np.searchsorted(ep.ends, t, side="right")
     for i in range(len(t)):
         a, b = ep.starts[e[i]], ep.ends[e[i]]
-        future = ep.states[min(t[i] + 61, b - 1):b, :3]
+        assert a <= t[i] < b
+        future = ep.states[min(t[i] + 61, b - 1):b, :3]  # after the action window, same episode
         assert any(np.array_equal(goal[i], f) for f in future), i
         assert np.array_equal(obs[i, -1], ep.states[t[i]]) and np.array_equal(act[i, 0], ep.actions[t[i]])
 
