@@ -90,6 +90,11 @@ def _cmd_generate(args) -> int:
     spec, problem = _job_spec(args)
     if problem:
         return _usage_error("generate", problem)
+    import signal
+
+    # Ctrl-C must cancel the job even when this process inherited SIGINT as ignored (started by a
+    # non-interactive shell with `&`, as CI runners do), where Python installs no handler.
+    signal.signal(signal.SIGINT, signal.default_int_handler)
     from tqdm import tqdm
 
     from factory.report import format_table, manifest_summary
