@@ -124,8 +124,16 @@ def test_job_on_a_separately_started_ray_cluster(tmp_path):
                 break
             except OSError:
                 time.sleep(0.3)
-        time.sleep(2.0)  # the raylet registers shortly after the GCS port opens
-        svc = Service(tmp_path / "home", env={**env, "RAY_ADDRESS": f"127.0.0.1:{port}"})
+        # The raylet registers a moment after the GCS port opens; a service that started too
+        # early exits, so start it again until it is up (bounded).
+        while True:
+            try:
+                svc = Service(tmp_path / "home", env={**env, "RAY_ADDRESS": f"127.0.0.1:{port}"})
+                break
+            except AssertionError:
+                if time.monotonic() > deadline + 60:
+                    raise
+                time.sleep(0.5)
         health = http("GET", svc.url + "/healthz")[1]
         assert health["ray"]["address"] == f"127.0.0.1:{port}" and health["ray"]["nodes"] == ["127.0.0.1"]
         job = http("POST", svc.url + "/jobs", TINY)[1]
