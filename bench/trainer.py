@@ -21,9 +21,10 @@ import numpy as np  # noqa: E402
 import torch  # noqa: E402
 
 from trainer.config import preset  # noqa: E402
-from trainer.data import Episodes, Normalizer, WindowSampler  # noqa: E402
+from trainer.data import Episodes, Normalizer, WindowSampler, delta_range  # noqa: E402
 from trainer.model import DDPM  # noqa: E402
 from trainer.policy import Policy, build_model  # noqa: E402
+from trainer.train import diffusion_loss, make_batch  # noqa: E402
 
 
 def synthetic(n_steps: int = 200_000, n_episodes: int = 2000, seed: int = 0) -> Episodes:
@@ -46,15 +47,16 @@ def main() -> int:
     cfg = preset(args.preset)
     ep = synthetic()
     lo, hi = ep.states.min(0), ep.states.max(0)
-    norm = Normalizer({"state": lo, "action": lo[3:], "goal": lo[:3]}, {"state": hi, "action": hi[3:], "goal": hi[:3]})
+    dlo, dhi = delta_range(ep, cfg.action_horizon)
+    norm = Normalizer({"state": lo, "action": lo[3:], "goal": lo[:3], "delta": dlo},
+                      {"state": hi, "action": hi[3:], "goal": hi[:3], "delta": dhi})
     sampler = WindowSampler(ep, cfg.obs_horizon, cfg.action_horizon)
     rng = np.random.default_rng(0)
 
     t = time.perf_counter()
     n = 0
     while time.perf_counter() - t < 2.0:
-        o, a, g, _ = sampler.sample(rng, 256)
-        norm.normalize("state", o), norm.normalize("action", a), norm.normalize("goal", g)
+        make_batch(sampler, norm, rng, 256)  # what one training step consumes, as tensors
         n += 256
     windows_per_s = n / (time.perf_counter() - t)
 
@@ -64,14 +66,10 @@ def main() -> int:
     ddpm = DDPM(cfg.train_steps)
     b = 256
 
+    gen = torch.Generator().manual_seed(0)
+
     def step():
-        o, a, g, _ = sampler.sample(rng, b)
-        x0 = torch.from_numpy(norm.normalize("action", a)).float()
-        noise = torch.randn_like(x0)
-        k = torch.randint(0, ddpm.T, (b,))
-        loss = torch.nn.functional.mse_loss(model(ddpm.add_noise(x0, noise, k), k,
-                                                  torch.from_numpy(norm.normalize("state", o)).float(),
-                                                  torch.from_numpy(norm.normalize("goal", g)).float()), noise)
+        loss = diffusion_loss(model, ddpm, make_batch(sampler, norm, rng, b), gen)
         opt.zero_grad()
         loss.backward()
         opt.step()

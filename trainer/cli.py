@@ -90,21 +90,24 @@ def _eval(argv) -> int:
     p.add_argument("--checkpoint", required=True)
     p.add_argument("--episodes", type=int, default=100)
     p.add_argument("--seed", type=int, default=0)
-    p.add_argument("--time-limit", type=float, default=60.0, help="seconds per episode")
+    p.add_argument("--time-limit", type=float, default=None, help="seconds per episode (default 300)")
     p.add_argument("--json", action="store_true", help="last line: one JSON object of the metrics")
     p.add_argument("--video", default=None, help="MP4 of the first episode")
     args = p.parse_args(argv)
     if args.episodes < 1:
         p.error("--episodes must be at least 1")
+    if args.time_limit is not None and not 0 < args.time_limit <= 3600:
+        p.error("--time-limit must be in (0, 3600] seconds")
     if not Path(args.checkpoint).is_file():
         p.error(f"--checkpoint: no such file {args.checkpoint}")
 
-    from trainer.evaluate import evaluate
+    from trainer.evaluate import TIME_LIMIT, evaluate
     from trainer.policy import load_policy
 
     policy = load_policy(args.checkpoint)
-    res = evaluate(policy, args.episodes, args.seed, args.time_limit)
+    res = evaluate(policy, args.episodes, args.seed, args.time_limit or TIME_LIMIT)
     m = {**res.metrics(), "checkpoint": str(args.checkpoint), "seed": args.seed,
+         "time_limit": args.time_limit or TIME_LIMIT,
          "dataset_version": policy.meta.get("dataset_version")}
     if args.video:
         from factory.render import Recorded, write_video

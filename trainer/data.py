@@ -58,12 +58,16 @@ class Normalizer:
     hi: dict[str, np.ndarray]
 
     @staticmethod
-    def from_manifest(man: dict) -> "Normalizer":
+    def from_manifest(man: dict, delta: tuple[np.ndarray, np.ndarray] | None = None) -> "Normalizer":
+        """State, goal and action ranges from the manifest; `delta` adds the range of action offsets."""
         f = man["fields"]
         pose, q, act = f["data/object_pose"], f["data/robot_q"], f["data/action"]
         lo = {"state": np.array(pose["min"] + q["min"]), "action": np.array(act["min"]), "goal": np.array(pose["min"])}
         hi = {"state": np.array(pose["max"] + q["max"]), "action": np.array(act["max"]), "goal": np.array(pose["max"])}
-        return Normalizer({k: v.astype(np.float32) for k, v in lo.items()}, {k: v.astype(np.float32) for k, v in hi.items()})
+        if delta is not None:
+            lo["delta"], hi["delta"] = delta
+        return Normalizer({k: np.asarray(v, np.float32) for k, v in lo.items()},
+                          {k: np.asarray(v, np.float32) for k, v in hi.items()})
 
     def _scale(self, key):
         span = np.maximum(self.hi[key] - self.lo[key], 1e-4)  # a constant dimension maps to -1
@@ -84,6 +88,24 @@ class Normalizer:
     def from_dict(d: dict) -> "Normalizer":
         return Normalizer({k: np.array(v, np.float32) for k, v in d["lo"].items()},
                           {k: np.array(v, np.float32) for k, v in d["hi"].items()})
+
+
+def delta_range(ep: Episodes, h_a: int) -> tuple[np.ndarray, np.ndarray]:
+    """Per-joint min and max of actions[t+i] - joints[t] over every window and offset i < h_a.
+
+    The policy predicts actions as offsets from the joints it last observed: a command is always
+    close to the current joints, so absolute targets would make the network copy 14 numbers
+    precisely through its conditioning, which it does badly (issue-6 note)."""
+    n_obj = ep.states.shape[1] - ep.actions.shape[1]
+    t = np.concatenate([np.arange(s, e) for s, e in zip(ep.starts, ep.ends)])
+    last = np.concatenate([np.full(e - s, e - 1) for s, e in zip(ep.starts, ep.ends)])
+    q = ep.states[t, n_obj:]
+    lo = np.full(ep.actions.shape[1], np.inf, np.float32)
+    hi = -lo
+    for i in range(h_a):
+        d = ep.actions[np.minimum(t + i, last)] - q
+        lo, hi = np.minimum(lo, d.min(0)), np.maximum(hi, d.max(0))
+    return lo, hi
 
 
 def split_episodes(n: int, val_fraction: float, seed: int) -> tuple[np.ndarray, np.ndarray]:

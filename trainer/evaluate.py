@@ -3,11 +3,14 @@
 Each episode starts with the object uniform in the paper's 0.3 m x 0.6 m test region around the
 goal (yaw 0) and the arms near their park pose; the policy sees the last h_o states and the goal,
 its action chunk is executed step by step (each command tracked for dt, as in data collection),
-then it replans, until the time limit. Success is judged on the final object pose.
+then it replans, until the object meets the success thresholds or the time limit. Success is judged
+on the final object pose.
 """
 
 from __future__ import annotations
 
+import time
+from collections.abc import Callable
 from dataclasses import dataclass
 
 import numpy as np
@@ -16,6 +19,8 @@ import torch
 from trainer.policy import Policy
 
 TEST_BOX = (0.3, 0.6)  # m, side lengths of the evaluation start region (x, y)
+# s per episode: the greedy demos take 190 s (median) to 325 s (max) from the wider training region.
+TIME_LIMIT = 300.0
 
 
 @dataclass(frozen=True)
@@ -53,16 +58,25 @@ def initial_states(task, n: int, seed: int) -> np.ndarray:
     return np.array([start_state(cm, task, rng, box=TEST_BOX) for _ in range(n)])
 
 
-def evaluate(policy: Policy, episodes: int, seed: int, time_limit: float = 60.0, starts=None) -> EvalResult:
-    """Run `episodes` closed-loop episodes of `time_limit` seconds each."""
-    import time as _time
+def chunk_seed(seed: int, chunk: int) -> int:
+    """The sampler seed of the chunk-th policy call of an evaluation (the same local or remote)."""
+    return int(np.random.SeedSequence([seed, chunk]).generate_state(1)[0])
 
+
+ActFn = Callable[[np.ndarray, np.ndarray, int], np.ndarray]  # (obs, goal, seed) -> actions (B, h_a, A)
+
+
+def rollout(act: ActFn, task_name: str, dt: float, h_o: int, h_a: int, episodes: int, seed: int,
+            time_limit: float = TIME_LIMIT, starts=None) -> EvalResult:
+    """Run `episodes` closed-loop episodes; `act` is called once per chunk for every episode still running.
+
+    An episode stops when the object meets the task's success thresholds (the robot is done) or at
+    the time limit; success is judged on its final pose. Both `trainer eval` and the policy client
+    drive this loop, so a local policy and a served one see exactly the same calls."""
     from factory.mujoco_model import build_mujoco_world
     from factory.tasks import get_task
 
-    task = get_task(policy.meta["task"])
-    dt = float(policy.meta.get("dt", task.data_dt))
-    h_o, h_a = policy.cfg.obs_horizon, policy.cfg.action_horizon
+    task = get_task(task_name)
     q0 = initial_states(task, episodes, seed) if starts is None else np.asarray(starts)
     worlds = [build_mujoco_world(task.scene) for _ in range(episodes)]
     n_o = worlds[0].n_obj_q
@@ -70,27 +84,41 @@ def evaluate(policy: Policy, episodes: int, seed: int, time_limit: float = 60.0,
         w.set_plan_state(q)
     states = [[_observe(w, q[2])] for w, q in zip(worlds, q0)]
     prev = [q[n_o:].copy() for q in q0]
-    goal = np.tile(task.goal.astype(np.float32), (episodes, 1))
-    gen = torch.Generator().manual_seed(seed)
+    goal = task.goal.astype(np.float32)
+    running = np.array([not task.is_success(s[0][:3]) for s in states])
     steps = int(round(time_limit / dt))
-    chunk_times = []
-    t = 0
-    while t < steps:
-        obs = np.array([[s[max(0, len(s) - h_o + i)] for i in range(h_o)] for s in states], np.float32)
-        t0 = _time.perf_counter()
-        actions = policy.act(obs, goal, gen)
-        chunk_times.append((_time.perf_counter() - t0) * 1e3)
+    chunk_times, t, chunk = [], 0, 0
+    while t < steps and running.any():
+        live = np.flatnonzero(running)
+        obs = np.array([[states[i][max(0, len(states[i]) - h_o + j)] for j in range(h_o)] for i in live], np.float32)
+        t0 = time.perf_counter()
+        actions = act(obs, np.tile(goal, (len(live), 1)), chunk_seed(seed, chunk))
+        chunk_times.append((time.perf_counter() - t0) * 1e3)
+        chunk += 1
         for k in range(min(h_a, steps - t)):
-            for i, w in enumerate(worlds):
-                cmd = actions[i, k].astype(np.float64)
-                w.track(prev[i], cmd, dt)
+            for j, i in enumerate(live):
+                if not running[i]:
+                    continue
+                cmd = actions[j, k].astype(np.float64)
+                worlds[i].track(prev[i], cmd, dt)
                 prev[i] = cmd
-                states[i].append(_observe(w, states[i][-1][2]))
+                states[i].append(_observe(worlds[i], states[i][-1][2]))
+                running[i] = not task.is_success(states[i][-1][:3])
             t += 1
     final = np.array([s[-1][:3] for s in states])
     errs = np.array([task.pose_errors(p) for p in final])
     success = np.array([task.is_success(p) for p in final])
-    return EvalResult(success, errs[:, 0], errs[:, 1], [np.array(s) for s in states], float(np.mean(chunk_times)))
+    return EvalResult(success, errs[:, 0], errs[:, 1], [np.array(s) for s in states],
+                      float(np.mean(chunk_times)) if chunk_times else 0.0)
+
+
+def evaluate(policy: Policy, episodes: int, seed: int, time_limit: float = TIME_LIMIT, starts=None) -> EvalResult:
+    """Closed-loop episodes of a local policy (all running episodes batched in one network call)."""
+    def act(obs, goal, s):
+        return policy.act(obs, goal, torch.Generator().manual_seed(s))
+
+    return rollout(act, policy.meta["task"], float(policy.meta["dt"]), policy.cfg.obs_horizon,
+                   policy.cfg.action_horizon, episodes, seed, time_limit, starts)
 
 
 def _observe(world, prev_yaw: float) -> np.ndarray:

@@ -48,18 +48,22 @@ class FiLMResBlock(nn.Module):
 
 
 class ConditionEncoder(nn.Module):
-    """Embeds each observed state and the goal with MLPs; the goal token attends to all tokens."""
+    """Embeds each observed state and the goal with MLPs; the goal token attends to all tokens.
+
+    The goal MLP sees the goal and its offset from the current object pose (the first goal_dim
+    entries of the last state, normalised alike): the offset is what the pushing depends on."""
 
     def __init__(self, state_dim: int, goal_dim: int, h_o: int, dim: int, heads: int):
         super().__init__()
+        self.goal_dim = goal_dim
         self.obs = nn.Sequential(nn.Linear(state_dim, dim), nn.Mish(), nn.Linear(dim, dim))
-        self.goal = nn.Sequential(nn.Linear(goal_dim, dim), nn.Mish(), nn.Linear(dim, dim))
+        self.goal = nn.Sequential(nn.Linear(2 * goal_dim, dim), nn.Mish(), nn.Linear(dim, dim))
         self.pos = nn.Parameter(torch.zeros(1, h_o + 1, dim))  # which history slot (or the goal) a token is
         self.attn = nn.MultiheadAttention(dim, heads, batch_first=True)
         self.norm = nn.LayerNorm(dim)
 
     def forward(self, obs: torch.Tensor, goal: torch.Tensor) -> torch.Tensor:
-        g = self.goal(goal).unsqueeze(1)
+        g = self.goal(torch.cat([goal, goal - obs[:, -1, :self.goal_dim]], dim=-1)).unsqueeze(1)
         tokens = torch.cat([self.obs(obs), g], dim=1) + self.pos
         fused, _ = self.attn(tokens[:, -1:], tokens, tokens)
         return self.norm(fused[:, 0] + g[:, 0])

@@ -12,6 +12,8 @@ from trainer.config import TrainConfig
 from trainer.data import Normalizer
 from trainer.model import DDPM, GoalConditionedUnet
 
+CHECKPOINT_FORMAT = 2  # 2: actions are predicted as offsets from the current joints
+
 
 def build_model(cfg: TrainConfig, state_dim: int, action_dim: int) -> GoalConditionedUnet:
     return GoalConditionedUnet(action_dim, state_dim, 3, cfg.obs_horizon, cfg.model)
@@ -41,16 +43,19 @@ class Policy:
         n = self.normalizer
         o = torch.as_tensor(n.normalize("state", np.asarray(obs, np.float32)), dtype=torch.float32)
         g = torch.as_tensor(n.normalize("goal", np.asarray(goal, np.float32)), dtype=torch.float32)
-        x0 = None if init is None else torch.as_tensor(n.normalize("action", np.asarray(init, np.float32)),
+        q = np.asarray(obs, np.float32)[:, -1:, self.state_dim - self.action_dim:]  # actions are offsets from q
+        x0 = None if init is None else torch.as_tensor(n.normalize("delta", np.asarray(init, np.float32) - q),
                                                         dtype=torch.float32)
         shape = (o.shape[0], self.cfg.action_horizon, self.action_dim)
         x = DDPM(self.cfg.train_steps).sample(self.model, shape, o, g, self.cfg.inference_steps, generator, x0)
-        return n.unnormalize("action", x.numpy())
+        return n.unnormalize("delta", x.numpy()) + q
 
 
 def load_policy(path: str | Path) -> Policy:
     """The EMA policy stored in a checkpoint written by the trainer."""
     ck = torch.load(path, map_location="cpu", weights_only=True)  # plain data and tensors only: no pickle code
+    if ck.get("format") != CHECKPOINT_FORMAT:
+        raise ValueError(f"{path}: checkpoint format {ck.get('format')}, this trainer reads format {CHECKPOINT_FORMAT}")
     cfg = TrainConfig.from_dict(ck["config"])
     norm = Normalizer.from_dict(ck["normalizer"])
     model = build_model(cfg, len(norm.lo["state"]), len(norm.lo["action"]))

@@ -15,11 +15,10 @@ import torch
 
 from factory.store import Store
 from trainer.config import TrainConfig
-from trainer.data import Normalizer, WindowSampler, load_version, split_episodes
+from trainer.data import Normalizer, WindowSampler, delta_range, load_version, split_episodes
 from trainer.model import DDPM
-from trainer.policy import build_model
+from trainer.policy import CHECKPOINT_FORMAT, Policy, build_model
 
-CHECKPOINT_FORMAT = 1
 
 
 class EMA:
@@ -55,8 +54,10 @@ class Batch:
 
 
 def make_batch(sampler: WindowSampler, norm: Normalizer, rng: np.random.Generator, size: int, index=None) -> Batch:
+    """Normalised windows; the actions become offsets from the last observed joints."""
     o, a, g, _ = sampler.sample(rng, size, index)
-    return Batch(torch.from_numpy(norm.normalize("state", o)).float(), torch.from_numpy(norm.normalize("action", a)).float(),
+    delta = a - o[:, -1:, o.shape[2] - a.shape[2]:]
+    return Batch(torch.from_numpy(norm.normalize("state", o)).float(), torch.from_numpy(norm.normalize("delta", delta)).float(),
                  torch.from_numpy(norm.normalize("goal", g)).float())
 
 
@@ -73,7 +74,8 @@ class Trainer:
     def __init__(self, store: Store, version: str, cfg: TrainConfig, out: Path, meta: dict):
         self.cfg, self.out = cfg, Path(out)
         episodes, self.manifest, self.manifest_sha = load_version(store, version)
-        self.norm = Normalizer.from_manifest(self.manifest)
+        # Offsets are not in the manifest: their range is computed once from the whole dataset.
+        self.norm = Normalizer.from_manifest(self.manifest, delta_range(episodes, cfg.action_horizon))
         train_ep, val_ep = split_episodes(episodes.num_episodes, cfg.val_fraction, cfg.seed)
         self.train = WindowSampler(episodes.subset(train_ep), cfg.obs_horizon, cfg.action_horizon)
         self.val = WindowSampler(episodes.subset(val_ep), cfg.obs_horizon, cfg.action_horizon) if len(val_ep) else None
@@ -143,6 +145,15 @@ class Trainer:
         idx = rng.integers(0, sampler.num_windows, n)
         return float(diffusion_loss(self.ema.model, self.ddpm, make_batch(sampler, self.norm, rng, n, idx), gen))
 
+    @torch.no_grad()
+    def action_error(self, n: int = 64) -> float:
+        """Mean |sampled - recorded| action (rad) of the EMA policy on fixed held-out windows."""
+        sampler = self.val or self.train
+        rng = np.random.default_rng(54321)
+        o, a, g, _ = sampler.sample(rng, n, rng.integers(0, sampler.num_windows, n))
+        policy = Policy(self.ema.model, self.norm, self.cfg, self.meta)
+        return float(np.abs(policy.act(o, g, torch.Generator().manual_seed(0)) - a).mean())
+
     def run(self, progress=None, log=None) -> Path:
         """Train to the configured epoch count; returns the best checkpoint's path."""
         while self.epoch < self.cfg.epochs:
@@ -153,11 +164,13 @@ class Trainer:
                     progress(self, losses[-1])
             self.epoch += 1
             val = self.validation_loss()
+            act_err = self.action_error()
             rate = self.steps_per_epoch * self.cfg.batch_size / (time.perf_counter() - t0)
             record = {"epoch": self.epoch, "step": self.step, "loss": float(np.mean(losses)), "val_loss": val,
+                      "val_action_error": act_err,
                       "lr": self.opt.param_groups[0]["lr"], "samples_per_s": round(rate, 1)}
-            if val < self.best:
-                self.best = val
+            if act_err < self.best:  # the best checkpoint is the one whose sampled actions are closest
+                self.best = act_err
                 self.save("best.pt")
             self.save("latest.pt")
             if log:
