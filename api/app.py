@@ -7,9 +7,7 @@ through `api.jobs.JobManager`. Dataset statistics come from manifests only.
 from __future__ import annotations
 
 import asyncio
-import ipaddress
 import os
-import secrets
 from contextlib import asynccontextmanager
 from typing import Annotated
 
@@ -19,6 +17,7 @@ from fastapi.sse import EventSourceResponse, ServerSentEvent
 
 from api.db import TERMINAL, JobDB, KeyConflict
 from api.jobs import JobManager
+from factory.net import bearer_ok, is_loopback
 from factory.report import manifest_summary
 from factory.store import Store, StoreError
 from schemas.api import DatasetList, DatasetSummary, DemoTrajectories, Health, Job, JobEvent, JobList
@@ -29,15 +28,6 @@ MAX_BODY = 64 * 1024  # bytes; a job spec is a few hundred
 VersionParam = Annotated[str, PathParam(pattern=r"^v[1-9][0-9]{0,8}$", description="v1, v2, ...")]
 JobIdParam = Annotated[str, PathParam(pattern=r"^job-[0-9a-f]{12}$", max_length=16)]
 KeyHeader = Annotated[str | None, Header(alias="Idempotency-Key", max_length=200, pattern=r"^[\x21-\x7e]+$")]
-
-
-def is_loopback(host: str) -> bool:
-    if host == "localhost":
-        return True
-    try:
-        return ipaddress.ip_address(host).is_loopback
-    except ValueError:
-        return False
 
 
 def _job_out(row: dict) -> Job:
@@ -80,10 +70,7 @@ def create_app(home=None, host: str = "127.0.0.1", token: str | None = None, max
 
     def require_token(authorization: Annotated[str | None, Header()] = None) -> None:
         """Mutating routes need `Authorization: Bearer <token>` when a token is configured."""
-        if token is None:
-            return
-        given = authorization[7:] if authorization and authorization.startswith("Bearer ") else ""
-        if not secrets.compare_digest(given.encode(), token.encode()):
+        if not bearer_ok(authorization, token):
             raise HTTPException(401, "missing or wrong bearer token", headers={"WWW-Authenticate": "Bearer"})
 
     def get_job(request: Request, job_id: str) -> dict:

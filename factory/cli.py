@@ -7,6 +7,8 @@ import json
 import os
 import sys
 
+from factory.cliargs import Parser
+
 # Offscreen rendering on a headless machine: choose EGL before anything imports mujoco.
 os.environ.setdefault("MUJOCO_GL", "egl")
 
@@ -199,20 +201,13 @@ def _cmd_serve(args) -> int:
     return 0
 
 
-class _Parser(argparse.ArgumentParser):
-    """argparse with one-line errors (exit status 2), as the rest of the tools print them."""
-
-    def error(self, message):
-        self.exit(2, f"{self.prog}: error: {message}\n")
-
-
 def build_parser() -> argparse.ArgumentParser:
     from factory.tasks import TASKS
 
     from factory.demo import PLANNERS
 
-    p = _Parser(prog="factory", description="contact-factory: planner-made demonstrations")
-    sub = p.add_subparsers(dest="command", required=True, parser_class=_Parser)
+    p = Parser(prog="factory", description="contact-factory: planner-made demonstrations")
+    sub = p.add_subparsers(dest="command", required=True, parser_class=Parser)
     push = sub.add_parser("push", help="run a scripted push in the planning model and MuJoCo side by side")
     push.add_argument("--task", choices=TASKS, default="iiwa_bimanual")
     push.add_argument("--seed", type=int, default=0)
@@ -254,7 +249,7 @@ def build_parser() -> argparse.ArgumentParser:
     srv.set_defaults(func=_cmd_serve)
 
     ds = sub.add_parser("datasets", help="list, show, verify and compare published dataset versions")
-    ds_sub = ds.add_subparsers(dest="action", required=True, parser_class=_Parser)
+    ds_sub = ds.add_subparsers(dest="action", required=True, parser_class=Parser)
     for name, helptext in (("list", "every published version, one line each"),
                            ("show", "one version's manifest, statistics and entropy summary"),
                            ("verify", "check every file of a version against its sha256"),

@@ -2,22 +2,18 @@
 
 from __future__ import annotations
 
-import argparse
 import json
 import os
 import sys
 from pathlib import Path
 
+from factory.cliargs import Parser
+
 os.environ.setdefault("MUJOCO_GL", "egl")
 
 
-class _Parser(argparse.ArgumentParser):
-    def error(self, message):
-        self.exit(2, f"{self.prog}: error: {message}\n")
-
-
 def _train(argv) -> int:
-    p = _Parser(prog="trainer", description="train a goal-conditioned diffusion policy on a dataset version")
+    p = Parser(prog="trainer", description="train a goal-conditioned diffusion policy on a dataset version")
     p.add_argument("--dataset", required=True, help="dataset version, e.g. v3")
     p.add_argument("--preset", default="paper", help="paper, cpu or tiny")
     p.add_argument("--epochs", type=int, default=None)
@@ -86,11 +82,13 @@ def _train(argv) -> int:
 
 
 def _eval(argv) -> int:
-    p = _Parser(prog="trainer eval", description="closed-loop evaluation of a checkpoint in MuJoCo")
+    p = Parser(prog="trainer eval", description="closed-loop evaluation of a checkpoint in MuJoCo")
     p.add_argument("--checkpoint", required=True)
     p.add_argument("--episodes", type=int, default=100)
     p.add_argument("--seed", type=int, default=0)
     p.add_argument("--time-limit", type=float, default=None, help="seconds per episode (default 300)")
+    p.add_argument("--execute", type=int, default=None, help="actions executed per chunk before replanning (default h_a)")
+    p.add_argument("--warm-start", action="store_true", help="denoise each chunk from the rest of the previous one")
     p.add_argument("--json", action="store_true", help="last line: one JSON object of the metrics")
     p.add_argument("--video", default=None, help="MP4 of the first episode")
     args = p.parse_args(argv)
@@ -101,13 +99,17 @@ def _eval(argv) -> int:
     if not Path(args.checkpoint).is_file():
         p.error(f"--checkpoint: no such file {args.checkpoint}")
 
-    from trainer.evaluate import TIME_LIMIT, evaluate
+    from trainer.evaluate import TIME_LIMIT, RolloutConfig, evaluate, format_metrics
     from trainer.policy import load_policy
 
     policy = load_policy(args.checkpoint)
-    res = evaluate(policy, args.episodes, args.seed, args.time_limit or TIME_LIMIT)
+    if args.execute is not None and not 1 <= args.execute <= policy.cfg.action_horizon:
+        p.error(f"--execute must be in [1, {policy.cfg.action_horizon}] (the checkpoint's h_a)")
+    rc = RolloutConfig(args.time_limit or TIME_LIMIT, args.execute, args.warm_start)
+    res = evaluate(policy, args.episodes, args.seed, rc)
     m = {**res.metrics(), "checkpoint": str(args.checkpoint), "seed": args.seed,
-         "time_limit": args.time_limit or TIME_LIMIT,
+         "time_limit": rc.time_limit, "execute": args.execute or policy.cfg.action_horizon,
+         "warm_start": args.warm_start,
          "dataset_version": policy.meta.get("dataset_version")}
     if args.video:
         from factory.render import Recorded, write_video
@@ -116,14 +118,7 @@ def _eval(argv) -> int:
         s = res.trajectories[0]
         write_video(get_task(policy.meta["task"]), Recorded(s[:, :3], s[:, 3:]), args.video, stride=2)
     if not args.json:
-        def f(a, b):
-            return "-" if a is None else f"{a:.3f} ± {b:.3f}"
-
-        print(f"{m['episodes']} episodes, success rate {m['success_rate']:.1%}")
-        print(f"  all:        position error {f(m['position_error_mean'], m['position_error_std'])} m, "
-              f"orientation error {f(m['orientation_error_mean'], m['orientation_error_std'])} rad")
-        print(f"  successful: position error {f(m['success_position_error_mean'], m['success_position_error_std'])} m, "
-              f"orientation error {f(m['success_orientation_error_mean'], m['success_orientation_error_std'])} rad")
+        print(format_metrics(m))
     print(json.dumps(m))
     return 0
 

@@ -30,6 +30,7 @@ class EvalResult:
     orientation_error: np.ndarray  # (N,) rad
     trajectories: list  # per episode: (T, S) executed states
     chunk_ms: float  # mean inference time of one batched action chunk
+    dt: float = 0.1
 
     def metrics(self) -> dict:
         def ms(x):
@@ -45,7 +46,31 @@ class EvalResult:
                 "orientation_error_mean": om, "orientation_error_std": os_,
                 "success_position_error_mean": spm, "success_position_error_std": sps,
                 "success_orientation_error_mean": som, "success_orientation_error_std": sos,
+                "yaw_sign_changes_mean": float(np.mean([yaw_sign_changes(s, self.dt) for s in self.trajectories])),
+                "duration_s_mean": float(np.mean([(len(s) - 1) * self.dt for s in self.trajectories])),
                 "chunk_ms": round(self.chunk_ms, 2)}
+
+
+def format_metrics(m: dict) -> str:
+    """The paper's table row in words: success rate, errors over all and over successful episodes."""
+    def f(a, b):
+        return "-" if a is None else f"{a:.3f} ± {b:.3f}"
+
+    return "\n".join([
+        f"{m['episodes']} episodes, success rate {m['success_rate']:.1%}",
+        f"  all:        position error {f(m['position_error_mean'], m['position_error_std'])} m, "
+        f"orientation error {f(m['orientation_error_mean'], m['orientation_error_std'])} rad",
+        f"  successful: position error {f(m['success_position_error_mean'], m['success_position_error_std'])} m, "
+        f"orientation error {f(m['success_orientation_error_mean'], m['success_orientation_error_std'])} rad",
+        f"  mean duration {m['duration_s_mean']:.1f} s, yaw-velocity sign changes per episode "
+        f"{m['yaw_sign_changes_mean']:.1f}, {m['chunk_ms']:.0f} ms per batched chunk"])
+
+
+def yaw_sign_changes(states: np.ndarray, dt: float, dead_band: float = 0.05) -> int:
+    """Chattering: how often the object's yaw velocity flips sign (ignoring |w| < dead_band rad/s)."""
+    w = np.diff(states[:, 2]) / dt
+    s = np.sign(w[np.abs(w) >= dead_band])
+    return int(np.count_nonzero(s[1:] != s[:-1]))
 
 
 def initial_states(task, n: int, seed: int) -> np.ndarray:
@@ -63,11 +88,21 @@ def chunk_seed(seed: int, chunk: int) -> int:
     return int(np.random.SeedSequence([seed, chunk]).generate_state(1)[0])
 
 
-ActFn = Callable[[np.ndarray, np.ndarray, int], np.ndarray]  # (obs, goal, seed) -> actions (B, h_a, A)
+# (obs (B, h_o, S), goal (B, 3), seed, init (B, h_a, A) or None) -> actions (B, h_a, A)
+ActFn = Callable[[np.ndarray, np.ndarray, int, "np.ndarray | None"], np.ndarray]
+
+
+@dataclass(frozen=True)
+class RolloutConfig:
+    """How the policy is run: episode time limit, actions executed per chunk, warm start."""
+
+    time_limit: float = TIME_LIMIT  # s
+    execute: int | None = None  # actions executed before replanning (default: the whole chunk, h_a)
+    warm_start: bool = False  # start each chunk's denoising from the unexecuted rest of the previous one
 
 
 def rollout(act: ActFn, task_name: str, dt: float, h_o: int, h_a: int, episodes: int, seed: int,
-            time_limit: float = TIME_LIMIT, starts=None) -> EvalResult:
+            cfg: RolloutConfig = RolloutConfig(), starts=None) -> EvalResult:
     """Run `episodes` closed-loop episodes; `act` is called once per chunk for every episode still running.
 
     An episode stops when the object meets the task's success thresholds (the robot is done) or at
@@ -86,16 +121,24 @@ def rollout(act: ActFn, task_name: str, dt: float, h_o: int, h_a: int, episodes:
     prev = [q[n_o:].copy() for q in q0]
     goal = task.goal.astype(np.float32)
     running = np.array([not task.is_success(s[0][:3]) for s in states])
-    steps = int(round(time_limit / dt))
+    steps = int(round(cfg.time_limit / dt))
+    execute = min(h_a, cfg.execute or h_a)
+    last_chunk: dict[int, np.ndarray] = {}
     chunk_times, t, chunk = [], 0, 0
     while t < steps and running.any():
         live = np.flatnonzero(running)
         obs = np.array([[states[i][max(0, len(states[i]) - h_o + j)] for j in range(h_o)] for i in live], np.float32)
+        init = None
+        if cfg.warm_start and last_chunk:
+            # The unexecuted tail of the previous chunk, held at its last action to fill h_a.
+            init = np.array([np.concatenate([last_chunk[i][execute:], np.repeat(last_chunk[i][-1:], execute, 0)])
+                             for i in live], np.float32)
         t0 = time.perf_counter()
-        actions = act(obs, np.tile(goal, (len(live), 1)), chunk_seed(seed, chunk))
+        actions = act(obs, np.tile(goal, (len(live), 1)), chunk_seed(seed, chunk), init)
         chunk_times.append((time.perf_counter() - t0) * 1e3)
         chunk += 1
-        for k in range(min(h_a, steps - t)):
+        last_chunk = {i: actions[j] for j, i in enumerate(live)}
+        for k in range(min(execute, steps - t)):
             for j, i in enumerate(live):
                 if not running[i]:
                     continue
@@ -109,16 +152,16 @@ def rollout(act: ActFn, task_name: str, dt: float, h_o: int, h_a: int, episodes:
     errs = np.array([task.pose_errors(p) for p in final])
     success = np.array([task.is_success(p) for p in final])
     return EvalResult(success, errs[:, 0], errs[:, 1], [np.array(s) for s in states],
-                      float(np.mean(chunk_times)) if chunk_times else 0.0)
+                      float(np.mean(chunk_times)) if chunk_times else 0.0, dt)
 
 
-def evaluate(policy: Policy, episodes: int, seed: int, time_limit: float = TIME_LIMIT, starts=None) -> EvalResult:
+def evaluate(policy: Policy, episodes: int, seed: int, cfg: RolloutConfig = RolloutConfig(), starts=None) -> EvalResult:
     """Closed-loop episodes of a local policy (all running episodes batched in one network call)."""
-    def act(obs, goal, s):
-        return policy.act(obs, goal, torch.Generator().manual_seed(s))
+    def act(obs, goal, s, init):
+        return policy.act(obs, goal, torch.Generator().manual_seed(s), init)
 
     return rollout(act, policy.meta["task"], float(policy.meta["dt"]), policy.cfg.obs_horizon,
-                   policy.cfg.action_horizon, episodes, seed, time_limit, starts)
+                   policy.cfg.action_horizon, episodes, seed, cfg, starts)
 
 
 def _observe(world, prev_yaw: float) -> np.ndarray:

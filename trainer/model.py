@@ -123,16 +123,22 @@ class DDPM:
         ab = self.alpha_bar.to(x0.device)[k].view(-1, 1, 1)
         return ab.sqrt() * x0 + (1 - ab).sqrt() * noise
 
-    def timesteps(self, steps: int) -> list[int]:
-        """`steps` evenly strided steps from T-1 down to 0."""
-        return [int(round(x)) for x in torch.linspace(self.T - 1, 0, steps).tolist()]
+    def timesteps(self, steps: int, start: int | None = None) -> list[int]:
+        """`steps` evenly strided steps from `start` (default T-1) down to 0."""
+        start = self.T - 1 if start is None else start
+        return [int(round(x)) for x in torch.linspace(start, 0, steps).tolist()]
 
     @torch.no_grad()
     def sample(self, model: nn.Module, shape, obs, goal, steps: int, generator: torch.Generator | None = None,
-               init: torch.Tensor | None = None) -> torch.Tensor:
-        """Denoise from Gaussian noise (or `init` noised to the first step) in `steps` strided steps."""
+               init: torch.Tensor | None = None, strength: float = 0.5) -> torch.Tensor:
+        """Denoise from Gaussian noise in `steps` strided steps; with `init` (a warm start), noise
+        `init` to the fraction `strength` of the schedule and denoise from there in proportionally
+        fewer steps, so the chunk stays in the mode of `init` unless the observation disagrees."""
         ab = self.alpha_bar.to(obs.device)
-        ks = self.timesteps(steps)
+        if init is None:
+            ks = self.timesteps(steps)
+        else:
+            ks = self.timesteps(max(2, int(round(steps * strength))), int(round(strength * (self.T - 1))))
         x = torch.randn(shape, generator=generator, device=obs.device)
         if init is not None:
             x = ab[ks[0]].sqrt() * init + (1 - ab[ks[0]]).sqrt() * x

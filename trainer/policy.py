@@ -13,6 +13,7 @@ from trainer.data import Normalizer
 from trainer.model import DDPM, GoalConditionedUnet
 
 CHECKPOINT_FORMAT = 2  # 2: actions are predicted as offsets from the current joints
+WARM_STRENGTH = 0.5  # a warm start re-noises the previous chunk halfway up the schedule
 
 
 def build_model(cfg: TrainConfig, state_dim: int, action_dim: int) -> GoalConditionedUnet:
@@ -38,8 +39,8 @@ class Policy:
 
     @torch.no_grad()
     def act(self, obs: np.ndarray, goal: np.ndarray, generator: torch.Generator | None = None,
-            init: np.ndarray | None = None) -> np.ndarray:
-        """obs (B, h_o, S), goal (B, 3) -> actions (B, h_a, A); `init` warm-starts the denoising."""
+            init: np.ndarray | None = None, strength: float = WARM_STRENGTH) -> np.ndarray:
+        """obs (B, h_o, S), goal (B, 3) -> actions (B, h_a, A); `init` (B, h_a, A) warm-starts the denoising."""
         n = self.normalizer
         o = torch.as_tensor(n.normalize("state", np.asarray(obs, np.float32)), dtype=torch.float32)
         g = torch.as_tensor(n.normalize("goal", np.asarray(goal, np.float32)), dtype=torch.float32)
@@ -47,7 +48,7 @@ class Policy:
         x0 = None if init is None else torch.as_tensor(n.normalize("delta", np.asarray(init, np.float32) - q),
                                                         dtype=torch.float32)
         shape = (o.shape[0], self.cfg.action_horizon, self.action_dim)
-        x = DDPM(self.cfg.train_steps).sample(self.model, shape, o, g, self.cfg.inference_steps, generator, x0)
+        x = DDPM(self.cfg.train_steps).sample(self.model, shape, o, g, self.cfg.inference_steps, generator, x0, strength)
         return n.unnormalize("delta", x.numpy()) + q
 
 

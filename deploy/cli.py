@@ -1,0 +1,100 @@
+"""`policy-server` and `policy-client`: bad arguments get a one-line message and exit status 2."""
+
+from __future__ import annotations
+
+import json
+import sys
+from pathlib import Path
+
+from factory.cliargs import Parser
+
+
+def server_main(argv=None) -> int:
+    p = Parser(prog="policy-server", description="serve a trained checkpoint over REST and a msgpack WebSocket")
+    p.add_argument("--checkpoint", required=True)
+    p.add_argument("--host", default="127.0.0.1")
+    p.add_argument("--port", type=int, default=8100)
+    p.add_argument("--threads", type=int, default=None, help="torch CPU threads for inference")
+    p.add_argument("--log-level", default="warning")
+    args = p.parse_args(argv)
+    if not 0 < args.port < 65536:
+        p.error("--port must be in 1..65535")
+    if args.threads is not None and args.threads < 1:
+        p.error("--threads must be at least 1")
+    if not Path(args.checkpoint).is_file():
+        p.error(f"--checkpoint: no such file {args.checkpoint}")
+
+    import torch
+    import uvicorn
+
+    from deploy.server import create_app
+
+    if args.threads:
+        torch.set_num_threads(args.threads)
+    try:
+        app = create_app(args.checkpoint, args.host)
+    except (RuntimeError, ValueError, KeyError) as e:
+        p.error(str(e))
+    print(f"policy-server: {args.checkpoint} on http://{args.host}:{args.port} (WebSocket /ws)", flush=True)
+    uvicorn.run(app, host=args.host, port=args.port, log_level=args.log_level, ws_max_size=8 * 1024 * 1024)
+    return 0
+
+
+def client_main(argv=None) -> int:
+    p = Parser(prog="policy-client", description="drive the MuJoCo execution model in closed loop through a policy server")
+    p.add_argument("--sim", required=True, help="task to simulate (must match the served policy)")
+    p.add_argument("--server", default="ws://127.0.0.1:8100", help="ws://host:port or http://host:port")
+    p.add_argument("--transport", choices=("ws", "rest"), default="ws")
+    p.add_argument("--token", default=None, help="bearer token (default $POLICY_SERVER_TOKEN)")
+    p.add_argument("--episodes", type=int, default=100)
+    p.add_argument("--seed", type=int, default=0)
+    p.add_argument("--time-limit", type=float, default=None, help="seconds per episode (default 300)")
+    p.add_argument("--execute", type=int, default=None, help="actions executed per chunk before replanning (default h_a)")
+    p.add_argument("--warm-start", action="store_true", help="denoise each chunk from the rest of the previous one")
+    p.add_argument("--json", action="store_true", help="last line: one JSON object of the metrics")
+    args = p.parse_args(argv)
+    if args.episodes < 1:
+        p.error("--episodes must be at least 1")
+    if args.seed < 0:
+        p.error("--seed must be non-negative")
+    if args.time_limit is not None and not 0 < args.time_limit <= 3600:
+        p.error("--time-limit must be in (0, 3600] seconds")
+
+    import os
+
+    from deploy.client import PolicyServerError, connect
+    from factory.tasks import TASKS
+    from trainer.evaluate import TIME_LIMIT, RolloutConfig, format_metrics, rollout
+
+    if args.sim not in TASKS:
+        p.error(f"--sim: unknown task {args.sim!r}; known tasks: {', '.join(TASKS)}")
+    try:
+        client = connect(args.server, args.token or os.environ.get("POLICY_SERVER_TOKEN"), args.transport)
+    except PolicyServerError as e:
+        p.error(f"--server {args.server}: {e}")
+    except OSError as e:
+        p.error(f"--server {args.server}: cannot connect ({e})")
+    with client:
+        md = client.metadata
+        if md["task"] != args.sim:
+            p.error(f"--sim {args.sim}: the server's policy is for {md['task']}")
+        if args.execute is not None and not 1 <= args.execute <= md["action_horizon"]:
+            p.error(f"--execute must be in [1, {md['action_horizon']}] (the policy's h_a)")
+
+        def act(obs, goal, seed, init):
+            return client.act(obs, goal, seed, init)[0]
+
+        rc = RolloutConfig(args.time_limit or TIME_LIMIT, args.execute, args.warm_start)
+        res = rollout(act, args.sim, md["step_seconds"], md["obs_horizon"], md["action_horizon"],
+                      args.episodes, args.seed, rc)
+    m = {**res.metrics(), "server": args.server, "transport": args.transport, "seed": args.seed,
+         "time_limit": rc.time_limit, "execute": args.execute or md["action_horizon"], "warm_start": args.warm_start,
+         "dataset_version": md["dataset_version"], "checkpoint_sha256": md["checkpoint_sha256"]}
+    if not args.json:
+        print(format_metrics(m))
+    print(json.dumps(m))
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(server_main() if sys.argv[1:2] != ["client"] else client_main(sys.argv[2:]))

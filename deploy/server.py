@@ -1,0 +1,155 @@
+"""The policy server: one checkpoint behind REST and a msgpack WebSocket, for robots and simulators.
+
+Routes: `GET /healthz`, `GET /metadata`, `POST /act` (JSON), `WS /ws` (msgpack frames; the first
+frame the server sends is the metadata, then one reply per request, an error frame
+{"error": {"field", "message"}} for a bad one, and the connection stays open). The model runs in
+a worker thread under a lock, so the event loop keeps answering health checks during inference.
+"""
+
+from __future__ import annotations
+
+import asyncio
+import hashlib
+import os
+import secrets
+import threading
+import time
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Annotated
+
+import numpy as np
+import torch
+from fastapi import Body, Depends, FastAPI, Header, HTTPException, WebSocket, WebSocketDisconnect
+from fastapi.exceptions import RequestValidationError
+
+from deploy.codec import CodecError, packb, unpackb
+from deploy.validation import MAX_BATCH, ActInput, InputError, Spaces, check_request
+from factory.net import bearer_ok, is_loopback
+from schemas.policy import ActRequest, ActResponse, Health, Metadata, Space
+
+TOKEN_ENV = "POLICY_SERVER_TOKEN"
+MAX_FRAME = 4 * 1024 * 1024  # bytes; a batch of 256 observations is about 50 kB
+
+
+def file_sha256(path: Path) -> str:
+    h = hashlib.sha256()
+    with open(path, "rb") as f:
+        for block in iter(lambda: f.read(1 << 20), b""):
+            h.update(block)
+    return h.hexdigest()
+
+
+@dataclass
+class Served:
+    """A loaded policy and what the server says about it."""
+
+    policy: object  # trainer.policy.Policy
+    spaces: Spaces
+    metadata: Metadata
+    lock: threading.Lock
+
+    def infer(self, x: ActInput) -> tuple[np.ndarray, int, float]:
+        """(actions (B, h_a, A), seed used, inference ms) for a validated request."""
+        seed = x.seed if x.seed is not None else secrets.randbelow(2**63)
+        with self.lock:  # one inference at a time: on a few CPU cores parallel calls only slow each other
+            t0 = time.perf_counter()
+            a = self.policy.act(x.obs, x.goal, torch.Generator().manual_seed(seed), x.init)
+            ms = (time.perf_counter() - t0) * 1e3
+        return a.astype(np.float32), seed, ms
+
+
+def load_served(checkpoint: str | Path) -> Served:
+    from factory.tasks import get_task
+    from trainer.policy import load_policy
+
+    path = Path(checkpoint)
+    policy = load_policy(path)
+    cfg, meta = policy.cfg, policy.meta
+    scene = get_task(meta["task"]).scene
+    joints = list(scene.joint_names())[:policy.action_dim]
+    spaces = Spaces(cfg.obs_horizon, policy.state_dim, cfg.action_horizon, policy.action_dim)
+    md = Metadata(
+        task=meta["task"], planner=meta.get("planner", ""),
+        observation=Space(shape=[spaces.h_o, spaces.state_dim], names=["x", "y", "yaw", *joints],
+                          unit="m, m, rad (yaw unwrapped), rad"),
+        goal=Space(shape=[3], names=["x", "y", "yaw"], unit="m, m, rad"),
+        action=Space(shape=[spaces.h_a, spaces.action_dim], names=joints, unit="rad (position commands)"),
+        obs_horizon=spaces.h_o, action_horizon=spaces.h_a, step_seconds=float(meta["dt"]),
+        inference_steps=cfg.inference_steps, max_batch=MAX_BATCH,
+        dataset_version=meta["dataset_version"], manifest_sha256=meta["manifest_sha256"],
+        checkpoint_sha256=file_sha256(path), code_version=meta.get("code_version", {}),
+        training_seed=int(meta["seed"]), preset=cfg.preset)
+    return Served(policy, spaces, md, threading.Lock())
+
+
+def create_app(checkpoint: str | Path, host: str = "127.0.0.1", token: str | None = None) -> FastAPI:
+    """The app for one checkpoint; refuses to build without a token when it will listen beyond loopback."""
+    token = token or os.environ.get(TOKEN_ENV) or None
+    if not is_loopback(host) and not token:
+        raise RuntimeError(f"binding to {host} needs a bearer token: set {TOKEN_ENV}")
+    served = load_served(checkpoint)
+    app = FastAPI(title="contact-factory policy server", version="1")
+    app.state.served = served
+
+    def require_token(authorization: Annotated[str | None, Header()] = None) -> None:
+        if not bearer_ok(authorization, token):
+            raise HTTPException(401, "missing or wrong bearer token", headers={"WWW-Authenticate": "Bearer"})
+
+    @app.get("/healthz", response_model=Health)
+    def healthz():
+        return Health(status="ok", checkpoint_sha256=served.metadata.checkpoint_sha256)
+
+    @app.get("/metadata", response_model=Metadata, dependencies=[Depends(require_token)])
+    def metadata():
+        return served.metadata
+
+    @app.post("/act", response_model=ActResponse, dependencies=[Depends(require_token)],
+              responses={401: {"description": "bearer token required"}})
+    async def act(req: Annotated[ActRequest, Body()]):
+        try:
+            x = check_request(req.model_dump(exclude_none=True), served.spaces)
+        except InputError as e:
+            raise RequestValidationError([{"loc": ("body", e.field), "msg": e.message, "type": "value_error",
+                                           "input": None}]) from None
+        actions, seed, ms = await asyncio.to_thread(served.infer, x)
+        out = actions if x.batched else actions[0]
+        return ActResponse(actions=out.tolist(), seed=seed, inference_ms=round(ms, 3),
+                           step_seconds=served.metadata.step_seconds)
+
+    @app.websocket("/ws")
+    async def ws(websocket: WebSocket):
+        if not bearer_ok(websocket.headers.get("authorization"), token):
+            await websocket.close(code=1008, reason="missing or wrong bearer token")
+            return
+        await websocket.accept()
+        await websocket.send_bytes(packb({"metadata": served.metadata.model_dump()}))
+        try:
+            while True:
+                msg = await websocket.receive()
+                if msg["type"] == "websocket.disconnect":
+                    return
+                data = msg.get("bytes")
+                if data is None:
+                    await websocket.send_bytes(packb({"error": {"field": "frame", "message": "send binary msgpack frames"}}))
+                    continue
+                if len(data) > MAX_FRAME:
+                    await websocket.send_bytes(packb({"error": {"field": "frame", "message": f"frame over {MAX_FRAME} bytes"}}))
+                    continue
+                try:
+                    x = check_request(unpackb(data), served.spaces)
+                except CodecError as e:
+                    await websocket.send_bytes(packb({"error": {"field": "frame", "message": str(e)}}))
+                    continue
+                except InputError as e:
+                    await websocket.send_bytes(packb({"error": {"field": e.field, "message": e.message}}))
+                    continue
+                t0 = time.perf_counter()
+                actions, seed, ms = await asyncio.to_thread(served.infer, x)
+                await websocket.send_bytes(packb({
+                    "actions": actions if x.batched else actions[0], "seed": seed, "inference_ms": ms,
+                    "server_ms": (time.perf_counter() - t0) * 1e3, "step_seconds": served.metadata.step_seconds}))
+        except WebSocketDisconnect:
+            return
+
+    return app

@@ -1,0 +1,60 @@
+"""Policy server I/O: metadata, the JSON action request and response (what `/docs` shows)."""
+
+from __future__ import annotations
+
+from typing import Any
+
+from pydantic import BaseModel, ConfigDict, Field
+
+
+class Space(BaseModel):
+    """Shape and meaning of one array; a leading batch axis is optional in requests."""
+
+    shape: list[int]
+    dtype: str = "float32"
+    names: list[str] = []
+    unit: str = ""
+
+
+class Metadata(BaseModel):
+    """What a client needs to drive the policy, and what it was trained from."""
+
+    task: str
+    planner: str
+    observation: Space  # (h_o, state_dim): the last h_o states, oldest first
+    goal: Space  # (3,): object pose x, y, yaw
+    action: Space  # (h_a, action_dim): joint position commands, one per step
+    obs_horizon: int
+    action_horizon: int
+    step_seconds: float
+    inference_steps: int
+    max_batch: int
+    dataset_version: str
+    manifest_sha256: str
+    checkpoint_sha256: str
+    code_version: dict  # {"git_commit", "dirty"} of the trainer that wrote the checkpoint
+    training_seed: int
+    preset: str
+
+
+class ActRequest(BaseModel):
+    """An observation history and a goal, single (h_o, S) and (3,) or batched (B, h_o, S) and (B, 3)."""
+
+    model_config = ConfigDict(extra="forbid")
+    obs: list[Any] = Field(description="(h_o, state_dim) or (B, h_o, state_dim) numbers, oldest state first")
+    goal: list[Any] = Field(description="(3,) or (B, 3): target object pose x [m], y [m], yaw [rad]")
+    seed: int | None = Field(None, ge=0, lt=2**63, description="sampler seed; random (and returned) when absent")
+    init: list[Any] | None = Field(None, description="warm start: (h_a, action_dim) or (B, h_a, action_dim) actions "
+                                                     "to start the denoising from, e.g. the rest of the last chunk")
+
+
+class ActResponse(BaseModel):
+    actions: list[Any] = Field(description="(h_a, action_dim) or (B, h_a, action_dim) joint commands [rad]")
+    seed: int
+    inference_ms: float
+    step_seconds: float
+
+
+class Health(BaseModel):
+    status: str
+    checkpoint_sha256: str
