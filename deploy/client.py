@@ -32,8 +32,9 @@ class PolicyClient:
 
         url = url.rstrip("/")
         url = ("ws" + url[4:] if url.startswith("http") else url) + ("" if url.endswith("/ws") else "/ws")
+        # Frames are raw float buffers: compression would only cost time.
         self._ws = connect(url, additional_headers=_headers(token), max_size=None, open_timeout=timeout,
-                           compression=None)  # frames are raw float buffers: compression only costs time
+                           compression=None).__enter__()  # the connection object; closed in close()
         self._timeout = timeout
         self.metadata = unpackb(self._ws.recv(timeout=timeout))["metadata"]
 

@@ -68,3 +68,14 @@ def tiny_dataset(ray_info, tmp_path_factory):
     store = Store(tmp_path_factory.mktemp("tinyds"))
     res = run_job(JobSpec(num_demos=2, seed=3, shard_size=1, workers=2), store.home)
     return store, res.version
+
+
+@pytest.fixture(scope="session")
+def tiny_checkpoint(tiny_dataset, tmp_path_factory):
+    """best.pt of a tiny-preset run on the tiny dataset (seconds to train)."""
+    from trainer.config import preset
+    from trainer.train import Trainer
+
+    store, version = tiny_dataset
+    tr = Trainer(store, version, preset("tiny", seed=2), tmp_path_factory.mktemp("tinyck"), {"code_version": {"git_commit": "test"}})
+    return tr.run()

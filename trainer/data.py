@@ -52,7 +52,8 @@ def load_version(store: Store, version: str) -> tuple[Episodes, dict, str]:
 
 @dataclass(frozen=True)
 class Normalizer:
-    """Per-dimension affine map of each key to [-1, 1] from the dataset's min and max."""
+    """Per-dimension affine map of each key to [-1, 1] from the dataset's min and max (for "delta",
+    per offset and joint, shape (h_a, n_robot))."""
 
     lo: dict[str, np.ndarray]
     hi: dict[str, np.ndarray]
@@ -91,20 +92,22 @@ class Normalizer:
 
 
 def delta_range(ep: Episodes, h_a: int) -> tuple[np.ndarray, np.ndarray]:
-    """Per-joint min and max of actions[t+i] - joints[t] over every window and offset i < h_a.
+    """Min and max (h_a, n_robot) of actions[t+i] - joints[t] per offset i < h_a and joint, over every window.
 
     The policy predicts actions as offsets from the joints it last observed: a command is always
     close to the current joints, so absolute targets would make the network copy 14 numbers
-    precisely through its conditioning, which it does badly (issue-6 note)."""
+    precisely through its conditioning, which it does badly. The range is per offset because the
+    spread grows from hundredths of a radian at the next step to radians 6 s ahead; one range for
+    all offsets would leave the next steps, the ones executed first, below the model's precision."""
     n_obj = ep.states.shape[1] - ep.actions.shape[1]
     t = np.concatenate([np.arange(s, e) for s, e in zip(ep.starts, ep.ends)])
     last = np.concatenate([np.full(e - s, e - 1) for s, e in zip(ep.starts, ep.ends)])
     q = ep.states[t, n_obj:]
-    lo = np.full(ep.actions.shape[1], np.inf, np.float32)
-    hi = -lo
+    lo = np.empty((h_a, ep.actions.shape[1]), np.float32)
+    hi = np.empty_like(lo)
     for i in range(h_a):
         d = ep.actions[np.minimum(t + i, last)] - q
-        lo, hi = np.minimum(lo, d.min(0)), np.maximum(hi, d.max(0))
+        lo[i], hi[i] = d.min(0), d.max(0)
     return lo, hi
 
 

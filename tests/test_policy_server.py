@@ -1,0 +1,224 @@
+"""The policy server on loopback with a tiny checkpoint: metadata, chunks, bad input, tokens, and
+closed-loop metrics through the client equal to `trainer eval`'s."""
+
+import json
+import os
+import socket
+import subprocess
+import sys
+import time
+
+import httpx
+import numpy as np
+import pytest
+import torch
+
+from deploy.client import PolicyServerError, connect
+from deploy.codec import packb, unpackb
+from deploy.server import file_sha256
+from trainer.policy import load_policy
+
+ENV = {**os.environ, "OMP_NUM_THREADS": "1"}  # the same single-thread arithmetic in every process
+
+
+def free_port() -> int:
+    with socket.socket() as s:
+        s.bind(("127.0.0.1", 0))
+        return s.getsockname()[1]
+
+
+@pytest.fixture(scope="module")
+def server(tiny_checkpoint):
+    port = free_port()
+    proc = subprocess.Popen([sys.executable, "-m", "deploy.cli", "--checkpoint", str(tiny_checkpoint),
+                             "--port", str(port), "--threads", "1"], env=ENV,
+                            stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True)
+    url = f"http://127.0.0.1:{port}"
+    deadline = time.time() + 120
+    while time.time() < deadline:
+        if proc.poll() is not None:
+            raise RuntimeError(f"policy-server exited: {proc.stdout.read()}")
+        try:
+            if httpx.get(url + "/healthz", timeout=2).status_code == 200:
+                break
+        except httpx.TransportError:
+            time.sleep(0.5)
+    else:
+        proc.kill()
+        raise RuntimeError("policy-server did not start")
+    yield url
+    proc.terminate()
+    proc.wait(30)
+
+
+def obs_goal(batch=None):
+    rng = np.random.default_rng(0)
+    shape = (3, 9) if batch is None else (batch, 3, 9)
+    obs = (rng.normal(0, 0.3, shape) + np.r_[0.65, 0, 0, [0] * 6]).astype(np.float32)
+    goal = np.array([0.65, 0.0, np.pi], np.float32)
+    return obs, goal if batch is None else np.tile(goal, (batch, 1))
+
+
+def test_metadata_matches_the_checkpoint(server, tiny_checkpoint):
+    ck = torch.load(tiny_checkpoint, weights_only=True)
+    md = httpx.get(server + "/metadata").json()
+    assert md["checkpoint_sha256"] == file_sha256(tiny_checkpoint)
+    assert md["dataset_version"] == ck["meta"]["dataset_version"]
+    assert md["manifest_sha256"] == ck["meta"]["manifest_sha256"]
+    assert md["code_version"] == ck["meta"]["code_version"] and md["training_seed"] == 2
+    assert (md["obs_horizon"], md["action_horizon"]) == (ck["config"]["obs_horizon"], ck["config"]["action_horizon"])
+    assert md["observation"]["shape"] == [3, 9] and md["action"]["shape"] == [60, 6] and md["goal"]["shape"] == [3]
+    assert md["step_seconds"] == ck["meta"]["dt"] and md["task"] == "iiwa_bimanual"
+    with connect(server, transport="ws") as c:  # the WebSocket sends the same metadata on connect
+        assert c.metadata == md
+
+
+def test_chunks_have_the_right_shape_and_are_deterministic(server, tiny_checkpoint):
+    obs, goal = obs_goal()
+    with connect(server, transport="ws") as ws, connect(server, transport="rest") as rest:
+        a, info = ws.act(obs, goal, seed=7)
+        assert a.shape == (60, 6) and a.dtype == np.float32 and info["seed"] == 7 and info["inference_ms"] > 0
+        assert np.array_equal(ws.act(obs, goal, seed=7)[0], a)
+        assert np.array_equal(rest.act(obs, goal, seed=7)[0], a)  # REST and WebSocket agree
+        assert not np.array_equal(ws.act(obs, goal, seed=8)[0], a)
+        b, _ = ws.act(*obs_goal(4), seed=7)
+        assert b.shape == (4, 60, 6)
+        _, info = ws.act(obs, goal)  # no seed: the server draws one and says which
+        assert np.array_equal(ws.act(obs, goal, seed=info["seed"])[0], ws.act(obs, goal, seed=info["seed"])[0])
+        # The served chunk is the local policy's, bit for bit.
+        torch.set_num_threads(1)
+        local = load_policy(tiny_checkpoint).act(obs[None], goal[None], torch.Generator().manual_seed(7))[0]
+        assert np.array_equal(local, a)
+        # Warm start: the server denoises from the given chunk, as the local policy does.
+        w, _ = ws.act(obs, goal, seed=7, init=a)
+        assert np.array_equal(w, load_policy(tiny_checkpoint).act(obs[None], goal[None], torch.Generator().manual_seed(7),
+                                                                   a[None])[0])
+        assert not np.array_equal(w, a)
+
+
+GOOD = {"obs": [[0.6] + [0.0] * 8] * 3, "goal": [0.65, 0.0, 3.14]}
+BAD_JSON = [
+    ({"goal": GOOD["goal"]}, "obs"),
+    ({"obs": GOOD["obs"]}, "goal"),
+    ({**GOOD, "obs": [[0.0] * 9] * 2}, "obs"),  # h_o wrong
+    ({**GOOD, "obs": [[0.0] * 8] * 3}, "obs"),  # state dimension wrong
+    ({**GOOD, "obs": [[0.0] * 9, [0.0] * 9, [0.0] * 8]}, "obs"),  # ragged
+    ({**GOOD, "obs": [["a"] * 9] * 3}, "obs"),  # wrong type
+    ({**GOOD, "obs": [[True] * 9] * 3}, "obs"),
+    ({**GOOD, "goal": [0.65, 0.0]}, "goal"),
+    ({**GOOD, "goal": [[0.65, 0.0, 3.14]] * 2}, "goal"),  # batched goal, single obs
+    ({**GOOD, "obs": [[[0.0] * 9] * 3] * 300, "goal": [[0.0] * 3] * 300}, "obs"),  # batch too large
+    ({**GOOD, "seed": -1}, "seed"),
+    ({**GOOD, "seed": "x"}, "seed"),
+    ({**GOOD, "init": [[0.0] * 6] * 59}, "init"),
+    ({**GOOD, "extra": 1}, "extra"),
+]
+
+
+@pytest.mark.parametrize("body,field", BAD_JSON)
+def test_bad_json_gets_422_naming_the_field(server, body, field):
+    r = httpx.post(server + "/act", json=body)
+    assert r.status_code == 422, r.text
+    assert r.json()["detail"][0]["loc"][-1] == field
+
+
+def test_nan_inf_and_malformed_bodies(server):
+    for bad in (b"NaN", b"Infinity", b"-Infinity", b"1e999"):
+        obs = "[[" + ",".join([bad.decode()] + ["0"] * 8) + "]" + ",[0,0,0,0,0,0,0,0,0]" * 2 + "]"
+        r = httpx.post(server + "/act", content=f'{{"obs": {obs}, "goal": [0,0,0]}}',
+                       headers={"content-type": "application/json"})
+        assert r.status_code == 422 and r.json()["detail"][0]["loc"][-1] == "obs", r.text
+    r = httpx.post(server + "/act", content=b"{not json", headers={"content-type": "application/json"})
+    assert r.status_code == 422
+    assert httpx.post(server + "/act", json=GOOD).status_code == 200  # still serving
+
+
+def test_bad_websocket_frames_get_error_frames_and_the_connection_stays(server):
+    obs, goal = obs_goal()
+    bad = [
+        ({"obs": obs[:2], "goal": goal}, "obs"),
+        ({"obs": np.where(np.eye(3, 9) > 0, np.nan, obs), "goal": goal}, "obs"),
+        ({"obs": np.full((3, 9), np.inf, np.float32), "goal": goal}, "obs"),
+        ({"obs": obs.astype(np.int32), "goal": goal}, "obs"),
+        ({"obs": obs}, "goal"),
+        ({"obs": obs, "goal": goal.astype(np.float16)[:2]}, "goal"),
+        ({"obs": obs, "goal": goal, "init": np.zeros((60, 5), np.float32)}, "init"),
+        ({"obs": obs, "goal": goal, "seed": 2**64 - 1}, "seed"),
+        ([1, 2, 3], "body"),
+    ]
+    with connect(server, transport="ws") as c:
+        for req, field in bad:
+            c._ws.send(packb(req))
+            reply = unpackb(c._ws.recv(timeout=30))
+            assert reply["error"]["field"] == field, (req, reply)
+        for raw in (b"\xc1garbage", packb({"obs": {"__ndarray__": True, "dtype": "<f4", "shape": [3, 9], "data": b"xx"}}),
+                    packb({"obs": {"__ndarray__": True, "dtype": "|O", "shape": [1], "data": b"x" * 8}})):
+            c._ws.send(raw)
+            assert unpackb(c._ws.recv(timeout=30))["error"]["field"] == "frame"
+        c._ws.send("text, not binary")
+        assert unpackb(c._ws.recv(timeout=30))["error"]["field"] == "frame"
+        with pytest.raises(PolicyServerError, match="obs"):
+            c.act(obs[:1], goal)
+        assert c.act(obs, goal, seed=1)[0].shape == (60, 6)  # same connection, still serving
+
+
+def test_token_required_beyond_loopback(tiny_checkpoint, monkeypatch):
+    from fastapi.testclient import TestClient
+
+    from deploy.server import create_app
+
+    monkeypatch.delenv("POLICY_SERVER_TOKEN", raising=False)
+    with pytest.raises(RuntimeError, match="token"):
+        create_app(tiny_checkpoint, host="0.0.0.0")
+    app = create_app(tiny_checkpoint, host="0.0.0.0", token="s3cret")
+    with TestClient(app) as tc:
+        assert tc.get("/healthz").status_code == 200
+        assert tc.get("/metadata").status_code == 401
+        assert tc.post("/act", json=GOOD).status_code == 401
+        assert tc.post("/act", json=GOOD, headers={"Authorization": "Bearer wrong"}).status_code == 401
+        assert tc.post("/act", json=GOOD, headers={"Authorization": "Bearer s3cret"}).status_code == 200
+        from starlette.websockets import WebSocketDisconnect
+
+        with pytest.raises(WebSocketDisconnect):
+            with tc.websocket_connect("/ws") as ws:
+                ws.receive_bytes()
+        with tc.websocket_connect("/ws", headers={"Authorization": "Bearer s3cret"}) as ws:
+            assert "metadata" in unpackb(ws.receive_bytes())
+
+
+def run_cli(*args):
+    return subprocess.run([sys.executable, "-c", "import sys; from deploy.cli import client_main; sys.exit(client_main())",
+                           *args], capture_output=True, text=True, env=ENV, timeout=600)
+
+
+def test_client_closed_loop_metrics_equal_trainer_eval(server, tiny_checkpoint):
+    common = ["--episodes", "3", "--seed", "5", "--time-limit", "12", "--json"]
+    ev = subprocess.run([sys.executable, "-m", "trainer.cli", "eval", "--checkpoint", str(tiny_checkpoint), *common],
+                        capture_output=True, text=True, env=ENV, timeout=600)
+    assert ev.returncode == 0, ev.stderr
+    cl = run_cli("--sim", "iiwa_bimanual", "--server", server.replace("http", "ws"), *common)
+    assert cl.returncode == 0, cl.stderr
+    m_ev, m_cl = json.loads(ev.stdout.splitlines()[-1]), json.loads(cl.stdout.splitlines()[-1])
+    keys = ["episodes", "success_rate", "position_error_mean", "position_error_std", "orientation_error_mean",
+            "orientation_error_std", "yaw_sign_changes_mean", "duration_s_mean"]
+    assert {k: m_cl[k] for k in keys} == {k: m_ev[k] for k in keys}
+    assert m_cl["episodes"] == 3 and np.isfinite(m_cl["position_error_mean"])
+    # REST gives the same episodes, with a warm start too (the two paths share one rollout loop).
+    warm = ["--execute", "30", "--warm-start"]
+    ev_w = subprocess.run([sys.executable, "-m", "trainer.cli", "eval", "--checkpoint", str(tiny_checkpoint), *common, *warm],
+                          capture_output=True, text=True, env=ENV, timeout=600)
+    cl_w = run_cli("--sim", "iiwa_bimanual", "--server", server, "--transport", "rest", *common, *warm)
+    assert ev_w.returncode == 0 and cl_w.returncode == 0, (ev_w.stderr, cl_w.stderr)
+    m_ev, m_cl = json.loads(ev_w.stdout.splitlines()[-1]), json.loads(cl_w.stdout.splitlines()[-1])
+    assert {k: m_cl[k] for k in keys} == {k: m_ev[k] for k in keys}
+
+
+def test_client_bad_arguments_exit_2(server):
+    r = run_cli("--sim", "allegro_hand", "--server", server, "--episodes", "1")
+    assert r.returncode == 2 and "--sim" in r.stderr
+    r = run_cli("--sim", "iiwa_bimanual", "--server", "ws://127.0.0.1:1", "--episodes", "1")
+    assert r.returncode == 2 and "cannot connect" in r.stderr
+    r = run_cli("--sim", "iiwa_bimanual", "--server", server, "--episodes", "0")
+    assert r.returncode == 2 and "--episodes" in r.stderr
+    r = run_cli("--sim", "iiwa_bimanual", "--server", server, "--execute", "61")
+    assert r.returncode == 2 and "--execute" in r.stderr
