@@ -22,7 +22,7 @@ def episodes(tiny_dataset):
 
 def test_goals_are_future_states_of_the_same_episode(episodes):
     ep, _, _ = episodes
-    s = WindowSampler(ep, 3, 60)
+    s = WindowSampler(ep, 3, 60)  # chunk goals only, as the paper relabels
     rng = np.random.default_rng(0)
     obs, act, goal, t = s.sample(rng, 2000)
     e = np.searchsorted(ep.ends, t, side="right")
@@ -32,6 +32,23 @@ def test_goals_are_future_states_of_the_same_episode(episodes):
         future = ep.states[min(t[i] + 61, b - 1):b, :3]  # after the action window, same episode
         assert any(np.array_equal(goal[i], f) for f in future), i
         assert np.array_equal(obs[i, -1], ep.states[t[i]]) and np.array_equal(act[i, 0], ep.actions[t[i]])
+
+
+def test_demo_goals_are_future_states_of_the_same_demo(episodes):
+    ep, _, _ = episodes
+    demo_of = np.searchsorted(np.unique(ep.demo_last), ep.demo_last)  # demo index per episode
+    assert len(set(demo_of)) == 2 and ep.demo_last[-1] == ep.ends[-1] - 1
+    s = WindowSampler(ep, 3, 60, demo_goal_fraction=1.0)
+    obs, act, goal, t = s.sample(np.random.default_rng(0), 2000)
+    e = np.searchsorted(ep.ends, t, side="right")
+    beyond_chunk = 0
+    for i in range(len(t)):
+        first = ep.starts[demo_of == demo_of[e[i]]].min()
+        assert first <= t[i] and np.array_equal(obs[i, -1], ep.states[t[i]])  # observations stay in the chunk
+        future = ep.states[min(t[i] + 61, ep.demo_last[e[i]]):ep.demo_last[e[i]] + 1, :3]
+        assert any(np.array_equal(goal[i], f) for f in future), i
+        beyond_chunk += not any(np.array_equal(goal[i], f) for f in ep.states[t[i]:ep.ends[e[i]], :3])
+    assert beyond_chunk > 1000  # most demo goals lie in later chunks
 
 
 def test_windows_at_episode_edges_repeat_the_edge_frame(episodes):

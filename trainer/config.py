@@ -36,6 +36,7 @@ class TrainConfig:
     ema_max_decay: float = 0.9999
     windows_per_epoch: int | None = None  # default: one window per dataset step
     val_fraction: float = 0.05  # episodes held out for the best-checkpoint choice
+    demo_goal_fraction: float = 0.5  # windows whose goal comes from the rest of the demo, not the chunk
     seed: int = 0
 
     def to_dict(self) -> dict:

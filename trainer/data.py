@@ -27,6 +27,7 @@ class Episodes:
     actions: np.ndarray  # (T, n_robot) float32
     starts: np.ndarray  # (E,) int64
     ends: np.ndarray  # (E,) int64
+    demo_last: np.ndarray | None = None  # (E,) last step of the episode's demo (its chunks are contiguous)
 
     @property
     def num_episodes(self) -> int:
@@ -34,7 +35,8 @@ class Episodes:
 
     def subset(self, episodes: np.ndarray) -> "Episodes":
         """The given episodes only (arrays shared, index ranges kept)."""
-        return Episodes(self.states, self.actions, self.starts[episodes], self.ends[episodes])
+        return Episodes(self.states, self.actions, self.starts[episodes], self.ends[episodes],
+                        None if self.demo_last is None else self.demo_last[episodes])
 
 
 def load_version(store: Store, version: str) -> tuple[Episodes, dict, str]:
@@ -46,8 +48,11 @@ def load_version(store: Store, version: str) -> tuple[Episodes, dict, str]:
     states = np.concatenate([g["data/object_pose"][:], g["data/robot_q"][:]], axis=1).astype(np.float32)
     ends = g["meta/episode_ends"][:].astype(np.int64)
     starts = np.concatenate([[0], ends[:-1]]).astype(np.int64)
-    return Episodes(states, g["data/action"][:].astype(np.float32), starts, ends), store.manifest(version), \
-        store.manifest_sha256(version)
+    demo = g["meta/episode_demo"][:]
+    last_of_demo = {d: e - 1 for d, e in zip(demo, ends)}  # chunks of a demo are stored in order
+    demo_last = np.array([last_of_demo[d] for d in demo], np.int64)
+    return Episodes(states, g["data/action"][:].astype(np.float32), starts, ends, demo_last), \
+        store.manifest(version), store.manifest_sha256(version)
 
 
 @dataclass(frozen=True)
@@ -120,10 +125,18 @@ def split_episodes(n: int, val_fraction: float, seed: int) -> tuple[np.ndarray, 
 
 
 class WindowSampler:
-    """Draws relabelled windows (obs history, action sequence, goal) with numpy indexing only."""
+    """Draws relabelled windows (obs history, action sequence, goal) with numpy indexing only.
 
-    def __init__(self, episodes: Episodes, h_o: int, h_a: int):
+    With probability `demo_goal_fraction` a window's goal is drawn from the rest of its whole demo
+    instead of its chunk (observations and actions never leave the chunk). Within a chunk the
+    object moves little (95 % of chunk goals are within 0.23 rad and 3.5 cm of the current pose in
+    the greedy data), while the task's goal is up to pi rad and 0.35 m away: a policy that only
+    saw chunk goals never saw a goal like the one it is asked to reach."""
+
+    def __init__(self, episodes: Episodes, h_o: int, h_a: int, demo_goal_fraction: float = 0.0):
         self.ep, self.h_o, self.h_a = episodes, h_o, h_a
+        self.demo_goal_fraction = demo_goal_fraction
+        self._demo_last = episodes.ends - 1 if episodes.demo_last is None else episodes.demo_last
         lengths = episodes.ends - episodes.starts
         self._cum = np.cumsum(lengths)  # windows start at every step of every episode
         self.num_windows = int(self._cum[-1]) if len(lengths) else 0
@@ -137,7 +150,9 @@ class WindowSampler:
         last = end - 1
         obs_i = np.clip(t[:, None] - (self.h_o - 1) + np.arange(self.h_o), s[:, None], last[:, None])
         act_i = np.clip(t[:, None] + np.arange(self.h_a), s[:, None], last[:, None])
-        rest = np.maximum(last - (t + self.h_a), 1)
+        demo = rng.random(len(t)) < self.demo_goal_fraction
+        last_g = np.where(demo, self._demo_last[e], last)
+        rest = np.maximum(last_g - (t + self.h_a), 1)
         h_g = 1 + (rng.random(len(t)) * rest).astype(np.int64)  # uniform in [1, rest]
-        goal_i = np.minimum(t + self.h_a + h_g, last)
+        goal_i = np.minimum(t + self.h_a + h_g, last_g)
         return self.ep.states[obs_i], self.ep.actions[act_i], self.ep.states[goal_i, :3], t

@@ -77,8 +77,9 @@ class Trainer:
         # Offsets are not in the manifest: their range is computed once from the whole dataset.
         self.norm = Normalizer.from_manifest(self.manifest, delta_range(episodes, cfg.action_horizon))
         train_ep, val_ep = split_episodes(episodes.num_episodes, cfg.val_fraction, cfg.seed)
-        self.train = WindowSampler(episodes.subset(train_ep), cfg.obs_horizon, cfg.action_horizon)
-        self.val = WindowSampler(episodes.subset(val_ep), cfg.obs_horizon, cfg.action_horizon) if len(val_ep) else None
+        self.train = WindowSampler(episodes.subset(train_ep), cfg.obs_horizon, cfg.action_horizon, cfg.demo_goal_fraction)
+        self.val = WindowSampler(episodes.subset(val_ep), cfg.obs_horizon, cfg.action_horizon,
+                                 cfg.demo_goal_fraction) if len(val_ep) else None
         torch.manual_seed(cfg.seed)
         self.model = build_model(cfg, episodes.states.shape[1], episodes.actions.shape[1])
         self.ema = EMA(self.model, cfg.ema_power, cfg.ema_max_decay)
