@@ -51,10 +51,12 @@ class TrainConfig:
 
 PRESETS = {
     "paper": TrainConfig(),
-    # What this 2-core CPU machine can train in about 40 minutes: a U-Net 1/4 as wide (4.3 M
-    # parameters instead of 65 M), 2,340 steps instead of 50 epochs, so a 3x learning rate.
-    "cpu": TrainConfig(preset="cpu", model=ModelConfig(down_dims=(64, 128, 256), step_embed_dim=64, cond_dim=64),
-                       batch_size=256, epochs=30, lr=3e-4, warmup_steps=200, windows_per_epoch=20_000),
+    # What this 2-core CPU machine can train in under an hour: a U-Net 1/8 as wide (1.25 M
+    # parameters instead of 65 M) trained for many small steps (18,750 at batch 64) instead of
+    # 50 epochs at batch 256. At this budget steps matter more than width: the 4.3 M model
+    # (64/128/256) managed 1 step/s and its closed loop failed after 1,000 steps (issue-6 note).
+    "cpu": TrainConfig(preset="cpu", model=ModelConfig(down_dims=(32, 64, 128), step_embed_dim=64, cond_dim=64),
+                       batch_size=64, epochs=60, lr=3e-4, warmup_steps=500, windows_per_epoch=20_000),
     "tiny": TrainConfig(preset="tiny", model=ModelConfig(down_dims=(16, 32), kernel_size=3, n_groups=4,
                                                          step_embed_dim=16, cond_dim=16, attn_heads=2),
                         batch_size=32, epochs=2, warmup_steps=5, windows_per_epoch=256),
