@@ -51,7 +51,7 @@ class Served:
 
     def infer(self, x: ActInput) -> tuple[np.ndarray, int, float]:
         """(actions (B, h_a, A), seed used, inference ms) for a validated request."""
-        seed = x.seed if x.seed is not None else secrets.randbelow(2**63)
+        seed = x.seed if x.seed is not None else secrets.randbelow(2**53)
         with self.lock:  # one inference at a time: on a few CPU cores parallel calls only slow each other
             t0 = time.perf_counter()
             a = self.policy.act(x.obs, x.goal, torch.Generator().manual_seed(seed), x.init)

@@ -94,6 +94,6 @@ def check_request(req: dict, spaces: Spaces) -> ActInput:
         if i_batched != batched or len(init) != len(obs):
             raise InputError("init", "batch does not match obs")
     seed = req.get("seed")
-    if seed is not None and (isinstance(seed, bool) or not isinstance(seed, (int, np.integer)) or not 0 <= seed < 2**63):
-        raise InputError("seed", "must be an integer in [0, 2^63)")
+    if seed is not None and (isinstance(seed, bool) or not isinstance(seed, (int, np.integer)) or not 0 <= seed < 2**53):
+        raise InputError("seed", "must be an integer in [0, 2^53)")  # exact in JSON
     return ActInput(obs, goal, init, None if seed is None else int(seed), batched)

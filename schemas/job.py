@@ -23,7 +23,9 @@ class JobSpec(BaseModel):
     task: TaskName = "iiwa_bimanual"
     planner: PlannerName = "greedy"
     num_demos: int = Field(ge=1, le=MAX_DEMOS, description="accepted demos to publish")
-    seed: int = Field(default=0, ge=0, le=2**63 - 1)
+    # JSON numbers are exact only up to 2^53: above it a client's float rounding can push a valid seed
+    # past the bound (the fuzz test found 2^63 - 1 arriving as 2^63).
+    seed: int = Field(default=0, ge=0, le=2**53 - 1)
     workers: int = Field(default=2, ge=1, le=MAX_WORKERS, description="shards run at once")
     shard_size: int = Field(default=2, ge=1, le=1000, description="demo attempts per shard (part of the data's identity)")
     max_attempts_factor: float = Field(default=3.0, ge=1.0, le=100.0,

@@ -43,7 +43,7 @@ class ActRequest(BaseModel):
     model_config = ConfigDict(extra="forbid")
     obs: list[Any] = Field(description="(h_o, state_dim) or (B, h_o, state_dim) numbers, oldest state first")
     goal: list[Any] = Field(description="(3,) or (B, 3): target object pose x [m], y [m], yaw [rad]")
-    seed: int | None = Field(None, ge=0, lt=2**63, description="sampler seed; random (and returned) when absent")
+    seed: int | None = Field(None, ge=0, lt=2**53, description="sampler seed; random (and returned) when absent")
     init: list[Any] | None = Field(None, description="warm start: (h_a, action_dim) or (B, h_a, action_dim) actions "
                                                      "to start the denoising from, e.g. the rest of the last chunk")
 
