@@ -7,6 +7,7 @@ import sys
 from pathlib import Path
 
 from factory.cliargs import Parser
+from trainer.cli import add_rollout_args, check_rollout_args
 
 
 def server_main(argv=None) -> int:
@@ -46,25 +47,15 @@ def client_main(argv=None) -> int:
     p.add_argument("--server", default="ws://127.0.0.1:8100", help="ws://host:port or http://host:port")
     p.add_argument("--transport", choices=("ws", "rest"), default="ws")
     p.add_argument("--token", default=None, help="bearer token (default $POLICY_SERVER_TOKEN)")
-    p.add_argument("--episodes", type=int, default=100)
-    p.add_argument("--seed", type=int, default=0)
-    p.add_argument("--time-limit", type=float, default=None, help="seconds per episode (default 300)")
-    p.add_argument("--execute", type=int, default=None, help="actions executed per chunk before replanning (default h_a)")
-    p.add_argument("--warm-start", action="store_true", help="denoise each chunk from the rest of the previous one")
-    p.add_argument("--json", action="store_true", help="last line: one JSON object of the metrics")
+    add_rollout_args(p)
     args = p.parse_args(argv)
-    if args.episodes < 1:
-        p.error("--episodes must be at least 1")
-    if args.seed < 0:
-        p.error("--seed must be non-negative")
-    if args.time_limit is not None and not 0 < args.time_limit <= 3600:
-        p.error("--time-limit must be in (0, 3600] seconds")
+    check_rollout_args(p, args)
 
     import os
 
     from deploy.client import PolicyServerError, connect
     from factory.tasks import TASKS
-    from trainer.evaluate import TIME_LIMIT, RolloutConfig, format_metrics, rollout
+    from trainer.evaluate import format_metrics, rollout
 
     if args.sim not in TASKS:
         p.error(f"--sim: unknown task {args.sim!r}; known tasks: {', '.join(TASKS)}")
@@ -78,13 +69,11 @@ def client_main(argv=None) -> int:
         md = client.metadata
         if md["task"] != args.sim:
             p.error(f"--sim {args.sim}: the server's policy is for {md['task']}")
-        if args.execute is not None and not 1 <= args.execute <= md["action_horizon"]:
-            p.error(f"--execute must be in [1, {md['action_horizon']}] (the policy's h_a)")
+        rc = check_rollout_args(p, args, md["action_horizon"])
 
         def act(obs, goal, seed, init):
             return client.act(obs, goal, seed, init)[0]
 
-        rc = RolloutConfig(args.time_limit or TIME_LIMIT, args.execute, args.warm_start)
         res = rollout(act, args.sim, md["step_seconds"], md["obs_horizon"], md["action_horizon"],
                       args.episodes, args.seed, rc)
     m = {**res.metrics(), "server": args.server, "transport": args.transport, "seed": args.seed,

@@ -9,7 +9,6 @@ a worker thread under a lock, so the event loop keeps answering health checks du
 from __future__ import annotations
 
 import asyncio
-import hashlib
 import os
 import secrets
 import threading
@@ -26,18 +25,11 @@ from fastapi.exceptions import RequestValidationError
 from deploy.codec import CodecError, packb, unpackb
 from deploy.validation import MAX_BATCH, ActInput, InputError, Spaces, check_request
 from factory.net import bearer_ok, is_loopback
+from factory.store import sha256_file
 from schemas.policy import ActRequest, ActResponse, Health, Metadata, Space
 
 TOKEN_ENV = "POLICY_SERVER_TOKEN"
 MAX_FRAME = 4 * 1024 * 1024  # bytes; a batch of 256 observations is about 50 kB
-
-
-def file_sha256(path: Path) -> str:
-    h = hashlib.sha256()
-    with open(path, "rb") as f:
-        for block in iter(lambda: f.read(1 << 20), b""):
-            h.update(block)
-    return h.hexdigest()
 
 
 @dataclass
@@ -78,7 +70,7 @@ def load_served(checkpoint: str | Path) -> Served:
         obs_horizon=spaces.h_o, action_horizon=spaces.h_a, step_seconds=float(meta["dt"]),
         inference_steps=cfg.inference_steps, max_batch=MAX_BATCH,
         dataset_version=meta["dataset_version"], manifest_sha256=meta["manifest_sha256"],
-        checkpoint_sha256=file_sha256(path), code_version=meta.get("code_version", {}),
+        checkpoint_sha256=sha256_file(path), code_version=meta.get("code_version", {}),
         training_seed=int(meta["seed"]), preset=cfg.preset)
     return Served(policy, spaces, md, threading.Lock())
 

@@ -15,7 +15,7 @@ import torch
 
 from deploy.client import PolicyServerError, connect
 from deploy.codec import packb, unpackb
-from deploy.server import file_sha256
+from factory.store import sha256_file
 from trainer.policy import load_policy
 
 ENV = {**os.environ, "OMP_NUM_THREADS": "1"}  # the same single-thread arithmetic in every process
@@ -62,7 +62,7 @@ def obs_goal(batch=None):
 def test_metadata_matches_the_checkpoint(server, tiny_checkpoint):
     ck = torch.load(tiny_checkpoint, weights_only=True)
     md = httpx.get(server + "/metadata").json()
-    assert md["checkpoint_sha256"] == file_sha256(tiny_checkpoint)
+    assert md["checkpoint_sha256"] == sha256_file(tiny_checkpoint)
     assert md["dataset_version"] == ck["meta"]["dataset_version"]
     assert md["manifest_sha256"] == ck["meta"]["manifest_sha256"]
     assert md["code_version"] == ck["meta"]["code_version"] and md["training_seed"] == 2

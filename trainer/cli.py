@@ -81,31 +81,48 @@ def _train(argv) -> int:
     return 0
 
 
-def _eval(argv) -> int:
-    p = Parser(prog="trainer eval", description="closed-loop evaluation of a checkpoint in MuJoCo")
-    p.add_argument("--checkpoint", required=True)
+def add_rollout_args(p: Parser) -> None:
+    """The closed-loop options `trainer eval` and `policy-client` share."""
     p.add_argument("--episodes", type=int, default=100)
     p.add_argument("--seed", type=int, default=0)
     p.add_argument("--time-limit", type=float, default=None, help="seconds per episode (default 300)")
     p.add_argument("--execute", type=int, default=None, help="actions executed per chunk before replanning (default h_a)")
     p.add_argument("--warm-start", action="store_true", help="denoise each chunk from the rest of the previous one")
     p.add_argument("--json", action="store_true", help="last line: one JSON object of the metrics")
-    p.add_argument("--video", default=None, help="MP4 of the first episode")
-    args = p.parse_args(argv)
+
+
+def check_rollout_args(p: Parser, args, h_a: int | None = None):
+    """Exit 2 on bad rollout options; with the policy's h_a known, return its RolloutConfig."""
     if args.episodes < 1:
         p.error("--episodes must be at least 1")
+    if args.seed < 0:
+        p.error("--seed must be non-negative")
     if args.time_limit is not None and not 0 < args.time_limit <= 3600:
         p.error("--time-limit must be in (0, 3600] seconds")
+    if h_a is None:
+        return None
+    from trainer.evaluate import TIME_LIMIT, RolloutConfig
+
+    if args.execute is not None and not 1 <= args.execute <= h_a:
+        p.error(f"--execute must be in [1, {h_a}] (the policy's h_a)")
+    return RolloutConfig(args.time_limit or TIME_LIMIT, args.execute, args.warm_start)
+
+
+def _eval(argv) -> int:
+    p = Parser(prog="trainer eval", description="closed-loop evaluation of a checkpoint in MuJoCo")
+    p.add_argument("--checkpoint", required=True)
+    add_rollout_args(p)
+    p.add_argument("--video", default=None, help="MP4 of the first episode")
+    args = p.parse_args(argv)
+    check_rollout_args(p, args)
     if not Path(args.checkpoint).is_file():
         p.error(f"--checkpoint: no such file {args.checkpoint}")
 
-    from trainer.evaluate import TIME_LIMIT, RolloutConfig, evaluate, format_metrics
+    from trainer.evaluate import evaluate, format_metrics
     from trainer.policy import load_policy
 
     policy = load_policy(args.checkpoint)
-    if args.execute is not None and not 1 <= args.execute <= policy.cfg.action_horizon:
-        p.error(f"--execute must be in [1, {policy.cfg.action_horizon}] (the checkpoint's h_a)")
-    rc = RolloutConfig(args.time_limit or TIME_LIMIT, args.execute, args.warm_start)
+    rc = check_rollout_args(p, args, policy.cfg.action_horizon)
     res = evaluate(policy, args.episodes, args.seed, rc)
     m = {**res.metrics(), "checkpoint": str(args.checkpoint), "seed": args.seed,
          "time_limit": rc.time_limit, "execute": args.execute or policy.cfg.action_horizon,
