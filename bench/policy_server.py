@@ -76,6 +76,8 @@ def main() -> int:
                     break
             except httpx.TransportError:
                 time.sleep(0.5)
+        else:
+            raise RuntimeError(f"policy-server on port {port} did not answer /healthz within 120 s")
         rng = np.random.default_rng(0)
         obs = (np.r_[0.65, 0, 0, [0.0] * 6] + rng.normal(0, 0.1, (3, 9))).astype(np.float32)
         goal = np.array([0.65, 0.0, np.pi], np.float32)
