@@ -1,6 +1,6 @@
 """Planner benchmark: plan + execute one demo per seed for each planner and print the figures.
 
-    python bench/planners.py [--seeds 50] [--planners greedy,rrt] [--workers 2] [--rrt-nodes 6000]
+    python bench/planners.py [--seeds 50] [--first-seed 0] [--planners greedy,rrt] [--workers 2] [--rrt-nodes 6000]
 
 Each demo runs in one process (one core); `--workers` only runs several seeds side by side. The
 last line is one JSON object keyed by planner.
@@ -13,6 +13,7 @@ import json
 import os
 import sys
 import time
+from collections import Counter
 from concurrent.futures import ProcessPoolExecutor
 
 import numpy as np
@@ -36,20 +37,22 @@ def _one(args):
     # Progress per contact segment with the paper's weighted distance D (planned states).
     prog = [task.progress_distance(seg.q[0][:3]) - task.progress_distance(seg.q[-1][:3])
             for seg in d.plan.segments if seg.kind == CONTACT]
-    s.update(wall_seconds=wall, segment_progress=prog)
+    s.update(wall_seconds=wall, segment_progress=prog, segment_ends=d.plan.info.get("segment_ends", []),
+             demo_seconds=sum(len(e) for e in d.rollout.episodes) * task.data_dt)
     return s
 
 
 def main(argv=None) -> int:
     p = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     p.add_argument("--seeds", type=int, default=50)
+    p.add_argument("--first-seed", type=int, default=0, help="seeds are first-seed .. first-seed + seeds - 1")
     p.add_argument("--planners", default="greedy,rrt")
     p.add_argument("--workers", type=int, default=2)
     p.add_argument("--rrt-nodes", type=int, default=6000, help="Contact-RRT node budget")
     a = p.parse_args(argv)
     out = {}
     for planner in a.planners.split(","):
-        jobs = [(planner, s, a.rrt_nodes) for s in range(a.seeds)]
+        jobs = [(planner, s, a.rrt_nodes) for s in range(a.first_seed, a.first_seed + a.seeds)]
         with ProcessPoolExecutor(a.workers) as ex:
             rows = list(ex.map(_one, jobs))
         for r in rows:
@@ -57,8 +60,10 @@ def main(argv=None) -> int:
                   f"accepted {r['accepted']!s:5} pos {r['position_error']:.3f} m ori {r['orientation_error']:.3f} rad "
                   f"segments {r['num_segments']:2d} wall {r['wall_seconds']:.1f} s {r['reject_reason']}", flush=True)
         prog = np.concatenate([r["segment_progress"] for r in rows if r["segment_progress"]] or [np.zeros(0)])
+        ends = Counter(e for r in rows for e in r["segment_ends"])
         out[planner] = {
             "seeds": a.seeds,
+            "first_seed": a.first_seed,
             "rrt_nodes": a.rrt_nodes if planner == "rrt" else None,
             "plan_success_rate": float(np.mean([r["plan_success"] for r in rows])),
             "success_rate": float(np.mean([r["success"] for r in rows])),
@@ -68,6 +73,9 @@ def main(argv=None) -> int:
             "median_segments": float(np.median([r["num_segments"] for r in rows])),
             "negative_progress_fraction": float(np.mean(prog < 0)) if len(prog) else 0.0,
             "segments_total": int(len(prog)),
+            "median_demo_seconds": float(np.median([r["demo_seconds"] for r in rows])),
+            # Why contact segments ended (greedy; Contact-RRT segments end where its path regrasps).
+            "segment_ends": dict(sorted(ends.items())),
         }
         print(json.dumps({planner: out[planner]}), flush=True)
     print(json.dumps(out))

@@ -41,7 +41,9 @@ def _cmd_plan(args) -> int:
     from factory.tasks import get_task
 
     task = get_task(args.task)
-    demo = make_demo(task, args.planner, args.seed)
+    from factory.rollout import RolloutConfig
+
+    demo = make_demo(task, args.planner, args.seed, rollout_cfg=RolloutConfig(execution=args.execution))
     s = demo.summary(task)
     if not args.json:
         print(f"{task.name}, planner {s['planner']}, seed {s['seed']}")
@@ -79,7 +81,7 @@ def _job_spec(args):
 
     values = {"task": args.task, "planner": args.planner, "num_demos": args.num_demos, "seed": args.seed,
               "workers": args.workers, "shard_size": args.shard_size,
-              "max_attempts_factor": args.max_attempts_factor, "name": args.name}
+              "max_attempts_factor": args.max_attempts_factor, "name": args.name, "execution": args.execution}
     try:
         return JobSpec(**{k: v for k, v in values.items() if v is not None}), None
     except ValidationError as e:
@@ -205,6 +207,7 @@ def build_parser() -> argparse.ArgumentParser:
     from factory.tasks import TASKS
 
     from factory.demo import PLANNERS
+    from factory.rollout import EXECUTION_MODES
 
     p = Parser(prog="factory", description="contact-factory: planner-made demonstrations")
     sub = p.add_subparsers(dest="command", required=True, parser_class=Parser)
@@ -219,6 +222,8 @@ def build_parser() -> argparse.ArgumentParser:
     plan.add_argument("--task", choices=TASKS, default="iiwa_bimanual")
     plan.add_argument("--planner", choices=PLANNERS, default="greedy")
     plan.add_argument("--seed", type=int, default=0)
+    plan.add_argument("--execution", choices=EXECUTION_MODES, default="open-loop",
+                      help="replay the plan's commands, or command each contact step from the executed state")
     plan.add_argument("--json", action="store_true", help="print only the JSON summary")
     plan.add_argument("--video", metavar="PATH.mp4", help="render the executed demo offscreen to an MP4")
     plan.add_argument("--frames", metavar="DIR", help="render the executed demo as PNG frames")
@@ -231,6 +236,7 @@ def build_parser() -> argparse.ArgumentParser:
     gen.add_argument("--planner", default="greedy", help=f"one of: {', '.join(PLANNERS)}")
     gen.add_argument("--num-demos", type=int, required=True, help="accepted demos to publish")
     gen.add_argument("--seed", type=int, default=0)
+    gen.add_argument("--execution", default=None, help=f"one of: {', '.join(EXECUTION_MODES)} (default open-loop)")
     gen.add_argument("--workers", type=int, default=None, help="shards run at once (default 2)")
     gen.add_argument("--shard-size", type=int, default=None, help="demo attempts per shard (default 2)")
     gen.add_argument("--max-attempts-factor", type=float, default=None,

@@ -3,7 +3,7 @@
 from __future__ import annotations
 
 import time
-from dataclasses import dataclass
+from dataclasses import asdict, dataclass
 
 import numpy as np
 
@@ -75,6 +75,20 @@ class DemoResult:
         }
 
 
+def demo_config(task: Task, planner: str, greedy_cfg: GreedyConfig = GreedyConfig(),
+                rrt_cfg: RRTConfig = RRTConfig(), rollout_cfg: RolloutConfig = RolloutConfig()) -> dict:
+    """Every setting that shapes a demo besides its seed: planner, execution and both simulators."""
+    scene = task.scene
+    return {
+        "planner": asdict(greedy_cfg if planner == "greedy" else rrt_cfg),
+        "rollout": asdict(rollout_cfg),
+        "contact_model": asdict(scene.contact),
+        "mujoco": {**asdict(scene.sim), "table": None if scene.table is None else asdict(scene.table),
+                   "object_damping": scene.obj.damping, "object_mass": scene.obj.mass,
+                   "object_friction": scene.obj.friction},
+    }
+
+
 def make_demo(task: Task, planner: str, seed: int, cm: ContactModel | None = None,
               world: MujocoWorld | None = None, greedy_cfg: GreedyConfig = GreedyConfig(),
               rrt_cfg: RRTConfig = RRTConfig(), rollout_cfg: RolloutConfig = RolloutConfig(),
@@ -92,6 +106,6 @@ def make_demo(task: Task, planner: str, seed: int, cm: ContactModel | None = Non
     else:
         plan = contact_rrt(cm, task, start, rng, rrt_cfg)
     t1 = time.perf_counter()
-    ro = rollout_plan(task, world, plan, rollout_cfg)
+    ro = rollout_plan(task, world, plan, rollout_cfg, cm)
     t2 = time.perf_counter()
     return DemoResult(planner, seed, plan, ro, t1 - t0, t2 - t1)

@@ -15,8 +15,6 @@ import numpy as np
 
 from factory.scene import Cylinder, Scene, link_frames, matrix_to_quat_wxyz, relative, sphere_name, sphere_names
 
-TIMESTEP = 0.002  # s; stable for stiff position control of these arms (notes/feasibility.md §3)
-
 
 def _set_pose(element, T: np.ndarray) -> None:
     element.pos = T[:3, 3]
@@ -28,7 +26,8 @@ def build_mujoco_spec(scene: Scene) -> mujoco.MjSpec:
     spec = mujoco.MjSpec()
     spec.modelname = scene.name
     spec.compiler.degree = False  # MjSpec defaults to degrees; every angle here is in radians
-    spec.option.timestep = TIMESTEP
+    spec.option.timestep = scene.sim.timestep
+    spec.option.impratio = scene.sim.impratio
     spec.option.cone = mujoco.mjtCone.mjCONE_ELLIPTIC
     spec.option.integrator = mujoco.mjtIntegrator.mjINT_IMPLICITFAST
     spec.option.gravity = np.asarray(scene.contact.gravity, float)
@@ -49,6 +48,7 @@ def build_mujoco_spec(scene: Scene) -> mujoco.MjSpec:
         g.pos = [0.5, 0.0, t.top_height]
         g.friction = [t.friction, 0.005, 0.0001]
         g.priority = 1  # the table's friction wins over the object's on their contact
+        g.solref = list(scene.sim.solref)
         g.contype, g.conaffinity = table_bit, obj_bit
         g.rgba = [0.6, 0.5, 0.4, 1.0]
 
@@ -56,7 +56,9 @@ def build_mujoco_spec(scene: Scene) -> mujoco.MjSpec:
     body = world.add_body()
     body.name = obj.name
     body.pos = [0.6, 0.0, obj.plane_height]
-    body.add_freejoint().name = f"{obj.name}_free"
+    free = body.add_freejoint()
+    free.name = f"{obj.name}_free"
+    free.damping = [obj.damping, 0.0, 0.0]  # MuJoCo 4: (linear, quadratic, cubic) coefficients
     body.explicitinertial = True
     body.ipos = [0.0, 0.0, 0.0]  # must be set: left unset it is not the body origin
     body.iquat = [1.0, 0.0, 0.0, 0.0]
@@ -72,6 +74,7 @@ def build_mujoco_spec(scene: Scene) -> mujoco.MjSpec:
         g.size = [s / 2 for s in obj.shape.size]
     g.friction = [obj.friction, 0.005, 0.0001]
     g.condim = 3
+    g.solref = list(scene.sim.solref)
     g.contype, g.conaffinity = obj_bit, robot_bits | table_bit
     g.rgba = [0.2, 0.5, 0.9, 1.0]
 
@@ -121,6 +124,7 @@ def build_mujoco_spec(scene: Scene) -> mujoco.MjSpec:
                 g.pos = list(sph.center)
                 g.friction = [sph.friction, 0.005, 0.0001]
                 g.condim = 3
+                g.solref = list(scene.sim.solref)
                 g.contype = bit
                 g.conaffinity = (robot_bits & ~bit) | obj_bit
                 g.mass = 0.0

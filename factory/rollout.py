@@ -15,9 +15,15 @@ from dataclasses import dataclass
 
 import numpy as np
 
+from factory.contact import ContactModel
 from factory.mujoco_model import MujocoWorld, object_tilt
 from factory.planning.plan import CONTACT, Plan, Segment
+from factory.planning.plan_contact import PlanContactConfig, plan_contact
 from factory.tasks import Task
+from factory.tasks.base import wrap_angle
+
+
+EXECUTION_MODES = ("open-loop", "closed-loop")
 
 
 @dataclass(frozen=True)
@@ -30,6 +36,17 @@ class RolloutConfig:
     v_transit: float = 0.5  # rad/s in collision-free motion
     min_step: float = 0.1  # s, shortest duration of one planner step
     max_tilt: float = 0.3  # rad; a cylinder tipped further is a failed execution
+    # "open-loop": replay the planned commands (the paper's protocol). "closed-loop": at every
+    # planner step of a contact segment, PlanContact from the executed MuJoCo state toward the
+    # plan's next object pose, around the planned command; transits replay as planned.
+    execution: str = "open-loop"
+
+    def __post_init__(self):
+        if self.execution not in EXECUTION_MODES:
+            raise ValueError(f"execution must be one of {', '.join(EXECUTION_MODES)}, got {self.execution!r}")
+        for name in ("v_contact", "v_transit", "min_step"):
+            if not getattr(self, name) > 0:
+                raise ValueError(f"{name} must be positive, got {getattr(self, name)}")
 
 
 @dataclass(frozen=True)
@@ -90,8 +107,23 @@ def _interp(t_query: np.ndarray, t: np.ndarray, values: np.ndarray) -> np.ndarra
     return np.stack([np.interp(t_query, t, values[:, j]) for j in range(values.shape[1])], axis=1)
 
 
-def execute_chunk(world: MujocoWorld, chunk: Chunk, dt: float, cfg: RolloutConfig) -> Episode:
-    """Reset to the chunk's planned start and track its commands, sampling every dt."""
+def knot_samples(chunk: Chunk, dt: float, cfg: RolloutConfig, n_o: int) -> np.ndarray:
+    """Index of the recorded sample at (or just after) each knot time of an open-loop chunk."""
+    q, u, k_contact = chunk.steps()
+    t = timeline(q, u, n_o, k_contact, cfg)
+    return np.ceil(t / dt - 1e-9).astype(int)
+
+
+def execute_chunk(world: MujocoWorld, chunk: Chunk, dt: float, cfg: RolloutConfig,
+                  cm: ContactModel | None = None, task: Task | None = None) -> Episode:
+    """Reset to the chunk's planned start and track its commands, sampling every dt.
+
+    Closed-loop execution needs the planner's contact model `cm` and `task`.
+    """
+    if cfg.execution == "closed-loop" and chunk.contact is not None:
+        if cm is None or task is None:
+            raise ValueError("closed-loop execution needs the contact model and the task")
+        return _execute_closed_loop(world, chunk, dt, cfg, cm, task)
     q, u, k_contact = chunk.steps()
     n_o = world.n_obj_q
     t = timeline(q, u, n_o, k_contact, cfg)
@@ -107,12 +139,75 @@ def execute_chunk(world: MujocoWorld, chunk: Chunk, dt: float, cfg: RolloutConfi
         tilt = max(tilt, object_tilt(world))
         world.track(prev, cmd[i], dt)
         prev = cmd[i]
-    states = np.array(states)
-    yaw = np.unwrap(states[:, 2])
-    yaw += 2 * np.pi * np.round((q[0, 2] - yaw[0]) / (2 * np.pi))  # continue the plan's unwrapped yaw
-    obj = np.column_stack([states[:, :2], yaw])
     contact_end = int(np.searchsorted(grid, t[k_contact] - 1e-9))
-    return Episode(obj, states[:, n_o:], cmd, contact_end, plan_q[:, :n_o], plan_q[:, n_o:], tilt)
+    return _episode(np.array(states), cmd, contact_end, plan_q, q[0], n_o, tilt)
+
+
+def _episode(states, cmd, contact_end, plan_q, q0, n_o, tilt) -> Episode:
+    yaw = np.unwrap(states[:, 2])
+    yaw += 2 * np.pi * np.round((q0[2] - yaw[0]) / (2 * np.pi))  # continue the plan's unwrapped yaw
+    obj = np.column_stack([states[:, :2], yaw])
+    return Episode(obj, states[:, n_o:], np.asarray(cmd), contact_end, plan_q[:, :n_o], plan_q[:, n_o:], tilt)
+
+
+def _execute_closed_loop(world: MujocoWorld, chunk: Chunk, dt: float, cfg: RolloutConfig,
+                         cm: ContactModel, task: Task) -> Episode:
+    """Contact steps commanded from the executed state; each step lasts whole samples of dt."""
+    n_o = world.n_obj_q
+    seg = chunk.contact
+    world.set_plan_state(seg.q[0])
+    states, cmds, plan_q, tilt = [], [], [], 0.0
+    prev = seg.q[0, n_o:]
+    track_cfg = TRACKING
+
+    def run(u_to, n_samples, q_from, q_to):
+        nonlocal prev, tilt
+        for k in range(1, n_samples + 1):
+            target = prev + (u_to - prev) * (k / n_samples)
+            states.append(world.plan_state())
+            plan_q.append(q_from + (q_to - q_from) * ((k - 1) / n_samples))
+            tilt = max(tilt, object_tilt(world))
+            world.track(cmds[-1] if cmds else prev, target, dt)
+            cmds.append(target)
+        prev = u_to
+
+    for k in range(seg.num_steps):
+        q_exec = world.plan_state()
+        q_exec[:n_o] = _continue_yaw(q_exec[:n_o], seg.q[k][:n_o])
+        q_exec[n_o:] = np.clip(q_exec[n_o:], cm.lower, cm.upper)
+        u_plan = seg.u[k]
+        step = plan_contact(cm, task, q_exec, seg.q[k + 1][:n_o], u_plan, track_cfg)
+        u = u_plan if step is None else step.u
+        dur = max(cfg.min_step, float(np.max(np.abs(u - prev))) / cfg.v_contact)
+        run(u, max(1, int(np.ceil(dur / dt - 1e-9))), seg.q[k], seg.q[k + 1])
+    contact_end = len(cmds)
+    if chunk.transit is not None:
+        tr = chunk.transit
+        t = timeline(tr.q, tr.u, n_o, 0, cfg)  # first step (the release) slow, as in open loop
+        for k in range(tr.num_steps):
+            run(tr.u[k], max(1, int(np.ceil((t[k + 1] - t[k]) / dt - 1e-9))), tr.q[k], tr.q[k + 1])
+    # The last sample: the state after the final command, holding it.
+    states.append(world.plan_state())
+    plan_q.append((chunk.transit or seg).q[-1])
+    tilt = max(tilt, object_tilt(world))
+    cmds.append(prev)
+    world.track(prev, prev, dt)
+    return _episode(np.array(states), np.array(cmds), contact_end, np.array(plan_q), seg.q[0], n_o, tilt)
+
+
+def _continue_yaw(q_obj: np.ndarray, ref: np.ndarray) -> np.ndarray:
+    """The executed planar pose with its yaw on the plan's unwrapped branch."""
+    out = np.array(q_obj, float)
+    out[2] = ref[2] + wrap_angle(out[2] - ref[2])
+    return out
+
+
+# PlanContact as a tracking controller: plain QP steps (no single-joint probes), a tighter trust
+# region than planning since the command only corrects the plan's own, and no squeeze penalty: in
+# MuJoCo the joints lag their commands, so u - q_a is large while the arms move and penalising it
+# would hold the push back.
+TRACKING = PlanContactConfig(trust_region=0.04, min_trust_region=0.005, pattern_search=False, min_improvement=0.0,
+                             squeeze_weight=0.0, weights=(1.0, 1.0, 1.0))
 
 
 @dataclass(frozen=True)
@@ -131,9 +226,10 @@ class Rollout:
         return sum(len(e) for e in self.episodes)
 
 
-def rollout_plan(task: Task, world: MujocoWorld, plan: Plan, cfg: RolloutConfig = RolloutConfig()) -> Rollout:
-    """Execute every chunk of `plan` and judge the result."""
-    episodes = tuple(execute_chunk(world, c, task.data_dt, cfg) for c in chunk_plan(plan))
+def rollout_plan(task: Task, world: MujocoWorld, plan: Plan, cfg: RolloutConfig = RolloutConfig(),
+                 cm: ContactModel | None = None) -> Rollout:
+    """Execute every chunk of `plan` and judge the result (closed-loop execution needs `cm`)."""
+    episodes = tuple(execute_chunk(world, c, task.data_dt, cfg, cm, task) for c in chunk_plan(plan))
     reason = ""
     for i, e in enumerate(episodes):
         inside = [task.within_bounds(p) for p in e.object_pose]

@@ -152,6 +152,10 @@ class ObjectSpec:
     friction: float
     motion: Literal["planar", "free"]
     plane_height: float = 0.0  # planar objects: height of the object frame above the world origin
+    # Viscous damping (N s/m, N m s/rad) on the object's free joint in MuJoCo only: the
+    # quasi-dynamic planner has no object momentum, and this lets a pushed object stop when
+    # pushing stops without the Coulomb support friction that the planner does not model.
+    damping: float = 0.0
 
 
 @dataclass(frozen=True)
@@ -176,6 +180,23 @@ class ContactParams:
 
 
 @dataclass(frozen=True)
+class SimParams:
+    """Settings of the second-order execution simulator (MuJoCo) that the planner has no part in."""
+
+    timestep: float = 0.002  # s; stable for stiff position control of these arms
+    # > 1 makes MuJoCo's (soft) friction stiffer, so a squeezed contact sticks instead of creeping
+    # the way the planner's rigid Coulomb contact cannot; MuJoCo advises it with elliptic cones.
+    impratio: float = 1.0
+    # Contact softness (time constant s, damping ratio) on every geom; MuJoCo's default is
+    # (0.02, 1); a time constant below 2 timesteps is clamped by MuJoCo.
+    solref: tuple[float, float] = (0.02, 1.0)
+
+    def __post_init__(self):
+        if not self.timestep > 0 or not self.impratio >= 1.0:
+            raise ValueError("need timestep > 0 and impratio >= 1")
+
+
+@dataclass(frozen=True)
 class Scene:
     """Everything both simulators need about one task's world."""
 
@@ -185,6 +206,7 @@ class Scene:
     table: Table | None
     contact: ContactParams = field(default_factory=ContactParams)
     self_collision: bool = True  # pairs between non-adjacent bodies of the same robot
+    sim: SimParams = field(default_factory=SimParams)
 
     def actuated_joints(self) -> list[tuple[Robot, Joint]]:
         """All actuated joints, robot by robot, in the order of the robot block of q."""

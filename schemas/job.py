@@ -13,6 +13,7 @@ MAX_WORKERS = 256
 
 TaskName = Literal["iiwa_bimanual"]
 PlannerName = Literal["greedy", "rrt"]
+ExecutionMode = Literal["open-loop", "closed-loop"]  # factory.rollout.EXECUTION_MODES
 
 
 class JobSpec(BaseModel):
@@ -22,6 +23,8 @@ class JobSpec(BaseModel):
 
     task: TaskName = "iiwa_bimanual"
     planner: PlannerName = "greedy"
+    execution: ExecutionMode = Field(default="open-loop", description="how plans are executed in MuJoCo "
+                                     "(part of the data's identity)")
     num_demos: int = Field(ge=1, le=MAX_DEMOS, description="accepted demos to publish")
     # JSON numbers are exact only up to 2^53: above it a client's float rounding can push a valid seed
     # past the bound (the fuzz test found 2^63 - 1 arriving as 2^63).
@@ -39,7 +42,7 @@ class JobSpec(BaseModel):
 
     def data_identity(self) -> dict:
         """The fields that determine the published bytes (not how many workers made them)."""
-        return {k: v for k, v in self.model_dump().items() if k in ("task", "planner", "num_demos", "seed", "shard_size")}
+        return {k: v for k, v in self.model_dump().items() if k in ("task", "planner", "execution", "num_demos", "seed", "shard_size")}
 
     def sha256(self) -> str:
         """Hash of the canonical JSON of the whole spec."""

@@ -75,6 +75,7 @@ def test_location_header_and_unknown_ids(service):
     ({**TINY, "num_demos": 10**9}, "num_demos"), ({**TINY, "bogus": 1}, "bogus"),
     ({**TINY, "task": "allegro"}, "task"), ({**TINY, "name": "../x"}, "name"), ({**TINY, "name": "a/b"}, "name"),
     ({**TINY, "name": "caf\u00e9"}, "name"), ({**TINY, "seed": 1.5}, "seed"), ({**TINY, "workers": "many"}, "workers"),
+    ({**TINY, "execution": "closed"}, "execution"),
 ])
 def test_bad_specs_are_422_naming_the_field(service, body, field):
     client, _, store = service

@@ -10,6 +10,7 @@ import pytest
     (["--task", "nope"], "--task"),
     (["--planner", "astar"], "--planner"),
     (["--seed", "1.5"], "--seed"),
+    (["--execution", "closed"], "--execution"),
 ])
 def test_bad_input_is_one_line_and_exit_2(args, needle):
     r = subprocess.run([sys.executable, "-m", "factory.cli", "plan", *args], capture_output=True, text=True)

@@ -119,6 +119,7 @@ def cli(*args, home, **kw):
     (["--num-demos", "1000000000"], "--num-demos"), (["--num-demos", "2", "--task", "allegro"], "--task"),
     (["--num-demos", "2", "--planner", "prm"], "--planner"), (["--num-demos", "2", "--workers", "0"], "--workers"),
     (["--num-demos", "2", "--seed", "-1"], "--seed"), (["--num-demos", "x"], "--num-demos"),
+    (["--num-demos", "2", "--execution", "openloop"], "--execution"),
 ])
 def test_generate_refuses_bad_input_before_any_work(tmp_path, args, field):
     r = cli("generate", *args, home=tmp_path)

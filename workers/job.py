@@ -22,7 +22,9 @@ from typing import Callable
 
 import numpy as np
 
+from factory.demo import demo_config
 from factory.entropy import Grid, entropy_report
+from factory.rollout import RolloutConfig
 from factory.provenance import code_version, package_versions
 from factory.store import FAILPOINT_ENV, Store, StoreError, field_stats, write_layout
 from schemas.job import JobSpec
@@ -266,6 +268,9 @@ def build_manifest(spec: JobSpec, task, data, meta, plan, extra, taken, attempte
     return {
         "task": spec.task,
         "planner": spec.planner,
+        "execution": spec.execution,
+        # The settings behind the data (with code_version: a change to them is visible here).
+        "config": demo_config(task, spec.planner, rollout_cfg=RolloutConfig(execution=spec.execution)),
         "created_at": datetime.now(timezone.utc).isoformat(timespec="seconds"),
         "code_version": code_version(),
         "packages": package_versions(),

@@ -64,6 +64,7 @@ def _maybe_die(failpoint: str | None, shard: int, shards_dir: Path) -> None:
 def run_shard(spec_json: str, shard: int, shards_dir: str, failpoint: str | None = None) -> dict:
     """Plan and execute the shard's attempts; write its npz; return the per-attempt summaries."""
     from factory.demo import make_demo
+    from factory.rollout import RolloutConfig
 
     spec = JobSpec.model_validate_json(spec_json)
     task, cm, world = _models(spec.task)
@@ -74,7 +75,8 @@ def run_shard(spec_json: str, shard: int, shards_dir: str, failpoint: str | None
     for j, seed in enumerate(demo_seeds(spec.seed, shard, spec.shard_size)):
         attempt = first + j
         try:
-            demo = make_demo(task, spec.planner, seed, cm=cm, world=world)
+            demo = make_demo(task, spec.planner, seed, cm=cm, world=world,
+                             rollout_cfg=RolloutConfig(execution=spec.execution))
             s = demo.summary(task)
         except Exception as e:  # a planner failure is a rejected attempt, not a failed job
             demo, s = None, {"accepted": False, "reject_reason": f"error: {type(e).__name__}: {e}",

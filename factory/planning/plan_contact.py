@@ -52,6 +52,19 @@ class PlanContactConfig:
     squeeze_weight: float = 3.0  # on |u - q_a|^2, the commanded spring offset
     approach_gap: float = 0.005  # m; an arm further than this from the object may turn back to it
     impulse_rows: bool = True  # keep the linearised barrier impulses non-negative (CTR-like)
+    # "best": solve the QP at every trust region of the halving schedule and keep the step whose
+    # forward step lands closest to q_des; "first": the largest trust region that improves at all.
+    selection: str = "best"
+    # When no QP step improves, try each joint alone at +-trust_region (then half of it): the
+    # linearisation at a command that barely squeezes often points the wrong way while single-joint
+    # moves still turn the object (measured: see README "Greedy Search").
+    pattern_search: bool = True
+
+    def __post_init__(self):
+        if self.selection not in ("best", "first"):
+            raise ValueError(f"selection must be 'best' or 'first', got {self.selection!r}")
+        if not 0 < self.min_trust_region <= self.trust_region:
+            raise ValueError("need 0 < min_trust_region <= trust_region")
 
 
 @dataclass(frozen=True)
@@ -131,6 +144,20 @@ def plan_contact(cm: ContactModel, task: Task, q: np.ndarray, q_des: np.ndarray,
         # "pull" the object by retreating from a far contact (a barrier artefact).
         C = np.vstack([C, lin.dz_du])
     err0 = object_error(task, cfg, q[:n_o], q_des)
+
+    def evaluate(u):
+        """The candidate step from command u, or None if it is not admissible."""
+        u = np.round(np.clip(u, lo, hi), ROUND_DECIMALS)
+        try:
+            q_next = np.round(forward(cm, q, u, cfg), ROUND_DECIMALS)
+        except SolverError:  # a jammed, deeply overlapping step: not a candidate
+            return None
+        robot_ok = bool(np.all((q_next[n_o:] >= cm.lower) & (q_next[n_o:] <= cm.upper)))
+        if not (robot_ok and _inside_or_not_further(task, q[:2], q_next[:2])):
+            return None
+        return u, q_next, object_error(task, cfg, q_next[:n_o], q_des)
+
+    best, best_s = None, cfg.trust_region
     s = cfg.trust_region
     while s >= cfg.min_trust_region - 1e-12:
         lower = np.concatenate([np.maximum(-s, lo - u_bar), lb_xy - base[:2]])
@@ -143,23 +170,40 @@ def plan_contact(cm: ContactModel, task: Task, q: np.ndarray, q_des: np.ndarray,
             du = solve_dense_qp(H, g, C, lower, upper)
         except SolverError:
             return None  # du = 0 is feasible by construction, so this is numerical trouble
-        # Rounded far below any physical scale: Eigen and numpy reductions sum in an order that
-        # depends on memory alignment, so raw results differ by ~1e-18 from run to run (measured)
-        # and a long plan amplifies that; rounding keeps the same seed bit-for-bit identical.
-        u = np.round(np.clip(u_bar + du, lo, hi), ROUND_DECIMALS)
-        try:
-            q_next = np.round(forward(cm, q, u, cfg), ROUND_DECIMALS)
-        except SolverError:  # a jammed, deeply overlapping step: treat as not improving
-            s *= 0.5
-            continue
-        err = object_error(task, cfg, q_next[:n_o], q_des)
-        robot_ok = bool(np.all((q_next[n_o:] >= cm.lower) & (q_next[n_o:] <= cm.upper)))
-        if err < err0 - cfg.min_improvement and robot_ok and _inside_or_not_further(task, q[:2], q_next[:2]):
-            r = q_next[n_o:]  # contact can push a joint past its padding even if u respects it
-            at_limit = bool(np.any((u <= lo + 1e-4) | (u >= hi - 1e-4) | (r < lo) | (r > hi)))
-            return ContactStep(u, q_next, err, at_limit, s)
+        # Rounded far below any physical scale (in `evaluate`): Eigen and numpy reductions sum in
+        # an order that depends on memory alignment, so raw results differ by ~1e-18 from run to
+        # run (measured) and a long plan amplifies that; rounding keeps a seed bit-for-bit identical.
+        cand = evaluate(u_bar + du)
+        if cand is not None and cand[2] < err0 - cfg.min_improvement:
+            if best is None or cand[2] < best[2] - 1e-12:
+                best, best_s = cand, s
+            if cfg.selection == "first":
+                break
         s *= 0.5
+    if best is None and cfg.pattern_search:
+        best = _pattern_step(evaluate, u_bar, err0, cfg)
+    if best is not None:
+        u, q_next, err = best
+        r = q_next[n_o:]  # contact can push a joint past its padding even if u respects it
+        at_limit = bool(np.any((u <= lo + 1e-4) | (u >= hi - 1e-4) | (r < lo) | (r > hi)))
+        return ContactStep(u, q_next, err, at_limit, best_s)
     return _approach_step(cm, task, q, u_bar, err0, cfg, lo, hi)
+
+
+def _pattern_step(evaluate, u_bar: np.ndarray, err0: float, cfg: PlanContactConfig):
+    """The best single-joint move of +-s (s = trust region, then half), or None if none improves."""
+    for s in (cfg.trust_region, 0.5 * cfg.trust_region):
+        best = None
+        for j in range(len(u_bar)):
+            for sign in (1.0, -1.0):
+                u = u_bar.copy()
+                u[j] += sign * s
+                cand = evaluate(u)
+                if cand is not None and cand[2] < err0 - cfg.min_improvement and (best is None or cand[2] < best[2]):
+                    best = cand
+        if best is not None:
+            return best
+    return None
 
 
 def _approach_step(cm: ContactModel, task: Task, q, u_bar, err0: float, cfg: PlanContactConfig,
