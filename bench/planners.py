@@ -1,6 +1,7 @@
 """Planner benchmark: plan + execute one demo per seed for each planner and print the figures.
 
     python bench/planners.py [--seeds 50] [--first-seed 0] [--planners greedy,rrt] [--workers 2] [--rrt-nodes 6000]
+                             [--execution open-loop|closed-loop]
 
 Each demo runs in one process (one core); `--workers` only runs several seeds side by side. The
 last line is one JSON object keyed by planner.
@@ -23,15 +24,17 @@ os.environ.setdefault("OMP_NUM_THREADS", "1")
 
 
 def _one(args):
-    planner, seed, rrt_nodes = args
+    planner, seed, rrt_nodes, execution = args
     from factory.demo import make_demo
     from factory.planning.rrt import RRTConfig
     from factory.planning.plan import CONTACT
+    from factory.rollout import RolloutConfig
     from factory.tasks import get_task
 
     task = get_task("iiwa_bimanual")
     t0 = time.perf_counter()
-    d = make_demo(task, planner, seed, rrt_cfg=RRTConfig(max_nodes=rrt_nodes))
+    d = make_demo(task, planner, seed, rrt_cfg=RRTConfig(max_nodes=rrt_nodes),
+                  rollout_cfg=RolloutConfig(execution=execution))
     wall = time.perf_counter() - t0
     s = d.summary(task)
     # Progress per contact segment with the paper's weighted distance D (planned states).
@@ -48,11 +51,12 @@ def main(argv=None) -> int:
     p.add_argument("--first-seed", type=int, default=0, help="seeds are first-seed .. first-seed + seeds - 1")
     p.add_argument("--planners", default="greedy,rrt")
     p.add_argument("--workers", type=int, default=2)
+    p.add_argument("--execution", choices=("open-loop", "closed-loop"), default="open-loop")
     p.add_argument("--rrt-nodes", type=int, default=6000, help="Contact-RRT node budget")
     a = p.parse_args(argv)
     out = {}
     for planner in a.planners.split(","):
-        jobs = [(planner, s, a.rrt_nodes) for s in range(a.first_seed, a.first_seed + a.seeds)]
+        jobs = [(planner, s, a.rrt_nodes, a.execution) for s in range(a.first_seed, a.first_seed + a.seeds)]
         with ProcessPoolExecutor(a.workers) as ex:
             rows = list(ex.map(_one, jobs))
         for r in rows:
@@ -64,6 +68,7 @@ def main(argv=None) -> int:
         out[planner] = {
             "seeds": a.seeds,
             "first_seed": a.first_seed,
+            "execution": a.execution,
             "rrt_nodes": a.rrt_nodes if planner == "rrt" else None,
             "plan_success_rate": float(np.mean([r["plan_success"] for r in rows])),
             "success_rate": float(np.mean([r["success"] for r in rows])),

@@ -56,9 +56,7 @@ def build_mujoco_spec(scene: Scene) -> mujoco.MjSpec:
     body = world.add_body()
     body.name = obj.name
     body.pos = [0.6, 0.0, obj.plane_height]
-    free = body.add_freejoint()
-    free.name = f"{obj.name}_free"
-    free.damping = [obj.damping, 0.0, 0.0]  # MuJoCo 4: (linear, quadratic, cubic) coefficients
+    body.add_freejoint().name = f"{obj.name}_free"  # its translational damping: build_mujoco_world
     body.explicitinertial = True
     body.ipos = [0.0, 0.0, 0.0]  # must be set: left unset it is not the body origin
     body.iquat = [1.0, 0.0, 0.0, 0.0]
@@ -209,6 +207,9 @@ def build_mujoco_world(scene: Scene) -> MujocoWorld:
     aids = [mujoco.mj_name2id(model, mujoco.mjtObj.mjOBJ_ACTUATOR, n) for n in names]
     gids = [mujoco.mj_name2id(model, mujoco.mjtObj.mjOBJ_GEOM, n) for n in sphere_names(scene)]
     oj = mujoco.mj_name2id(model, mujoco.mjtObj.mjOBJ_JOINT, f"{scene.obj.name}_free")
+    # A joint's damping is one number for all its dofs; the object's goes on translation only
+    # (see ObjectSpec.damping), so it is set per dof on the compiled model.
+    model.dof_damping[model.jnt_dofadr[oj]:model.jnt_dofadr[oj] + 3] = scene.obj.damping
     return MujocoWorld(
         scene=scene,
         model=model,

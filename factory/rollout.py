@@ -202,11 +202,11 @@ def _continue_yaw(q_obj: np.ndarray, ref: np.ndarray) -> np.ndarray:
     return out
 
 
-# PlanContact as a tracking controller: plain QP steps (no single-joint probes), a tighter trust
+# PlanContact as a tracking controller: a tighter trust
 # region than planning since the command only corrects the plan's own, and no squeeze penalty: in
 # MuJoCo the joints lag their commands, so u - q_a is large while the arms move and penalising it
 # would hold the push back.
-TRACKING = PlanContactConfig(trust_region=0.04, min_trust_region=0.005, pattern_search=False, min_improvement=0.0,
+TRACKING = PlanContactConfig(trust_region=0.04, min_trust_region=0.005, min_improvement=0.0,
                              squeeze_weight=0.0, weights=(1.0, 1.0, 1.0))
 
 

@@ -152,9 +152,10 @@ class ObjectSpec:
     friction: float
     motion: Literal["planar", "free"]
     plane_height: float = 0.0  # planar objects: height of the object frame above the world origin
-    # Viscous damping (N s/m, N m s/rad) on the object's free joint in MuJoCo only: the
-    # quasi-dynamic planner has no object momentum, and this lets a pushed object stop when
-    # pushing stops without the Coulomb support friction that the planner does not model.
+    # Viscous damping (N s/m) of the object's translation, in MuJoCo only: the quasi-dynamic
+    # planner has no object momentum, and this stops a pushed object when pushing stops without
+    # the Coulomb support friction that the planner does not model either. Rotation is left
+    # undamped (measured: damping it too makes the executed yaw fall further behind the plan).
     damping: float = 0.0
 
 

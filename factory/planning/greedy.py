@@ -24,7 +24,7 @@ class GreedyConfig:
     """Budgets and tolerances of Greedy Search."""
 
     max_grasps: int = 120  # grasp samples in all, including useless ones
-    grasp_candidates: int = 4  # grasps sampled, and pushed, per regrasp; the furthest push is kept
+    grasp_candidates: int = 6  # grasps sampled, and pushed, per regrasp; the furthest push is kept
     max_segments: int = 40
     max_segment_steps: int = 400  # a safety cap only: segments end when PlanContact gives up
     limit_tolerance: float = 0.02  # rad: a joint this close to its padded limit counts as at it

@@ -55,10 +55,6 @@ class PlanContactConfig:
     # "best": solve the QP at every trust region of the halving schedule and keep the step whose
     # forward step lands closest to q_des; "first": the largest trust region that improves at all.
     selection: str = "best"
-    # When no QP step improves, try each joint alone at +-trust_region (then half of it): the
-    # linearisation at a command that barely squeezes often points the wrong way while single-joint
-    # moves still turn the object (measured: see README "Greedy Search").
-    pattern_search: bool = True
 
     def __post_init__(self):
         if self.selection not in ("best", "first"):
@@ -180,30 +176,12 @@ def plan_contact(cm: ContactModel, task: Task, q: np.ndarray, q_des: np.ndarray,
             if cfg.selection == "first":
                 break
         s *= 0.5
-    if best is None and cfg.pattern_search:
-        best = _pattern_step(evaluate, u_bar, err0, cfg)
     if best is not None:
         u, q_next, err = best
         r = q_next[n_o:]  # contact can push a joint past its padding even if u respects it
         at_limit = bool(np.any((u <= lo + 1e-4) | (u >= hi - 1e-4) | (r < lo) | (r > hi)))
         return ContactStep(u, q_next, err, at_limit, best_s)
     return _approach_step(cm, task, q, u_bar, err0, cfg, lo, hi)
-
-
-def _pattern_step(evaluate, u_bar: np.ndarray, err0: float, cfg: PlanContactConfig):
-    """The best single-joint move of +-s (s = trust region, then half), or None if none improves."""
-    for s in (cfg.trust_region, 0.5 * cfg.trust_region):
-        best = None
-        for j in range(len(u_bar)):
-            for sign in (1.0, -1.0):
-                u = u_bar.copy()
-                u[j] += sign * s
-                cand = evaluate(u)
-                if cand is not None and cand[2] < err0 - cfg.min_improvement and (best is None or cand[2] < best[2]):
-                    best = cand
-        if best is not None:
-            return best
-    return None
 
 
 def _approach_step(cm: ContactModel, task: Task, q, u_bar, err0: float, cfg: PlanContactConfig,

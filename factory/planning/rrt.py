@@ -33,9 +33,12 @@ class RRTConfig:
     refine_steps: int = 15  # then PlanContact steps toward the goal itself from that node ...
     refine_fraction: float = 0.25  # ... until within this fraction (the greedy planner's target)
     # The reference RRT steers toward subgoals with the plain least-squares loss (W = 1) and no
-    # squeeze penalty (with it, 3000 nodes reached the goal on 0 of 4 seeds; without, 2 of 4).
+    # squeeze penalty (with it, 3000 nodes reached the goal on 0 of 4 seeds; without, 2 of 4), and
+    # one QP step per extension (the first trust region that improves): the
+    # reference's extension, and each tree node costs one step.
     contact: PlanContactConfig = field(
-        default_factory=lambda: PlanContactConfig(weights=(1.0, 1.0, 1.0), squeeze_weight=0.0))
+        default_factory=lambda: PlanContactConfig(weights=(1.0, 1.0, 1.0), squeeze_weight=0.0,
+                                                  selection="first"))
     grasp: GraspConfig = field(default_factory=GraspConfig)
     transit: TransitConfig = field(default_factory=TransitConfig)
 

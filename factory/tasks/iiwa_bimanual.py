@@ -20,6 +20,7 @@ from factory.scene import (
     Pose,
     Robot,
     Scene,
+    SimParams,
     Sphere,
     Table,
 )
@@ -80,14 +81,19 @@ def make_scene() -> Scene:
         friction=MU,
         motion="planar",
         plane_height=PLANE_HEIGHT,
+        damping=10.0,  # N s/m on translation: a 0.1 s time constant for the 1 kg cylinder
     )
     return Scene(
         name="iiwa_bimanual",
         robots=(_iiwa_planar_arm("iiwa_left", BASE_Y), _iiwa_planar_arm("iiwa_right", -BASE_Y)),
         obj=cylinder,
-        # The planar planning model has no table (as in the reference); the MuJoCo world has one
-        # with low friction so the pushed cylinder neither creeps nor sticks.
-        table=Table(top_height=PLANE_HEIGHT - height / 2, friction=0.1),
+        # The planar planning model has no support (as in the reference, which validated its plans
+        # with the cylinder on planar joints); the MuJoCo table carries the weight without friction
+        # and the object's translational damping stands in for the momentum the planner does not
+        # have. Measured with bench/fidelity.py (README "Execution fidelity"): table friction 0.1
+        # left the executed yaw at 0.79 of the planned one; this setting, 1.01.
+        table=Table(top_height=PLANE_HEIGHT - height / 2, friction=0.0),
+        sim=SimParams(impratio=10.0),
         contact=ContactParams(h=0.05, kappa=100.0, detection_tolerance=0.2, n_d=2, mass_scale=5.0),
     )
 
