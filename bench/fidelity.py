@@ -37,8 +37,8 @@ def _one(args):
     from factory.demo import start_state
     from factory.mujoco_model import build_mujoco_world
     from factory.planning.greedy import greedy_search
-    from factory.planning.plan import CONTACT, TRANSIT, Segment
-    from factory.rollout import Chunk, RolloutConfig, execute_chunk, knot_samples
+    from factory.planning.plan import CONTACT
+    from factory.rollout import Chunk, RolloutConfig, execute_segment, knot_samples
     from factory.tasks import get_task
 
     task = get_task("iiwa_bimanual")
@@ -62,11 +62,7 @@ def _one(args):
     for seg in plan.segments:
         if seg.kind != CONTACT:
             continue
-        # Hold the last command for SETTLE_STEPS planner steps, so the segment's end is judged once
-        # the arms have caught up with it (the actuators' lag is measured by the step horizons).
-        hold = Segment(TRANSIT, np.repeat(seg.q[-1:], SETTLE_STEPS + 1, axis=0),
-                       np.repeat(seg.u[-1:], SETTLE_STEPS, axis=0))
-        ep = execute_chunk(world, Chunk(seg, hold), task.data_dt, cfg, cm=cm, task=task)
+        ep = execute_segment(world, seg, task.data_dt, cfg, SETTLE_STEPS, cm, task)
         idx = knot_samples(Chunk(seg, None), task.data_dt, cfg, world.n_obj_q)
         row = {"steps": seg.num_steps}
         for k in HORIZONS:  # executed against planned at the same time (the plan interpolated)

@@ -17,7 +17,7 @@ import numpy as np
 
 from factory.contact import ContactModel
 from factory.mujoco_model import MujocoWorld, object_tilt
-from factory.planning.plan import CONTACT, Plan, Segment
+from factory.planning.plan import CONTACT, TRANSIT, Plan, Segment
 from factory.planning.plan_contact import PlanContactConfig, plan_contact
 from factory.tasks import Task
 from factory.tasks.base import wrap_angle
@@ -33,7 +33,7 @@ class RolloutConfig:
     # Slow in contact so the quasi-dynamic plan holds: at 0.5 rad/s the cylinder was measured
     # spinning on for 0.6 rad after release (low table friction); the reference used 0.1 rad/s.
     v_contact: float = 0.15  # rad/s, fastest commanded joint motion while pushing
-    v_transit: float = 0.5  # rad/s in collision-free motion
+    v_transit: float = 1.0  # rad/s in collision-free motion (0.5 made transits two thirds of a demo)
     min_step: float = 0.1  # s, shortest duration of one planner step
     max_tilt: float = 0.3  # rad; a cylinder tipped further is a failed execution
     # "open-loop": replay the planned commands (the paper's protocol). "closed-loop": at every
@@ -112,6 +112,15 @@ def knot_samples(chunk: Chunk, dt: float, cfg: RolloutConfig, n_o: int) -> np.nd
     q, u, k_contact = chunk.steps()
     t = timeline(q, u, n_o, k_contact, cfg)
     return np.ceil(t / dt - 1e-9).astype(int)
+
+
+def execute_segment(world: MujocoWorld, seg: Segment, dt: float, cfg: RolloutConfig, settle_steps: int = 5,
+                    cm: ContactModel | None = None, task: Task | None = None) -> Episode:
+    """One contact segment alone from its planned start, its last command then held for
+    `settle_steps` planner steps (min_step each) so that its end is judged once the arms have
+    caught up (how bench/fidelity.py measures drift)."""
+    hold = Segment(TRANSIT, np.repeat(seg.q[-1:], settle_steps + 1, axis=0), np.repeat(seg.u[-1:], settle_steps, axis=0))
+    return execute_chunk(world, Chunk(seg, hold), dt, cfg, cm, task)
 
 
 def execute_chunk(world: MujocoWorld, chunk: Chunk, dt: float, cfg: RolloutConfig,

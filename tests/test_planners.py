@@ -148,3 +148,31 @@ def test_contact_rrt_reaches_a_modest_goal_and_its_plan_alternates(cm, small_tas
     assert all(a != b for a, b in zip(kinds, kinds[1:]))  # repeated regrasps were merged
     for prev, nxt in zip(plan.segments, plan.segments[1:]):  # segments join up
         assert np.allclose(prev.q[-1], nxt.q[0])
+
+
+@pytest.mark.parametrize("execution", ["open-loop", "closed-loop"])
+def test_a_long_greedy_segment_executes_as_planned(cm, task, start, execution):
+    """A 30-step push toward the real goal, replayed alone in MuJoCo, ends where the plan says:
+    within 2 cm, and with 85-115 % of the planned yaw change (bench/fidelity.py measures this on
+    many segments)."""
+    from factory.rollout import RolloutConfig, execute_segment
+
+    plan = greedy_search(cm, task, start, np.random.default_rng(0), GreedyConfig(max_segments=1))
+    seg = next(s for s in plan.segments if s.kind == CONTACT)
+    assert seg.num_steps >= 30
+    planned = seg.q[-1][2] - seg.q[0][2]
+    assert planned > 0.5  # it really turns the cylinder toward the goal
+    ep = execute_segment(build_mujoco_world(task.scene), seg, task.data_dt, RolloutConfig(execution=execution),
+                         cm=cm, task=task)
+    end = ep.object_pose[-1]
+    assert np.hypot(*(end[:2] - seg.q[-1][:2])) < 0.02
+    assert 0.85 < (end[2] - seg.q[0][2]) / planned < 1.15
+    assert ep.max_tilt < 0.05
+
+
+def test_greedy_segments_end_for_a_recorded_reason(small_demo):
+    from factory.planning.greedy import SEGMENT_ENDS
+
+    ends = small_demo.plan.info["segment_ends"]
+    assert len(ends) == small_demo.plan.num_contact_segments and set(ends) <= set(SEGMENT_ENDS)
+    assert ends[-1] == "goal"  # the plan reached its goal, so its last push ended there
