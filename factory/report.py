@@ -2,6 +2,8 @@
 
 from __future__ import annotations
 
+import numpy as np
+
 
 def _fmt(v, spec=".3f") -> str:
     if v is None:
@@ -11,6 +13,10 @@ def _fmt(v, spec=".3f") -> str:
     return str(v)
 
 
+def _median(values) -> float | None:
+    return float(np.median(values)) if len(values) else None
+
+
 def manifest_summary(man: dict) -> dict:
     """The figures a user compares datasets by, flat, from the manifest alone."""
     ent, rates = man["entropy"], man["rates"]
@@ -18,6 +24,7 @@ def manifest_summary(man: dict) -> dict:
         "version": man["version"],
         "task": man["task"],
         "planner": man["planner"],
+        "execution": man.get("execution", "open-loop"),  # versions made before the mode existed
         "seed": man["seed"],
         "demos": man["num_demos"],
         "attempted": man["num_demos_attempted"],
@@ -31,6 +38,8 @@ def manifest_summary(man: dict) -> dict:
         "progress_entropy": ent["progress"]["entropy"],
         "progress_negative_fraction": ent["progress"]["negative_fraction"],
         "contact_segments": len(ent["progress"]["values"]),
+        "segments_per_demo_median": _median([d["num_segments"] for d in man["demos"]]),
+        "demo_seconds_median": _median([d["num_steps"] * man["dt"] for d in man["demos"]]),
         "regrasp_entropy": ent["regrasp"]["mean"],
         "size_bytes": man.get("size_bytes"),
         "created_at": man["created_at"],
@@ -38,7 +47,7 @@ def manifest_summary(man: dict) -> dict:
 
 
 ROWS = (  # (key, label, format)
-    ("task", "task", None), ("planner", "planner", None), ("seed", "seed", None),
+    ("task", "task", None), ("planner", "planner", None), ("execution", "execution", None), ("seed", "seed", None),
     ("demos", "demos published", None), ("attempted", "demos attempted", None),
     ("episodes", "episodes (chunks)", None), ("steps", "steps", None),
     ("plan_success", "plans reaching the goal", ".1%"), ("accepted", "demos accepted", ".1%"),
@@ -46,6 +55,8 @@ ROWS = (  # (key, label, format)
     ("velocity_linear_entropy", "velocity entropy, linear (mean over cells)", ".3f"),
     ("velocity_angular_entropy", "velocity entropy, angular (mean over cells)", ".3f"),
     ("contact_segments", "contact segments", None),
+    ("segments_per_demo_median", "contact segments per demo (median)", ".1f"),
+    ("demo_seconds_median", "demo length, s (median)", ".1f"),
     ("progress_entropy", "progress-per-segment entropy", ".3f"),
     ("progress_negative_fraction", "segments with negative progress", ".1%"),
     ("regrasp_entropy", "regrasp entropy (mean over 25 intervals)", ".3f"),

@@ -45,6 +45,7 @@ class DatasetSummary(BaseModel):
     version: str
     task: str
     planner: str
+    execution: str
     seed: int
     demos: int
     attempted: int
@@ -58,6 +59,8 @@ class DatasetSummary(BaseModel):
     progress_entropy: float | None
     progress_negative_fraction: float | None
     contact_segments: int
+    segments_per_demo_median: float | None
+    demo_seconds_median: float | None
     regrasp_entropy: float | None
     size_bytes: int | None
     created_at: str

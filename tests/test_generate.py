@@ -86,6 +86,33 @@ def test_identical_bytes_with_one_and_two_workers(one_worker, tmp_path):
     assert m1["files"] == m2["files"] and m1["entropy"] == m2["entropy"]
 
 
+@pytest.fixture(scope="module")
+def closed_loop(ray_home, tmp_path_factory):
+    store = Store(tmp_path_factory.mktemp("closed"))
+    return store, run_job(JobSpec(**SPEC, workers=1, execution="closed-loop"), store.home)
+
+
+def test_execution_mode_is_recorded_and_part_of_the_data_identity(one_worker, closed_loop):
+    (s_open, r_open), (s_closed, r_closed) = one_worker, closed_loop
+    m_open, m_closed = s_open.manifest(r_open.version), s_closed.manifest(r_closed.version)
+    assert m_open["execution"] == m_open["config"]["rollout"]["execution"] == "open-loop"
+    assert m_closed["execution"] == m_closed["config"]["rollout"]["execution"] == "closed-loop"
+    assert JobSpec(**SPEC).data_identity() != JobSpec(**SPEC, execution="closed-loop").data_identity()
+    # Same seeds, same plans, different execution: the recorded data differ.
+    assert data_bytes(s_open, r_open.version) != data_bytes(s_closed, r_closed.version)
+    # Every execution parameter is in the manifest.
+    mj = m_open["config"]["mujoco"]
+    assert {"timestep", "impratio", "solref", "table", "object_damping"} <= set(mj)
+    assert m_open["config"]["planner"]["grasp_candidates"] >= 1
+
+
+def test_closed_loop_bytes_are_the_same_with_two_workers(closed_loop, tmp_path):
+    store1, res1 = closed_loop
+    store2 = Store(tmp_path)
+    res2 = run_job(JobSpec(**SPEC, workers=2, execution="closed-loop"), store2.home)
+    assert data_bytes(store2, res2.version) == data_bytes(store1, res1.version)
+
+
 def test_worker_killed_mid_shard_loses_and_duplicates_nothing(one_worker, tmp_path, monkeypatch):
     store1, _ = one_worker
     monkeypatch.setenv("FACTORY_FAILPOINT", "kill_shard:0")  # SIGKILL the worker during shard 0's first run
