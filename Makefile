@@ -28,6 +28,7 @@ test: $(STAMP)
 bench: $(STAMP)
 	$(BIN)/python bench/contact_step.py
 	$(BIN)/python bench/planners.py --seeds 50
+	$(BIN)/python bench/fidelity.py --seeds 12
 	$(BIN)/python bench/generate.py
 
 clean:

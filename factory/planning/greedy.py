@@ -1,8 +1,10 @@
 """Greedy Search (the paper's Algorithm 2): grasp, push toward the final goal until stuck, regrasp.
 
 No subgoals are sampled: every PlanContact step aims at the goal itself, which is what makes the
-demonstrations consistent. A contact segment ends at the goal, at an active padded joint limit,
-when PlanContact finds no improving command, or when progress stalls; then the arms regrasp.
+demonstrations consistent. A contact segment ends when PlanContact finds no improving command
+(at a joint limit or not), at the goal, or when progress stalls; then the arms regrasp. Of a few
+sampled grasps, the one whose push gets furthest is used: most grasps cannot turn the cylinder
+far, and one that can ends its segment at the arms' joint limits, as the paper describes.
 """
 
 from __future__ import annotations

@@ -7,8 +7,9 @@ a few steps). The smoothed model gives the sensitivity B at u_bar; the predictio
 q_obj+(u_bar + du) ~ f(q, u_bar)_obj + B_obj du with f the forward step. The QP
     min |W (q_obj+(u_bar) + B_obj du - q_des)|^2 + rho |du|^2
     s.t. |du|_inf <= s,  padded joint limits on u_bar + du,  predicted object xy inside the bounds
-is solved by ProxSuite, and the command is kept only if the forward step from it really brings
-the object closer to q_des; otherwise the trust region s is halved.
+is solved by ProxSuite for each trust region s of a halving schedule; a command counts only if the
+forward step from it really brings the object closer to q_des, and the best of them is kept
+(`selection="best"`; `"first"` keeps the largest s that improves, one QP when it does).
 
 Why the forward step is not the kappa = 100 barrier step by default: the barrier acts at a distance.
 With the arms a few centimetres from the cylinder and u = q_a it moves the object ~4 cm per step
