@@ -32,7 +32,7 @@ SETTLE_STEPS = 5  # planner steps (min_step each) that the last command is held 
 
 
 def _one(args):
-    seed, table_friction, v_contact, execution, damping, impratio, solref = args
+    seed, table_friction, v_contact, execution, damping, impratio, solref, rot_damping = args
     from factory.contact import ContactModel
     from factory.demo import start_state
     from factory.mujoco_model import build_mujoco_world
@@ -46,6 +46,8 @@ def _one(args):
     scene = task.scene
     if table_friction is not None:
         scene = replace(scene, table=replace(scene.table, friction=table_friction))
+    if rot_damping is not None:
+        scene = replace(scene, obj=replace(scene.obj, rotational_damping=rot_damping))
     if solref is not None:
         scene = replace(scene, sim=replace(scene.sim, solref=(solref, 1.0)))
     if impratio is not None:
@@ -92,9 +94,10 @@ def main(argv=None) -> int:
     p.add_argument("--object-damping", type=float, default=None, help="override the object's damping")
     p.add_argument("--impratio", type=float, default=None, help="override MuJoCo's impratio")
     p.add_argument("--solref", type=float, default=None, help="override MuJoCo's contact time constant (s)")
+    p.add_argument("--rotational-damping", type=float, default=None, help="override the object's rotational damping")
     p.add_argument("--execution", choices=("open-loop", "closed-loop"), default="open-loop")
     a = p.parse_args(argv)
-    jobs = [(s, a.table_friction, a.v_contact, a.execution, a.object_damping, a.impratio, a.solref) for s in range(a.first_seed, a.first_seed + a.seeds)]
+    jobs = [(s, a.table_friction, a.v_contact, a.execution, a.object_damping, a.impratio, a.solref, a.rotational_damping) for s in range(a.first_seed, a.first_seed + a.seeds)]
     with ProcessPoolExecutor(a.workers) as ex:
         rows = [r for rs in ex.map(_one, jobs) for r in rs]
 
@@ -103,7 +106,7 @@ def main(argv=None) -> int:
         return float(np.median(vals)) if vals else None
 
     out = {"seeds": a.seeds, "first_seed": a.first_seed, "execution": a.execution,
-           "table_friction": a.table_friction, "v_contact": a.v_contact, "object_damping": a.object_damping, "impratio": a.impratio, "solref": a.solref,
+           "table_friction": a.table_friction, "v_contact": a.v_contact, "object_damping": a.object_damping, "impratio": a.impratio, "solref": a.solref, "rotational_damping": a.rotational_damping,
            "segments": len(rows), "median_segment_steps": med("steps")}
     for key in ["step1", "step15", "segment"]:
         out[f"{key}_pos_err_median"] = med(f"{key}_pos_err")

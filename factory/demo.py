@@ -84,7 +84,8 @@ def demo_config(task: Task, planner: str, greedy_cfg: GreedyConfig = GreedyConfi
         "rollout": asdict(rollout_cfg),
         "contact_model": asdict(scene.contact),
         "mujoco": {**asdict(scene.sim), "table": None if scene.table is None else asdict(scene.table),
-                   "object_damping": scene.obj.damping, "object_mass": scene.obj.mass,
+                   "object_damping": scene.obj.damping,
+                   "object_rotational_damping": scene.obj.rotational_damping, "object_mass": scene.obj.mass,
                    "object_friction": scene.obj.friction},
     }
 

@@ -210,6 +210,7 @@ def build_mujoco_world(scene: Scene) -> MujocoWorld:
     # A joint's damping is one number for all its dofs; the object's goes on translation only
     # (see ObjectSpec.damping), so it is set per dof on the compiled model.
     model.dof_damping[model.jnt_dofadr[oj]:model.jnt_dofadr[oj] + 3] = scene.obj.damping
+    model.dof_damping[model.jnt_dofadr[oj] + 3:model.jnt_dofadr[oj] + 6] = scene.obj.rotational_damping
     return MujocoWorld(
         scene=scene,
         model=model,

@@ -157,6 +157,7 @@ class ObjectSpec:
     # the Coulomb support friction that the planner does not model either. Rotation is left
     # undamped (measured: damping it too makes the executed yaw fall further behind the plan).
     damping: float = 0.0
+    rotational_damping: float = 0.0  # N m s/rad on the object's rotation, in MuJoCo only
 
 
 @dataclass(frozen=True)

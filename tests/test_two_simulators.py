@@ -31,6 +31,10 @@ def test_collision_spheres_agree_at_random_configurations(cm, world):
 def test_shared_parameters_reach_both_models(task, cm, world):
     m = world.model
     assert m.opt.cone == mujoco.mjtCone.mjCONE_ELLIPTIC
+    assert m.opt.impratio == task.scene.sim.impratio and m.opt.timestep == task.scene.sim.timestep
+    # The object's damping: translation and rotation, as the scene says (README "IiwaBimanual").
+    d = m.dof_damping[world.obj_dof:world.obj_dof + 6]
+    np.testing.assert_allclose(d, [task.scene.obj.damping] * 3 + [task.scene.obj.rotational_damping] * 3)
     np.testing.assert_allclose(m.actuator_gainprm[world.actuators, 0], task.scene.kp())  # kp = K_a
     np.testing.assert_allclose(m.jnt_range[[m.dof_jntid[d] for d in world.robot_dof]],
                                np.column_stack(task.scene.joint_limits()))
@@ -59,7 +63,7 @@ def test_cylinder_rests_still_on_the_table(task, world):
 def test_push_moves_cylinder_the_same_way_in_both(task, seed):
     r = run_push(task, seed=seed)
     # The plan is quasi-dynamic (no momentum, no table friction) and MuJoCo is second order with a
-    # low-friction table, so the cylinder coasts a little after contact ends: same direction, and
+    # frictionless, damped table, so the cylinder coasts a little after contact ends: same direction, and
     # a distance within 30 %, which is well inside the 10 cm success threshold of the task.
     assert np.linalg.norm(r.plan_displacement[:2]) > 0.05
     assert r.direction_cosine > 0.95

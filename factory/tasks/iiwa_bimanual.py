@@ -82,6 +82,10 @@ def make_scene() -> Scene:
         motion="planar",
         plane_height=PLANE_HEIGHT,
         damping=10.0,  # N s/m on translation: a 0.1 s time constant for the 1 kg cylinder
+        # N m s/rad: a 0.45 s time constant for its yaw inertia, so a cylinder that a push leaves
+        # spinning on the frictionless table stops (without it Contact-RRT's released cylinders
+        # spun on by up to 1.3 rad during transits; measured on seed 1).
+        rotational_damping=0.1,
     )
     return Scene(
         name="iiwa_bimanual",
