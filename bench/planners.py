@@ -51,7 +51,7 @@ def main(argv=None) -> int:
     p.add_argument("--first-seed", type=int, default=0, help="seeds are first-seed .. first-seed + seeds - 1")
     p.add_argument("--planners", default="greedy,rrt")
     p.add_argument("--workers", type=int, default=2)
-    p.add_argument("--execution", choices=("open-loop", "closed-loop"), default="open-loop")
+    p.add_argument("--execution", choices=("open-loop", "closed-loop"), default="closed-loop")
     p.add_argument("--rrt-nodes", type=int, default=6000, help="Contact-RRT node budget")
     a = p.parse_args(argv)
     out = {}

@@ -222,7 +222,7 @@ def build_parser() -> argparse.ArgumentParser:
     plan.add_argument("--task", choices=TASKS, default="iiwa_bimanual")
     plan.add_argument("--planner", choices=PLANNERS, default="greedy")
     plan.add_argument("--seed", type=int, default=0)
-    plan.add_argument("--execution", choices=EXECUTION_MODES, default="open-loop",
+    plan.add_argument("--execution", choices=EXECUTION_MODES, default="closed-loop",
                       help="replay the plan's commands, or command each contact step from the executed state")
     plan.add_argument("--json", action="store_true", help="print only the JSON summary")
     plan.add_argument("--video", metavar="PATH.mp4", help="render the executed demo offscreen to an MP4")
@@ -236,7 +236,7 @@ def build_parser() -> argparse.ArgumentParser:
     gen.add_argument("--planner", default="greedy", help=f"one of: {', '.join(PLANNERS)}")
     gen.add_argument("--num-demos", type=int, required=True, help="accepted demos to publish")
     gen.add_argument("--seed", type=int, default=0)
-    gen.add_argument("--execution", default=None, help=f"one of: {', '.join(EXECUTION_MODES)} (default open-loop)")
+    gen.add_argument("--execution", default=None, help=f"one of: {', '.join(EXECUTION_MODES)} (default closed-loop)")
     gen.add_argument("--workers", type=int, default=None, help="shards run at once (default 2)")
     gen.add_argument("--shard-size", type=int, default=None, help="demo attempts per shard (default 2)")
     gen.add_argument("--max-attempts-factor", type=float, default=None,

@@ -36,10 +36,13 @@ class RolloutConfig:
     v_transit: float = 1.0  # rad/s in collision-free motion (0.5 made transits two thirds of a demo)
     min_step: float = 0.1  # s, shortest duration of one planner step
     max_tilt: float = 0.3  # rad; a cylinder tipped further is a failed execution
-    # "open-loop": replay the planned commands (the paper's protocol). "closed-loop": at every
+    # "open-loop": replay the planned commands (the paper's protocol). "closed-loop" (the default:
+    # more executions meet the goal, README "Consistent demonstrations"): at every
     # planner step of a contact segment, PlanContact from the executed MuJoCo state toward the
-    # plan's next object pose, around the planned command; transits replay as planned.
-    execution: str = "open-loop"
+    # plan's next object pose, around the planned command, and after the plan's last push up to
+    # `finish_steps` more toward its final pose; transits replay as planned.
+    execution: str = "closed-loop"
+    finish_steps: int = 20  # closed loop: extra steps at most after the plan's last push
 
     def __post_init__(self):
         if self.execution not in EXECUTION_MODES:
@@ -189,6 +192,19 @@ def _execute_closed_loop(world: MujocoWorld, chunk: Chunk, dt: float, cfg: Rollo
         u = u_plan if step is None else step.u
         dur = max(cfg.min_step, float(np.max(np.abs(u - prev))) / cfg.v_contact)
         run(u, max(1, int(np.ceil(dur / dt - 1e-9))), seg.q[k], seg.q[k + 1])
+    if chunk.transit is None:
+        # The plan's last push: keep pushing from the executed state toward its final pose while
+        # that improves, so an execution that fell short of the plan still finishes the task.
+        target = seg.q[-1][:n_o]
+        for _ in range(cfg.finish_steps):
+            q_exec = world.plan_state()
+            q_exec[:n_o] = _continue_yaw(q_exec[:n_o], target)
+            q_exec[n_o:] = np.clip(q_exec[n_o:], cm.lower, cm.upper)
+            step = plan_contact(cm, task, q_exec, target, prev, FINISHING)
+            if step is None or step.approach:
+                break
+            dur = max(cfg.min_step, float(np.max(np.abs(step.u - prev))) / cfg.v_contact)
+            run(step.u, max(1, int(np.ceil(dur / dt - 1e-9))), seg.q[-1], seg.q[-1])
     contact_end = len(cmds)
     if chunk.transit is not None:
         tr = chunk.transit
@@ -215,6 +231,9 @@ def _continue_yaw(q_obj: np.ndarray, ref: np.ndarray) -> np.ndarray:
 # region than planning since the command only corrects the plan's own, and no squeeze penalty: in
 # MuJoCo the joints lag their commands, so u - q_a is large while the arms move and penalising it
 # would hold the push back.
+# Finishing steps aim at a fixed pose from wherever execution left the object: PlanContact's own
+# acceptance test (a real improvement of the weighted error) decides when to stop.
+FINISHING = PlanContactConfig(trust_region=0.04, min_trust_region=0.005, squeeze_weight=0.0, weights=(1.0, 1.0, 1.0))
 TRACKING = PlanContactConfig(trust_region=0.04, min_trust_region=0.005, min_improvement=0.0,
                              squeeze_weight=0.0, weights=(1.0, 1.0, 1.0))
 

@@ -23,7 +23,7 @@ class JobSpec(BaseModel):
 
     task: TaskName = "iiwa_bimanual"
     planner: PlannerName = "greedy"
-    execution: ExecutionMode = Field(default="open-loop", description="how plans are executed in MuJoCo "
+    execution: ExecutionMode = Field(default="closed-loop", description="how plans are executed in MuJoCo "
                                      "(part of the data's identity)")
     num_demos: int = Field(ge=1, le=MAX_DEMOS, description="accepted demos to publish")
     # JSON numbers are exact only up to 2^53: above it a client's float rounding can push a valid seed

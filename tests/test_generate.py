@@ -87,29 +87,29 @@ def test_identical_bytes_with_one_and_two_workers(one_worker, tmp_path):
 
 
 @pytest.fixture(scope="module")
-def closed_loop(ray_home, tmp_path_factory):
-    store = Store(tmp_path_factory.mktemp("closed"))
-    return store, run_job(JobSpec(**SPEC, workers=1, execution="closed-loop"), store.home)
+def open_loop(ray_home, tmp_path_factory):
+    store = Store(tmp_path_factory.mktemp("open"))
+    return store, run_job(JobSpec(**SPEC, workers=1, execution="open-loop"), store.home)
 
 
-def test_execution_mode_is_recorded_and_part_of_the_data_identity(one_worker, closed_loop):
-    (s_open, r_open), (s_closed, r_closed) = one_worker, closed_loop
+def test_execution_mode_is_recorded_and_part_of_the_data_identity(one_worker, open_loop):
+    (s_closed, r_closed), (s_open, r_open) = one_worker, open_loop
     m_open, m_closed = s_open.manifest(r_open.version), s_closed.manifest(r_closed.version)
     assert m_open["execution"] == m_open["config"]["rollout"]["execution"] == "open-loop"
     assert m_closed["execution"] == m_closed["config"]["rollout"]["execution"] == "closed-loop"
-    assert JobSpec(**SPEC).data_identity() != JobSpec(**SPEC, execution="closed-loop").data_identity()
+    assert JobSpec(**SPEC).data_identity() != JobSpec(**SPEC, execution="open-loop").data_identity()
     # Same seeds, same plans, different execution: the recorded data differ.
     assert data_bytes(s_open, r_open.version) != data_bytes(s_closed, r_closed.version)
     # Every execution parameter is in the manifest.
-    mj = m_open["config"]["mujoco"]
+    mj = m_closed["config"]["mujoco"]
     assert {"timestep", "impratio", "solref", "table", "object_damping"} <= set(mj)
     assert m_open["config"]["planner"]["grasp_candidates"] >= 1
 
 
-def test_closed_loop_bytes_are_the_same_with_two_workers(closed_loop, tmp_path):
-    store1, res1 = closed_loop
+def test_open_loop_bytes_are_the_same_with_two_workers(open_loop, tmp_path):
+    store1, res1 = open_loop
     store2 = Store(tmp_path)
-    res2 = run_job(JobSpec(**SPEC, workers=2, execution="closed-loop"), store2.home)
+    res2 = run_job(JobSpec(**SPEC, workers=2, execution="open-loop"), store2.home)
     assert data_bytes(store2, res2.version) == data_bytes(store1, res1.version)
 
 

@@ -176,3 +176,18 @@ def test_greedy_segments_end_for_a_recorded_reason(small_demo):
     ends = small_demo.plan.info["segment_ends"]
     assert len(ends) == small_demo.plan.num_contact_segments and set(ends) <= set(SEGMENT_ENDS)
     assert ends[-1] == "goal"  # the plan reached its goal, so its last push ended there
+
+
+def test_closed_loop_finishes_a_push_that_fell_short_open_loop(task, cm):
+    """A demo whose replayed last push leaves the cylinder 0.29 rad short of the goal (open loop)
+    meets the goal when that push is commanded from the executed state and finished."""
+    from factory.rollout import RolloutConfig
+
+    seed = 8791420103021876647  # from a 100-demo dataset of job seed 7 (README "Consistent demonstrations")
+    world = build_mujoco_world(task.scene)
+    open_ = make_demo(task, "greedy", seed, cm=cm, world=world, rollout_cfg=RolloutConfig(execution="open-loop"))
+    closed = make_demo(task, "greedy", seed, cm=cm, world=world, rollout_cfg=RolloutConfig(execution="closed-loop"))
+    assert open_.plan.reached_goal and closed.plan.reached_goal
+    assert open_.rollout.accepted and not open_.rollout.success
+    assert closed.rollout.accepted and closed.rollout.success
+    assert closed.rollout.orientation_error < 0.5 * task.success_orientation
