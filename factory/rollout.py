@@ -256,7 +256,9 @@ class Rollout:
 
 def rollout_plan(task: Task, world: MujocoWorld, plan: Plan, cfg: RolloutConfig = RolloutConfig(),
                  cm: ContactModel | None = None) -> Rollout:
-    """Execute every chunk of `plan` and judge the result (closed-loop execution needs `cm`)."""
+    """Execute every chunk of `plan` and judge the result (closed loop uses `cm`, built if not given)."""
+    if cfg.execution == "closed-loop" and cm is None:
+        cm = ContactModel(task.scene)
     episodes = tuple(execute_chunk(world, c, task.data_dt, cfg, cm, task) for c in chunk_plan(plan))
     reason = ""
     for i, e in enumerate(episodes):
