@@ -135,6 +135,8 @@ def execute_chunk(world: MujocoWorld, chunk: Chunk, dt: float, cfg: RolloutConfi
     if cfg.execution == "closed-loop" and chunk.contact is not None:
         if cm is None or task is None:
             raise ValueError("closed-loop execution needs the contact model and the task")
+        if world.scene.obj.motion != "planar":
+            raise ValueError("closed-loop execution supports planar objects (x, y, yaw) only")
         return _execute_closed_loop(world, chunk, dt, cfg, cm, task)
     q, u, k_contact = chunk.steps()
     n_o = world.n_obj_q
@@ -170,7 +172,6 @@ def _execute_closed_loop(world: MujocoWorld, chunk: Chunk, dt: float, cfg: Rollo
     world.set_plan_state(seg.q[0])
     states, cmds, plan_q, tilt = [], [], [], 0.0
     prev = seg.q[0, n_o:]
-    track_cfg = TRACKING
 
     def run(u_to, n_samples, q_from, q_to):
         nonlocal prev, tilt
@@ -184,11 +185,8 @@ def _execute_closed_loop(world: MujocoWorld, chunk: Chunk, dt: float, cfg: Rollo
         prev = u_to
 
     for k in range(seg.num_steps):
-        q_exec = world.plan_state()
-        q_exec[:n_o] = _continue_yaw(q_exec[:n_o], seg.q[k][:n_o])
-        q_exec[n_o:] = np.clip(q_exec[n_o:], cm.lower, cm.upper)
         u_plan = seg.u[k]
-        step = plan_contact(cm, task, q_exec, seg.q[k + 1][:n_o], u_plan, track_cfg)
+        step = plan_contact(cm, task, _executed_q(world, cm, seg.q[k]), seg.q[k + 1][:n_o], u_plan, TRACKING)
         u = u_plan if step is None else step.u
         dur = max(cfg.min_step, float(np.max(np.abs(u - prev))) / cfg.v_contact)
         run(u, max(1, int(np.ceil(dur / dt - 1e-9))), seg.q[k], seg.q[k + 1])
@@ -197,10 +195,7 @@ def _execute_closed_loop(world: MujocoWorld, chunk: Chunk, dt: float, cfg: Rollo
         # that improves, so an execution that fell short of the plan still finishes the task.
         target = seg.q[-1][:n_o]
         for _ in range(cfg.finish_steps):
-            q_exec = world.plan_state()
-            q_exec[:n_o] = _continue_yaw(q_exec[:n_o], target)
-            q_exec[n_o:] = np.clip(q_exec[n_o:], cm.lower, cm.upper)
-            step = plan_contact(cm, task, q_exec, target, prev, FINISHING)
+            step = plan_contact(cm, task, _executed_q(world, cm, seg.q[-1]), target, prev, FINISHING)
             if step is None or step.approach:
                 break
             dur = max(cfg.min_step, float(np.max(np.abs(step.u - prev))) / cfg.v_contact)
@@ -220,20 +215,22 @@ def _execute_closed_loop(world: MujocoWorld, chunk: Chunk, dt: float, cfg: Rollo
     return _episode(np.array(states), np.array(cmds), contact_end, np.array(plan_q), seg.q[0], n_o, tilt)
 
 
-def _continue_yaw(q_obj: np.ndarray, ref: np.ndarray) -> np.ndarray:
-    """The executed planar pose with its yaw on the plan's unwrapped branch."""
-    out = np.array(q_obj, float)
-    out[2] = ref[2] + wrap_angle(out[2] - ref[2])
-    return out
+def _executed_q(world: MujocoWorld, cm: ContactModel, q_plan: np.ndarray) -> np.ndarray:
+    """The executed state as a planner configuration: yaw on the plan's unwrapped branch, joints
+    clipped into their limits (contact can push a joint a hair past one)."""
+    q = world.plan_state()
+    q[2] = q_plan[2] + wrap_angle(q[2] - q_plan[2])
+    n_o = world.n_obj_q
+    q[n_o:] = np.clip(q[n_o:], cm.lower, cm.upper)
+    return q
 
 
-# PlanContact as a tracking controller: a tighter trust
-# region than planning since the command only corrects the plan's own, and no squeeze penalty: in
-# MuJoCo the joints lag their commands, so u - q_a is large while the arms move and penalising it
-# would hold the push back.
 # Finishing steps aim at a fixed pose from wherever execution left the object: PlanContact's own
 # acceptance test (a real improvement of the weighted error) decides when to stop.
 FINISHING = PlanContactConfig(trust_region=0.04, min_trust_region=0.005, squeeze_weight=0.0, weights=(1.0, 1.0, 1.0))
+# PlanContact as a tracking controller: a tighter trust region than planning since the command
+# only corrects the plan's own, and no squeeze penalty: in MuJoCo the joints lag their commands,
+# so u - q_a is large while the arms move and penalising it would hold the push back.
 TRACKING = PlanContactConfig(trust_region=0.04, min_trust_region=0.005, min_improvement=0.0,
                              squeeze_weight=0.0, weights=(1.0, 1.0, 1.0))
 
