@@ -71,7 +71,6 @@ class ContactStep:
     u: np.ndarray  # the command
     q_next: np.ndarray  # smoothed next configuration
     error: float  # weighted object error to q_des after the step
-    at_joint_limit: bool  # a padded joint limit is active at the command
     trust_region: float
     approach: bool = False  # the step only closes the gap between the arms and the object
 
@@ -179,9 +178,7 @@ def plan_contact(cm: ContactModel, task: Task, q: np.ndarray, q_des: np.ndarray,
         s *= 0.5
     if best is not None:
         u, q_next, err = best
-        r = q_next[n_o:]  # contact can push a joint past its padding even if u respects it
-        at_limit = bool(np.any((u <= lo + 1e-4) | (u >= hi - 1e-4) | (r < lo) | (r > hi)))
-        return ContactStep(u, q_next, err, at_limit, best_s)
+        return ContactStep(u, q_next, err, best_s)
     return _approach_step(cm, task, q, u_bar, err0, cfg, lo, hi)
 
 
@@ -228,9 +225,7 @@ def _approach_step(cm: ContactModel, task: Task, q, u_bar, err0: float, cfg: Pla
         return None
     if np.max(np.abs(q_next[:n_o] - q[:n_o])) > 1e-6:
         return None  # it touched the object after all; let the caller stop here
-    r = q_next[n_o:]
-    at_limit = bool(np.any((u <= lo + 1e-4) | (u >= hi - 1e-4) | (r < lo) | (r > hi)))
-    return ContactStep(u, q_next, err0, at_limit, cfg.trust_region, approach=True)
+    return ContactStep(u, q_next, err0, cfg.trust_region, approach=True)
 
 
 def _inside_or_not_further(task: Task, xy: np.ndarray, xy_next: np.ndarray) -> bool:
