@@ -1,7 +1,14 @@
 """Trainer speed: training samples/s at batch 256, sampler windows/s, and the latency of one
-20-step action chunk at batch 1 and batch 100.
+20-step action chunk at batch 1 and batch 100, against a reference 1D U-Net of the same widths.
 
     python bench/trainer.py [--preset cpu|paper|tiny] [--threads N] [--steps 5]
+
+The reference is written here from the Diffusion Policy paper's description of its CNN denoiser:
+residual blocks of Conv1d-GroupNorm-Mish with FiLM from one global condition (the diffusion-step
+embedding concatenated with the flattened observations and goal), two blocks and a stride-2
+convolution per level, transposed convolutions up. It has no encoder: the condition is the raw
+vector. `ratio_vs_reference` is our training rate over its training rate, timed alternately in
+the same process.
 
 Uses synthetic episodes shaped like IiwaBimanual data (100 demos' worth of steps, 9-dim state,
 6-dim action) so it needs no dataset. Last line: one JSON object.
@@ -20,6 +27,8 @@ sys.path.insert(0, str(Path(__file__).resolve().parent.parent))
 import numpy as np  # noqa: E402
 import torch  # noqa: E402
 
+from torch import nn  # noqa: E402
+
 from trainer.config import preset  # noqa: E402
 from trainer.data import Episodes, Normalizer, WindowSampler, delta_range  # noqa: E402
 from trainer.model import DDPM  # noqa: E402
@@ -34,6 +43,78 @@ def synthetic(n_steps: int = 200_000, n_episodes: int = 2000, seed: int = 0) -> 
     starts = np.concatenate([[0], ends[:-1]]).astype(np.int64)
     states = np.cumsum(rng.normal(0, 0.01, (n_steps, 9)), axis=0).astype(np.float32)
     return Episodes(states, states[:, 3:] + 0.01, starts, ends)
+
+
+class RefBlock(nn.Module):
+    """Conv1d-GroupNorm-Mish twice, FiLM (scale, bias) from the global condition after the first."""
+
+    def __init__(self, c_in, c_out, cond, k, g):
+        super().__init__()
+        self.c1 = nn.Sequential(nn.Conv1d(c_in, c_out, k, padding=k // 2), nn.GroupNorm(g, c_out), nn.Mish())
+        self.c2 = nn.Sequential(nn.Conv1d(c_out, c_out, k, padding=k // 2), nn.GroupNorm(g, c_out), nn.Mish())
+        self.film = nn.Sequential(nn.Mish(), nn.Linear(cond, 2 * c_out))
+        self.res = nn.Conv1d(c_in, c_out, 1) if c_in != c_out else nn.Identity()
+
+    def forward(self, x, c):
+        scale, bias = self.film(c).unsqueeze(-1).chunk(2, 1)
+        return self.c2(self.c1(x) * scale + bias) + self.res(x)
+
+
+class ReferenceUnet(nn.Module):
+    """The Diffusion Policy paper's 1D conditional U-Net, as its text describes it."""
+
+    def __init__(self, action_dim, global_dim, dims, step_dim, k, g):
+        super().__init__()
+        self.step_dim = step_dim
+        self.step = nn.Sequential(nn.Linear(step_dim, 4 * step_dim), nn.Mish(), nn.Linear(4 * step_dim, step_dim))
+        cond = step_dim + global_dim
+        io = [action_dim, *dims]
+        self.down = nn.ModuleList([nn.ModuleList([RefBlock(a, b, cond, k, g), RefBlock(b, b, cond, k, g),
+                                                  nn.Conv1d(b, b, 3, 2, 1) if i < len(dims) - 1 else nn.Identity()])
+                                   for i, (a, b) in enumerate(zip(io[:-1], io[1:]))])
+        self.mid = nn.ModuleList([RefBlock(dims[-1], dims[-1], cond, k, g) for _ in range(2)])
+        self.up = nn.ModuleList([nn.ModuleList([RefBlock(2 * b, a, cond, k, g), RefBlock(a, a, cond, k, g),
+                                                nn.ConvTranspose1d(a, a, 4, 2, 1)])
+                                 for a, b in zip(reversed(dims[:-1]), reversed(dims[1:]))])
+        self.out = nn.Sequential(nn.Conv1d(dims[0], dims[0], k, padding=k // 2), nn.GroupNorm(g, dims[0]), nn.Mish(),
+                                 nn.Conv1d(dims[0], action_dim, 1))
+
+    def forward(self, x, k, obs, goal):
+        half = self.step_dim // 2
+        f = torch.exp(-torch.log(torch.tensor(10000.0)) * torch.arange(half) / (half - 1))
+        e = k.float()[:, None] * f[None]
+        c = torch.cat([self.step(torch.cat([e.sin(), e.cos()], -1)), obs.flatten(1), goal], -1)
+        h, skips = x.transpose(1, 2), []
+        for b1, b2, down in self.down:
+            h = b2(b1(h, c), c)
+            skips.append(h)
+            h = down(h)
+        for b in self.mid:
+            h = b(h, c)
+        for b1, b2, up in self.up:
+            h = up(b2(b1(torch.cat([h, skips.pop()], 1), c), c))
+        return self.out(h).transpose(1, 2)
+
+
+def train_rate(model, sampler, norm, ddpm, batch: int, steps: int, rounds: int = 3) -> float:
+    """Median samples/s over `rounds` timings of `steps` optimiser steps (one warm-up step first)."""
+    opt = torch.optim.AdamW(model.parameters(), lr=1e-4)
+    rng, gen = np.random.default_rng(0), torch.Generator().manual_seed(0)
+
+    def step():
+        loss = diffusion_loss(model, ddpm, make_batch(sampler, norm, rng, batch), gen)
+        opt.zero_grad()
+        loss.backward()
+        opt.step()
+
+    step()
+    rates = []
+    for _ in range(rounds):
+        t = time.perf_counter()
+        for _ in range(steps):
+            step()
+        rates.append(steps * batch / (time.perf_counter() - t))
+    return float(np.median(rates))
 
 
 def main() -> int:
@@ -62,23 +143,13 @@ def main() -> int:
 
     model = build_model(cfg, 9, 6)
     params = sum(p.numel() for p in model.parameters())
-    opt = torch.optim.AdamW(model.parameters(), lr=1e-4)
+    mc = cfg.model
+    ref = ReferenceUnet(6, cfg.obs_horizon * 9 + 3, list(mc.down_dims), mc.step_embed_dim, mc.kernel_size, mc.n_groups)
+    ref_params = sum(p.numel() for p in ref.parameters())
     ddpm = DDPM(cfg.train_steps)
     b = 256
-
-    gen = torch.Generator().manual_seed(0)
-
-    def step():
-        loss = diffusion_loss(model, ddpm, make_batch(sampler, norm, rng, b), gen)
-        opt.zero_grad()
-        loss.backward()
-        opt.step()
-
-    step()  # warm-up
-    t = time.perf_counter()
-    for _ in range(args.steps):
-        step()
-    train_per_s = args.steps * b / (time.perf_counter() - t)
+    train_per_s = train_rate(model, sampler, norm, ddpm, b, args.steps)
+    ref_per_s = train_rate(ref, sampler, norm, ddpm, b, args.steps)
 
     model.eval()
     policy = Policy(model, norm, cfg, {})
@@ -92,11 +163,26 @@ def main() -> int:
             policy.act(o, g, torch.Generator().manual_seed(0))
             times.append((time.perf_counter() - t) * 1e3)
         lat[batch] = float(np.median(times))
-    out = {"preset": cfg.preset, "params": params, "threads": torch.get_num_threads(),
-           "train_samples_per_s": round(train_per_s, 1), "sampler_windows_per_s": round(windows_per_s, 1),
+    ref.eval()
+    with torch.no_grad():
+        o, _, g, _ = sampler.sample(rng, 1)
+        ot, gt = torch.from_numpy(norm.normalize("state", o)).float(), torch.from_numpy(norm.normalize("goal", g)).float()
+        times = []
+        for _ in range(6):
+            t = time.perf_counter()
+            ddpm.sample(ref, (1, cfg.action_horizon, 6), ot, gt, cfg.inference_steps, torch.Generator().manual_seed(0))
+            times.append((time.perf_counter() - t) * 1e3)
+        ref_lat = float(np.median(times[1:]))
+    out = {"preset": cfg.preset, "params": params, "reference_params": ref_params, "threads": torch.get_num_threads(),
+           "train_samples_per_s": round(train_per_s, 1), "reference_train_samples_per_s": round(ref_per_s, 1),
+           "ratio_vs_reference": round(train_per_s / ref_per_s, 3),
+           "reference_chunk_ms_batch1": round(ref_lat, 2),
+           "sampler_windows_per_s": round(windows_per_s, 1),
            "sampler_over_train": round(windows_per_s / train_per_s, 1),
            "chunk_ms_batch1": round(lat[1], 2), "chunk_ms_batch100": round(lat[100], 2)}
     print(f"preset {cfg.preset}: {params / 1e6:.2f} M parameters, {out['threads']} threads")
+    print(f"  reference U-Net: {ref_params / 1e6:.2f} M parameters, {ref_per_s:.0f} samples/s, "
+          f"{ref_lat:.1f} ms per batch-1 chunk; ours/reference {out['ratio_vs_reference']}x")
     print(f"  training: {train_per_s:.0f} samples/s at batch 256; sampler: {windows_per_s:.0f} windows/s "
           f"({out['sampler_over_train']}x)")
     print(f"  one {cfg.inference_steps}-step chunk: {lat[1]:.1f} ms at batch 1, {lat[100]:.1f} ms at batch 100")

@@ -7,7 +7,7 @@ import sys
 from pathlib import Path
 
 from factory.cliargs import Parser
-from trainer.cli import add_rollout_args, check_rollout_args
+from trainer.cli import add_device_arg, add_rollout_args, check_rollout_args, device_or_exit
 
 
 def server_main(argv=None) -> int:
@@ -17,6 +17,7 @@ def server_main(argv=None) -> int:
     p.add_argument("--port", type=int, default=8100)
     p.add_argument("--threads", type=int, default=None, help="torch CPU threads for inference")
     p.add_argument("--log-level", default="warning")
+    add_device_arg(p)
     args = p.parse_args(argv)
     if not 0 < args.port < 65536:
         p.error("--port must be in 1..65535")
@@ -24,6 +25,7 @@ def server_main(argv=None) -> int:
         p.error("--threads must be at least 1")
     if not Path(args.checkpoint).is_file():
         p.error(f"--checkpoint: no such file {args.checkpoint}")
+    device = device_or_exit(p, args.device)
 
     import torch
     import uvicorn
@@ -33,7 +35,7 @@ def server_main(argv=None) -> int:
     if args.threads:
         torch.set_num_threads(args.threads)
     try:
-        app = create_app(args.checkpoint, args.host)
+        app = create_app(args.checkpoint, args.host, device=device)
     except (RuntimeError, ValueError, KeyError) as e:
         p.error(str(e))
     print(f"policy-server: {args.checkpoint} on http://{args.host}:{args.port} (WebSocket /ws)", flush=True)
@@ -69,15 +71,15 @@ def client_main(argv=None) -> int:
         md = client.metadata
         if md["task"] != args.sim:
             p.error(f"--sim {args.sim}: the server's policy is for {md['task']}")
-        rc = check_rollout_args(p, args, md["action_horizon"])
+        rc = check_rollout_args(p, args, md["action_horizon"], md["execute_horizon"])
 
         def act(obs, goal, seed, init):
             return client.act(obs, goal, seed, init)[0]
 
         res = rollout(act, args.sim, md["step_seconds"], md["obs_horizon"], md["action_horizon"],
-                      args.episodes, args.seed, rc)
+                      args.episodes, args.seed, rc, execute_default=md["execute_horizon"])
     m = {**res.metrics(), "server": args.server, "transport": args.transport, "seed": args.seed,
-         "time_limit": rc.time_limit, "execute": args.execute or md["action_horizon"], "warm_start": args.warm_start,
+         "time_limit": rc.time_limit, "execute": args.execute or md["execute_horizon"], "warm_start": args.warm_start,
          "dataset_version": md["dataset_version"], "checkpoint_sha256": md["checkpoint_sha256"]}
     if not args.json:
         print(format_metrics(m))

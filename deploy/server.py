@@ -51,12 +51,12 @@ class Served:
         return a.astype(np.float32), seed, ms
 
 
-def load_served(checkpoint: str | Path) -> Served:
+def load_served(checkpoint: str | Path, device: str | torch.device = "cpu") -> Served:
     from factory.tasks import get_task
     from trainer.policy import load_policy
 
     path = Path(checkpoint)
-    policy = load_policy(path)
+    policy = load_policy(path, device)
     cfg, meta = policy.cfg, policy.meta
     scene = get_task(meta["task"]).scene
     joints = list(scene.joint_names())[:policy.action_dim]
@@ -67,20 +67,21 @@ def load_served(checkpoint: str | Path) -> Served:
                           unit="m, m, rad (yaw unwrapped), rad"),
         goal=Space(shape=[3], names=["x", "y", "yaw"], unit="m, m, rad"),
         action=Space(shape=[spaces.h_a, spaces.action_dim], names=joints, unit="rad (position commands)"),
-        obs_horizon=spaces.h_o, action_horizon=spaces.h_a, step_seconds=float(meta["dt"]),
+        obs_horizon=spaces.h_o, action_horizon=spaces.h_a, execute_horizon=cfg.execute, step_seconds=float(meta["dt"]),
         inference_steps=cfg.inference_steps, max_batch=MAX_BATCH,
         dataset_version=meta["dataset_version"], manifest_sha256=meta["manifest_sha256"],
         checkpoint_sha256=sha256_file(path), code_version=meta.get("code_version", {}),
-        training_seed=int(meta["seed"]), preset=cfg.preset)
+        training_seed=int(meta["seed"]), preset=cfg.preset, device=policy.device.type)
     return Served(policy, spaces, md, threading.Lock())
 
 
-def create_app(checkpoint: str | Path, host: str = "127.0.0.1", token: str | None = None) -> FastAPI:
+def create_app(checkpoint: str | Path, host: str = "127.0.0.1", token: str | None = None,
+               device: str | torch.device = "cpu") -> FastAPI:
     """The app for one checkpoint; refuses to build without a token when it will listen beyond loopback."""
     token = token or os.environ.get(TOKEN_ENV) or None
     if not is_loopback(host) and not token:
         raise RuntimeError(f"binding to {host} needs a bearer token: set {TOKEN_ENV}")
-    served = load_served(checkpoint)
+    served = load_served(checkpoint, device)
     app = FastAPI(title="contact-factory policy server", version="1")
     app.state.served = served
 

@@ -26,6 +26,7 @@ class Metadata(BaseModel):
     action: Space  # (h_a, action_dim): joint position commands, one per step
     obs_horizon: int
     action_horizon: int
+    execute_horizon: int  # actions the policy was trained to run before replanning
     step_seconds: float
     inference_steps: int
     max_batch: int
@@ -35,6 +36,7 @@ class Metadata(BaseModel):
     code_version: dict  # {"git_commit", "dirty"} of the trainer that wrote the checkpoint
     training_seed: int
     preset: str
+    device: str = "cpu"  # where the server runs the network
 
 
 class ActRequest(BaseModel):

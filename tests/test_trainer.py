@@ -10,7 +10,7 @@ import pytest
 import torch
 
 from trainer.config import preset
-from trainer.data import Normalizer, WindowSampler, load_version
+from trainer.data import Episodes, Normalizer, RunTolerance, WindowSampler, load_version, split_demos
 from trainer.train import Trainer, make_batch, diffusion_loss
 
 
@@ -20,48 +20,71 @@ def episodes(tiny_dataset):
     return load_version(store, version)
 
 
-def test_goals_are_future_states_of_the_same_episode(episodes):
-    ep, _, _ = episodes
-    s = WindowSampler(ep, 3, 60)  # chunk goals only, as the paper relabels
+def synthetic_episodes(jump_at: int = 4) -> Episodes:
+    """Two demos of three 80-step chunks each; every chunk starts where the previous one ended,
+    to within 1 mm, except chunk `jump_at`, which the execution reset 5 cm away (not a continuation)."""
     rng = np.random.default_rng(0)
-    obs, act, goal, t = s.sample(rng, 2000)
-    e = np.searchsorted(ep.ends, t, side="right")
-    for i in range(len(t)):
-        a, b = ep.starts[e[i]], ep.ends[e[i]]
-        assert a <= t[i] < b
-        future = ep.states[min(t[i] + 61, b - 1):b, :3]  # after the action window, same episode
-        assert any(np.array_equal(goal[i], f) for f in future), i
-        assert np.array_equal(obs[i, -1], ep.states[t[i]]) and np.array_equal(act[i, 0], ep.actions[t[i]])
+    states, demo, ends, t = [], [], [], 0
+    for d in range(2):
+        x = np.zeros(9, np.float32)
+        for c in range(3):
+            x = x + np.float32(0.05 if 3 * d + c == jump_at else 0.001)  # a reset moves a little or a lot
+            steps = np.cumsum(rng.normal(0, 0.001, (80, 9)), axis=0).astype(np.float32)
+            chunk = x + steps - steps[0]
+            states.append(chunk)
+            x = chunk[-1]
+            t += 80
+            ends.append(t)
+            demo.append(d)
+    states = np.concatenate(states)
+    ends = np.array(ends, np.int64)
+    return Episodes(states, states[:, 3:] + 0.001, np.concatenate([[0], ends[:-1]]), ends, np.array(demo, np.int64))
 
 
-def test_demo_goals_are_future_states_of_the_same_demo(episodes):
-    ep, _, _ = episodes
-    demo_of = np.searchsorted(np.unique(ep.demo_last), ep.demo_last)  # demo index per episode
-    assert len(set(demo_of)) == 2 and ep.demo_last[-1] == ep.ends[-1] - 1
-    s = WindowSampler(ep, 3, 60, demo_goal_fraction=1.0)
-    obs, act, goal, t = s.sample(np.random.default_rng(0), 2000)
-    e = np.searchsorted(ep.ends, t, side="right")
+def test_runs_join_continuing_chunks_and_never_cross_a_reset_or_a_demo():
+    ep = synthetic_episodes(jump_at=4)  # demo 1's second chunk starts after a reset
+    starts, ends = ep.runs()
+    assert starts.tolist() == [0, 240, 320] and ends.tolist() == [240, 320, 480]
+    assert [len(r) for r in (Episodes(ep.states, ep.actions, ep.starts, ep.ends).runs()[0],)] == [6]  # no demo ids: no joins
+    assert ep.runs(RunTolerance(0.0, 0.0, 0.0))[0].tolist() == ep.starts.tolist()  # zero tolerance: every chunk alone
+
+
+def test_goals_lie_after_the_action_window_in_the_same_run():
+    ep = synthetic_episodes(jump_at=4)
+    h_o, h_a = 3, 20
+    s = WindowSampler(ep, h_o, h_a)
+    runs = list(zip(*ep.runs()))
+    obs, act, goal, t = s.sample(np.random.default_rng(0), 3000)
     beyond_chunk = 0
     for i in range(len(t)):
-        first = ep.starts[demo_of == demo_of[e[i]]].min()
-        assert first <= t[i] and np.array_equal(obs[i, -1], ep.states[t[i]])  # observations stay in the chunk
-        future = ep.states[min(t[i] + 61, ep.demo_last[e[i]]):ep.demo_last[e[i]] + 1, :3]
-        assert any(np.array_equal(goal[i], f) for f in future), i
-        beyond_chunk += not any(np.array_equal(goal[i], f) for f in ep.states[t[i]:ep.ends[e[i]], :3])
-    assert beyond_chunk > 1000  # most demo goals lie in later chunks
+        a, b = next((a, b) for a, b in runs if a <= t[i] < b)
+        assert t[i] + h_a + 1 < b  # the actions and at least one goal step fit: no padding
+        assert np.array_equal(act[i], ep.actions[t[i]:t[i] + h_a])
+        assert np.array_equal(obs[i], ep.states[np.maximum(np.arange(t[i] - h_o + 1, t[i] + 1), a)])
+        match = [j for j in range(t[i] + h_a + 1, b) if np.array_equal(goal[i], ep.states[j, :3])]
+        assert match, i  # a state after the action window, in the same run (so never across a reset)
+        chunk_end = ep.ends[np.searchsorted(ep.ends, t[i], side="right")]
+        beyond_chunk += match[0] >= chunk_end
+    assert beyond_chunk > 1000  # continuing chunks relabel across their boundary
+    # Every step that can hold a window is drawn: the windows of run [a, b) are a .. b - h_a - 2.
+    assert s.num_windows == sum(b - a - h_a - 1 for a, b in runs)
 
 
-def test_windows_at_episode_edges_repeat_the_edge_frame(episodes):
+def test_validation_demos_are_not_training_demos():
+    ep = synthetic_episodes()
+    train, val = split_demos(ep, 0.5, seed=0)
+    assert set(train.demo) | set(val.demo) == {0, 1} and not set(train.demo) & set(val.demo)
+    assert len(train.ends) == len(val.ends) == 3
+
+
+def test_dataset_windows_have_no_hold_padding(episodes):
     ep, _, _ = episodes
     s = WindowSampler(ep, 3, 60)
-    rng = np.random.default_rng(1)
-    # The first step of episode 1 (window index = its start) and the last step of episode 0.
-    first = int(ep.starts[1])
-    obs, act, goal, t = s.sample(rng, 1, np.array([first]))
-    assert t[0] == first and np.array_equal(obs[0, 0], obs[0, 2]) and np.array_equal(obs[0, 0], ep.states[first])
-    last = int(ep.ends[0]) - 1
-    obs, act, goal, t = s.sample(rng, 1, np.array([last]))
-    assert np.all(act[0] == ep.actions[last]) and np.array_equal(goal[0], ep.states[last, :3])
+    assert s.num_windows > 0
+    starts, ends = ep.runs()
+    assert len(starts) < ep.num_episodes  # the greedy demo's chunks continue one another
+    obs, act, goal, t = s.sample(np.random.default_rng(1), 500)
+    assert all(np.array_equal(act[i], ep.actions[t[i]:t[i] + 60]) for i in range(len(t)))
 
 
 def test_normaliser_round_trip_and_range(episodes):
@@ -153,3 +176,53 @@ def test_train_then_eval_from_the_command_line(tiny_dataset, tmp_path):
     # A second run into the same folder without --resume is refused; --resume continues.
     r = trainer_cli("--dataset", version, "--home", str(store.home), "--preset", "tiny", "--out", str(out))
     assert r.returncode == 2 and "--resume" in r.stderr
+
+
+def test_warm_start_continues_the_chunk_and_needs_an_unexecuted_rest():
+    from trainer.evaluate import RolloutConfig, check_rollout, warm_start_init
+
+    chunk = np.stack([np.arange(8, dtype=np.float32) * 0.1, np.full(8, 2.0, np.float32)], axis=1)  # (h_a=8, A=2)
+    init = warm_start_init(chunk, 3)
+    assert init.shape == chunk.shape
+    assert np.allclose(init[:5], chunk[3:]) and np.allclose(init[5:, 0], [0.8, 0.9, 1.0])  # keeps moving, no hold
+    assert check_rollout(RolloutConfig(execute=4, warm_start=True), 8, 8) == 4
+    with pytest.raises(ValueError, match="unexecuted rest"):
+        check_rollout(RolloutConfig(warm_start=True), 8, 8)
+
+
+def test_timeouts_that_turned_the_object_are_counted():
+    from trainer.evaluate import EvalResult
+
+    traj = [np.zeros((31, 9)), np.zeros((31, 9)), np.zeros((11, 9))]  # two ran the 3 s limit, one stopped early
+    r = EvalResult(np.array([False, False, True]), np.array([0.2, 0.2, 0.01]), np.array([1.0, 3.0, 0.1]), traj, 1.0,
+                   0.1, initial_orientation_error=np.array([3.1, 3.1, 3.1]), time_limit=3.0)
+    m = r.metrics()
+    assert (m["failures"], m["timeouts"], m["timeouts_partly_turned"]) == (2, 2, 1)
+    assert m["success_duration_s_mean"] == pytest.approx(1.0)
+
+
+def test_a_checkpoint_loads_and_acts_identically_on_cpu(tiny_checkpoint):
+    from trainer.device import resolve_device
+    from trainer.policy import load_policy
+
+    ck = torch.load(tiny_checkpoint, weights_only=True)
+    assert all(v.device.type == "cpu" for v in ck["ema"].values()) and ck["meta"]["device"] in ("cpu", "cuda")
+    rng = np.random.default_rng(0)
+    a, b = load_policy(tiny_checkpoint, "cpu"), load_policy(tiny_checkpoint, resolve_device("cpu"))
+    obs = rng.normal(size=(4, a.cfg.obs_horizon, a.state_dim)).astype(np.float32)
+    goal = rng.normal(size=(4, 3)).astype(np.float32)
+    x = a.act(obs, goal, torch.Generator().manual_seed(3))
+    assert np.array_equal(x, b.act(obs, goal, torch.Generator().manual_seed(3)))
+    if torch.cuda.is_available():  # the same network on CUDA (bf16 autocast) stays close to the CPU answer
+        c = load_policy(tiny_checkpoint, "cuda").act(obs, goal, torch.Generator().manual_seed(3))
+        assert np.abs(c - x).max() < 0.05
+
+
+@pytest.mark.skipif(torch.cuda.is_available(), reason="this machine has CUDA")
+@pytest.mark.parametrize("cmd", [("trainer.cli", "--dataset", "v1"), ("trainer.cli", "eval", "--checkpoint", "CK"),
+                                 ("deploy.cli", "--checkpoint", "CK")])
+def test_device_cuda_without_cuda_is_a_one_line_error(cmd, tiny_checkpoint):
+    args = [str(tiny_checkpoint) if a == "CK" else a for a in cmd]
+    r = subprocess.run([sys.executable, "-m", *args, "--device", "cuda"], capture_output=True, text=True, timeout=120)
+    assert r.returncode == 2 and "no CUDA device is available" in r.stderr
+    assert len(r.stderr.strip().splitlines()) == 1  # the message alone, no traceback

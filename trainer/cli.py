@@ -22,9 +22,19 @@ def _train(argv) -> int:
     p.add_argument("--resume", action="store_true", help="continue from the run folder's latest.pt")
     p.add_argument("--home", default=None, help="dataset home (default $FACTORY_HOME, else ./factory-data)")
     p.add_argument("--threads", type=int, default=None, help="torch CPU threads")
+    add_device_arg(p)
+    p.add_argument("--snapshots", default="", help="comma-separated training steps at which to keep a "
+                   "step-NNNNNNN.pt checkpoint (for bench/learning_curve.py)")
     args = p.parse_args(argv)
     if args.epochs is not None and args.epochs < 1:
         p.error("--epochs must be at least 1")
+    try:
+        snapshots = tuple(sorted({int(x) for x in args.snapshots.split(",") if x.strip()}))
+    except ValueError:
+        p.error(f"--snapshots must be comma-separated step counts, got {args.snapshots!r}")
+    if any(s < 1 for s in snapshots):
+        p.error("--snapshots: step counts must be at least 1")
+    device = device_or_exit(p, args.device)
 
     import torch
     from tqdm import tqdm
@@ -43,8 +53,8 @@ def _train(argv) -> int:
     store = Store(args.home)
     out = Path(args.out) if args.out else store.home / "runs" / f"{args.dataset}-{cfg.preset}-seed{cfg.seed}"
     try:
-        tr = Trainer(store, args.dataset, cfg, out, {"code_version": code_version()})
-    except StoreError as e:
+        tr = Trainer(store, args.dataset, cfg, out, {"code_version": code_version()}, device, snapshots)
+    except (StoreError, ValueError) as e:
         print(f"trainer: error: {e}", file=sys.stderr)
         return 2
     latest = out / "latest.pt"
@@ -58,7 +68,8 @@ def _train(argv) -> int:
         return 2
     n_params = sum(p.numel() for p in tr.model.parameters())
     print(f"{args.dataset} ({tr.manifest['planner']}, {tr.manifest['num_demos']} demos, {tr.train.num_windows} train windows); "
-          f"preset {cfg.preset}, {n_params / 1e6:.2f} M parameters, {cfg.epochs} epochs x {tr.steps_per_epoch} steps; "
+          f"preset {cfg.preset}, {n_params / 1e6:.2f} M parameters, {cfg.epochs} epochs x {tr.steps_per_epoch} steps "
+          f"on {device.type}; "
           f"run folder {out}", file=sys.stderr)
     bar = tqdm(total=tr.total_steps, initial=tr.step, unit="step", file=sys.stderr, dynamic_ncols=True)
     last = {"t": None}
@@ -81,17 +92,32 @@ def _train(argv) -> int:
     return 0
 
 
+def add_device_arg(p: Parser) -> None:
+    p.add_argument("--device", default="auto", help="auto (CUDA when present), cpu or cuda")
+
+
+def device_or_exit(p: Parser, name: str):
+    """The torch device, or exit 2 with one line when it is unknown or absent."""
+    from trainer.device import DeviceUnavailable, resolve_device
+
+    try:
+        return resolve_device(name)
+    except DeviceUnavailable as e:
+        p.error(str(e))
+
+
 def add_rollout_args(p: Parser) -> None:
     """The closed-loop options `trainer eval` and `policy-client` share."""
     p.add_argument("--episodes", type=int, default=100)
     p.add_argument("--seed", type=int, default=0)
     p.add_argument("--time-limit", type=float, default=None, help="seconds per episode (default 300)")
-    p.add_argument("--execute", type=int, default=None, help="actions executed per chunk before replanning (default h_a)")
+    p.add_argument("--execute", type=int, default=None,
+                   help="actions executed per chunk before replanning (default: the policy's execute horizon)")
     p.add_argument("--warm-start", action="store_true", help="denoise each chunk from the rest of the previous one")
     p.add_argument("--json", action="store_true", help="last line: one JSON object of the metrics")
 
 
-def check_rollout_args(p: Parser, args, h_a: int | None = None):
+def check_rollout_args(p: Parser, args, h_a: int | None = None, execute_default: int | None = None):
     """Exit 2 on bad rollout options; with the policy's h_a known, return its RolloutConfig."""
     if args.episodes < 1:
         p.error("--episodes must be at least 1")
@@ -101,11 +127,16 @@ def check_rollout_args(p: Parser, args, h_a: int | None = None):
         p.error("--time-limit must be in (0, 3600] seconds")
     if h_a is None:
         return None
-    from trainer.evaluate import TIME_LIMIT, RolloutConfig
+    from trainer.evaluate import TIME_LIMIT, RolloutConfig, check_rollout
 
     if args.execute is not None and not 1 <= args.execute <= h_a:
         p.error(f"--execute must be in [1, {h_a}] (the policy's h_a)")
-    return RolloutConfig(args.time_limit or TIME_LIMIT, args.execute, args.warm_start)
+    rc = RolloutConfig(args.time_limit or TIME_LIMIT, args.execute, args.warm_start)
+    try:
+        check_rollout(rc, h_a, execute_default or h_a)
+    except ValueError as e:
+        p.error(f"--warm-start: {e}" if args.warm_start else str(e))
+    return rc
 
 
 def _eval(argv) -> int:
@@ -113,19 +144,24 @@ def _eval(argv) -> int:
     p.add_argument("--checkpoint", required=True)
     add_rollout_args(p)
     p.add_argument("--video", default=None, help="MP4 of the first episode")
+    add_device_arg(p)
     args = p.parse_args(argv)
     check_rollout_args(p, args)
     if not Path(args.checkpoint).is_file():
         p.error(f"--checkpoint: no such file {args.checkpoint}")
+    device = device_or_exit(p, args.device)
 
     from trainer.evaluate import evaluate, format_metrics
     from trainer.policy import load_policy
 
-    policy = load_policy(args.checkpoint)
-    rc = check_rollout_args(p, args, policy.cfg.action_horizon)
+    try:
+        policy = load_policy(args.checkpoint, device)
+    except ValueError as e:
+        p.error(str(e))
+    rc = check_rollout_args(p, args, policy.cfg.action_horizon, policy.cfg.execute)
     res = evaluate(policy, args.episodes, args.seed, rc)
-    m = {**res.metrics(), "checkpoint": str(args.checkpoint), "seed": args.seed,
-         "time_limit": rc.time_limit, "execute": args.execute or policy.cfg.action_horizon,
+    m = {**res.metrics(), "checkpoint": str(args.checkpoint), "seed": args.seed, "device": device.type,
+         "time_limit": rc.time_limit, "execute": args.execute or policy.cfg.execute,
          "warm_start": args.warm_start,
          "dataset_version": policy.meta.get("dataset_version")}
     if args.video:

@@ -4,6 +4,8 @@ from __future__ import annotations
 
 from dataclasses import asdict, dataclass, field, replace
 
+from trainer.data import RunTolerance
+
 
 @dataclass(frozen=True)
 class ModelConfig:
@@ -35,9 +37,35 @@ class TrainConfig:
     ema_power: float = 0.75
     ema_max_decay: float = 0.9999
     windows_per_epoch: int | None = None  # default: one window per dataset step
-    val_fraction: float = 0.05  # episodes held out for the best-checkpoint choice
-    demo_goal_fraction: float = 0.5  # windows whose goal comes from the rest of the demo, not the chunk
+    val_fraction: float = 0.05  # demos held out for the best-checkpoint choice
+    # Chunks that continue one another form one run: windows and goals span it (trainer/data.py).
+    # RunTolerance(0, 0, 0) joins only chunks whose reset moved nothing at all.
+    run_tolerance: RunTolerance = field(default_factory=RunTolerance)
+    execute_horizon: int | None = None  # actions run before replanning in closed loop (None: all h_a)
     seed: int = 0
+
+    def __post_init__(self):
+        if self.action_horizon < 4 or self.action_horizon % 4:
+            raise ValueError(f"action_horizon must be a positive multiple of 4 (the U-Net halves it twice), "
+                             f"got {self.action_horizon}")
+        if self.obs_horizon < 1:
+            raise ValueError(f"obs_horizon must be at least 1, got {self.obs_horizon}")
+        if not 1 <= self.inference_steps <= self.train_steps:
+            raise ValueError(f"inference_steps must be in [1, train_steps={self.train_steps}], got {self.inference_steps}")
+        if self.execute_horizon is not None and not 1 <= self.execute_horizon <= self.action_horizon:
+            raise ValueError(f"execute_horizon must be in [1, action_horizon={self.action_horizon}], "
+                             f"got {self.execute_horizon}")
+        for name in ("batch_size", "epochs"):
+            if getattr(self, name) < 1:
+                raise ValueError(f"{name} must be at least 1, got {getattr(self, name)}")
+        if not self.lr > 0:
+            raise ValueError(f"lr must be positive, got {self.lr}")
+        if not 0 <= self.val_fraction < 1:
+            raise ValueError(f"val_fraction must be in [0, 1), got {self.val_fraction}")
+
+    @property
+    def execute(self) -> int:
+        return self.execute_horizon or self.action_horizon
 
     def to_dict(self) -> dict:
         return asdict(self)
@@ -46,6 +74,7 @@ class TrainConfig:
     def from_dict(d: dict) -> "TrainConfig":
         d = dict(d)
         d["model"] = ModelConfig(**{**d["model"], "down_dims": tuple(d["model"]["down_dims"])})
+        d["run_tolerance"] = RunTolerance(**d["run_tolerance"])
         return TrainConfig(**d)
 
 
@@ -55,8 +84,12 @@ PRESETS = {
     # parameters instead of 65 M) trained for many small steps (18,750 at batch 64) instead of
     # 50 epochs at batch 256. At this budget steps matter more than width: the 4.3 M model
     # (64/128/256) managed 1 step/s and its closed loop failed after 1,000 steps (issue-6 note).
+    # h_a = 32 executed 16 at a time (1.6 s between replans) instead of the paper's 60 in one go:
+    # half the cost per sample, so twice the samples in the budget, and a policy that sees the
+    # pushed object twice as often (README "Reproduction").
     "cpu": TrainConfig(preset="cpu", model=ModelConfig(down_dims=(32, 64, 128), step_embed_dim=64, cond_dim=64),
-                       batch_size=64, epochs=60, lr=3e-4, warmup_steps=500, windows_per_epoch=20_000),
+                       action_horizon=32, execute_horizon=16,
+                       batch_size=64, epochs=60, lr=3e-4, warmup_steps=500, windows_per_epoch=25_600),
     "tiny": TrainConfig(preset="tiny", model=ModelConfig(down_dims=(16, 32), kernel_size=3, n_groups=4,
                                                          step_embed_dim=16, cond_dim=16, attn_heads=2),
                         batch_size=32, epochs=2, warmup_steps=5, windows_per_epoch=256),

@@ -1,9 +1,13 @@
 """A published dataset in memory, its normalisation, and hindsight-relabelled training windows.
 
-The state is [object pose (x, y, yaw), robot joints]; a window at step t of an episode holds the
-observation history states[t-h_o+1 .. t], the actions actions[t .. t+h_a-1] and a goal, the object
-pose at t + h_a + h_g with h_g drawn in [1, the rest of the episode] each time the window is drawn.
-Indices past either end of the episode repeat its edge frame.
+The state is [object pose (x, y, yaw), robot joints]. Chunks of a demo that continue one another
+(the next chunk starts where the last one ended, within `RunTolerance`) are joined into one run:
+execution resets each chunk to its planned start, and where that reset moved nothing the two
+chunks are one continuous stretch of motion. A window at step t of a run holds the observation
+history states[t-h_o+1 .. t] (the run's first frame repeated before its start), the actions
+actions[t .. t+h_a-1], all inside the run, and a goal, the object pose at t + h_a + h_g with h_g
+drawn uniformly in [1, last - t - h_a] each time (the paper's rule: the goal always lies after the
+action window, in the same run). No window is padded: a run of fewer than h_a + 2 steps gives none.
 """
 
 from __future__ import annotations
@@ -20,14 +24,34 @@ class DatasetRefused(StoreError):
 
 
 @dataclass(frozen=True)
+class RunTolerance:
+    """How far the start of a chunk may lie from the end of the previous chunk of its demo for the
+    two to count as one run (the reset between them moved the object and robot by at most this)."""
+
+    position: float = 0.01  # m
+    yaw: float = 0.05  # rad
+    joints: float = 0.05  # rad, largest joint
+
+    def __post_init__(self):
+        for name in ("position", "yaw", "joints"):
+            if not getattr(self, name) >= 0:
+                raise ValueError(f"RunTolerance.{name} must be non-negative, got {getattr(self, name)}")
+
+
+@dataclass(frozen=True)
 class Episodes:
-    """Arrays of every episode (one chunk each) concatenated along time."""
+    """Arrays of every episode (one chunk each) concatenated along time; the chunks of a demo are
+    stored contiguously and in order."""
 
     states: np.ndarray  # (T, 3 + n_robot) float32
     actions: np.ndarray  # (T, n_robot) float32
     starts: np.ndarray  # (E,) int64
     ends: np.ndarray  # (E,) int64
-    demo_last: np.ndarray | None = None  # (E,) last step of the episode's demo (its chunks are contiguous)
+    demo: np.ndarray | None = None  # (E,) demo index of each episode (None: every episode its own demo)
+
+    def __post_init__(self):
+        if self.demo is None:
+            object.__setattr__(self, "demo", np.arange(len(self.ends), dtype=np.int64))
 
     @property
     def num_episodes(self) -> int:
@@ -35,8 +59,29 @@ class Episodes:
 
     def subset(self, episodes: np.ndarray) -> "Episodes":
         """The given episodes only (arrays shared, index ranges kept)."""
-        return Episodes(self.states, self.actions, self.starts[episodes], self.ends[episodes],
-                        None if self.demo_last is None else self.demo_last[episodes])
+        return Episodes(self.states, self.actions, self.starts[episodes], self.ends[episodes], self.demo[episodes])
+
+    def demo_subset(self, demos: np.ndarray) -> "Episodes":
+        """The episodes of the given demo indices."""
+        return self.subset(np.flatnonzero(np.isin(self.demo, demos)))
+
+    def runs(self, tol: RunTolerance = RunTolerance()) -> tuple[np.ndarray, np.ndarray]:
+        """(starts, ends) of the runs: consecutive chunks of one demo that continue without a reset."""
+        n_obj = self.states.shape[1] - self.actions.shape[1]
+        starts, ends = [], []
+        for i, (s, e) in enumerate(zip(self.starts, self.ends)):
+            if ends and ends[-1] == s and self.demo[i - 1] == self.demo[i] and \
+                    _continues(self.states[s - 1], self.states[s], n_obj, tol):
+                ends[-1] = e
+            else:
+                starts.append(s)
+                ends.append(e)
+        return np.array(starts, np.int64), np.array(ends, np.int64)
+
+
+def _continues(last: np.ndarray, first: np.ndarray, n_obj: int, tol: RunTolerance) -> bool:
+    d = np.abs(first - last)
+    return bool(np.linalg.norm(d[:2]) <= tol.position and d[2] <= tol.yaw and d[n_obj:].max() <= tol.joints)
 
 
 def load_version(store: Store, version: str) -> tuple[Episodes, dict, str]:
@@ -48,10 +93,8 @@ def load_version(store: Store, version: str) -> tuple[Episodes, dict, str]:
     states = np.concatenate([g["data/object_pose"][:], g["data/robot_q"][:]], axis=1).astype(np.float32)
     ends = g["meta/episode_ends"][:].astype(np.int64)
     starts = np.concatenate([[0], ends[:-1]]).astype(np.int64)
-    demo = g["meta/episode_demo"][:]
-    last_of_demo = {d: e - 1 for d, e in zip(demo, ends)}  # chunks of a demo are stored in order
-    demo_last = np.array([last_of_demo[d] for d in demo], np.int64)
-    return Episodes(states, g["data/action"][:].astype(np.float32), starts, ends, demo_last), \
+    demo = g["meta/episode_demo"][:].astype(np.int64)
+    return Episodes(states, g["data/action"][:].astype(np.float32), starts, ends, demo), \
         store.manifest(version), store.manifest_sha256(version)
 
 
@@ -96,7 +139,12 @@ class Normalizer:
                           {k: np.array(v, np.float32) for k, v in d["hi"].items()})
 
 
-def delta_range(ep: Episodes, h_a: int) -> tuple[np.ndarray, np.ndarray]:
+def window_starts(run_starts: np.ndarray, run_ends: np.ndarray, h_a: int) -> np.ndarray:
+    """Every step t at which a window fits its run: actions t .. t+h_a-1 and a goal after them."""
+    return np.concatenate([np.arange(s, e - h_a - 1) for s, e in zip(run_starts, run_ends)] + [np.zeros(0, np.int64)])
+
+
+def delta_range(ep: Episodes, h_a: int, tol: RunTolerance = RunTolerance()) -> tuple[np.ndarray, np.ndarray]:
     """Min and max (h_a, n_robot) of actions[t+i] - joints[t] per offset i < h_a and joint, over every window.
 
     The policy predicts actions as offsets from the joints it last observed: a command is always
@@ -105,54 +153,45 @@ def delta_range(ep: Episodes, h_a: int) -> tuple[np.ndarray, np.ndarray]:
     spread grows from hundredths of a radian at the next step to radians 6 s ahead; one range for
     all offsets would leave the next steps, the ones executed first, below the model's precision."""
     n_obj = ep.states.shape[1] - ep.actions.shape[1]
-    t = np.concatenate([np.arange(s, e) for s, e in zip(ep.starts, ep.ends)])
-    last = np.concatenate([np.full(e - s, e - 1) for s, e in zip(ep.starts, ep.ends)])
+    t = window_starts(*ep.runs(tol), h_a)
+    if not len(t):
+        raise ValueError(f"no run of the dataset is longer than h_a + 1 = {h_a + 1} steps: no training window fits")
     q = ep.states[t, n_obj:]
     lo = np.empty((h_a, ep.actions.shape[1]), np.float32)
     hi = np.empty_like(lo)
     for i in range(h_a):
-        d = ep.actions[np.minimum(t + i, last)] - q
+        d = ep.actions[t + i] - q
         lo[i], hi[i] = d.min(0), d.max(0)
     return lo, hi
 
 
-def split_episodes(n: int, val_fraction: float, seed: int) -> tuple[np.ndarray, np.ndarray]:
-    """Train and validation episode indices (at least one of each when n > 1)."""
-    rng = np.random.default_rng(seed)
-    perm = rng.permutation(n)
+def split_demos(ep: Episodes, val_fraction: float, seed: int) -> tuple[Episodes, Episodes | None]:
+    """Train and validation episodes split by whole demos (at least one of each when there are two
+    demos or more), so no validation window neighbours a training window of the same demo."""
+    demos = np.unique(ep.demo)
+    n = len(demos)
+    perm = np.random.default_rng(seed).permutation(demos)
     n_val = min(max(1, int(round(n * val_fraction))), n - 1) if n > 1 else 0
-    return np.sort(perm[n_val:]), np.sort(perm[:n_val])
+    return ep.demo_subset(perm[n_val:]), (ep.demo_subset(perm[:n_val]) if n_val else None)
 
 
 class WindowSampler:
-    """Draws relabelled windows (obs history, action sequence, goal) with numpy indexing only.
+    """Draws relabelled windows (obs history, action sequence, goal) with numpy indexing only."""
 
-    With probability `demo_goal_fraction` a window's goal is drawn from the rest of its whole demo
-    instead of its chunk (observations and actions never leave the chunk). Within a chunk the
-    object moves little (95 % of chunk goals are within 0.23 rad and 3.5 cm of the current pose in
-    the greedy data), while the task's goal is up to pi rad and 0.35 m away: a policy that only
-    saw chunk goals never saw a goal like the one it is asked to reach."""
-
-    def __init__(self, episodes: Episodes, h_o: int, h_a: int, demo_goal_fraction: float = 0.0):
+    def __init__(self, episodes: Episodes, h_o: int, h_a: int, tol: RunTolerance = RunTolerance()):
         self.ep, self.h_o, self.h_a = episodes, h_o, h_a
-        self.demo_goal_fraction = demo_goal_fraction
-        self._demo_last = episodes.ends - 1 if episodes.demo_last is None else episodes.demo_last
-        lengths = episodes.ends - episodes.starts
-        self._cum = np.cumsum(lengths)  # windows start at every step of every episode
-        self.num_windows = int(self._cum[-1]) if len(lengths) else 0
+        self.run_starts, self.run_ends = episodes.runs(tol)
+        self.t = window_starts(self.run_starts, self.run_ends, h_a)
+        self._run = np.searchsorted(self.run_ends, self.t, side="right")  # run of each window
+        self.num_windows = len(self.t)
 
     def sample(self, rng: np.random.Generator, batch: int, index: np.ndarray | None = None):
         """(obs (B, h_o, S), actions (B, h_a, A), goal (B, 3), step indices (B,)), unnormalised."""
         k = rng.integers(0, self.num_windows, batch) if index is None else np.asarray(index)
-        e = np.searchsorted(self._cum, k, side="right")
-        s, end = self.ep.starts[e], self.ep.ends[e]
-        t = s + (k - np.concatenate([[0], self._cum[:-1]])[e])
-        last = end - 1
-        obs_i = np.clip(t[:, None] - (self.h_o - 1) + np.arange(self.h_o), s[:, None], last[:, None])
-        act_i = np.clip(t[:, None] + np.arange(self.h_a), s[:, None], last[:, None])
-        demo = rng.random(len(t)) < self.demo_goal_fraction
-        last_g = np.where(demo, self._demo_last[e], last)
-        rest = np.maximum(last_g - (t + self.h_a), 1)
+        t, r = self.t[k], self._run[k]
+        s, last = self.run_starts[r], self.run_ends[r] - 1
+        obs_i = np.maximum(t[:, None] - (self.h_o - 1) + np.arange(self.h_o), s[:, None])
+        act_i = t[:, None] + np.arange(self.h_a)
+        rest = last - (t + self.h_a)  # >= 1 by construction of the windows
         h_g = 1 + (rng.random(len(t)) * rest).astype(np.int64)  # uniform in [1, rest]
-        goal_i = np.minimum(t + self.h_a + h_g, last_g)
-        return self.ep.states[obs_i], self.ep.actions[act_i], self.ep.states[goal_i, :3], t
+        return self.ep.states[obs_i], self.ep.actions[act_i], self.ep.states[t + self.h_a + h_g, :3], t

@@ -4,7 +4,9 @@ Each episode starts with the object uniform in the paper's 0.3 m x 0.6 m test re
 goal (yaw 0) and the arms near their park pose; the policy sees the last h_o states and the goal,
 its action chunk is executed step by step (each command tracked for dt, as in data collection),
 then it replans, until the object meets the success thresholds or the time limit. Success is judged
-on the final object pose.
+on the final object pose. A failure that ran to the time limit is a timeout; the metrics count the
+timeouts that had turned the object at least a quarter of the way (`PARTLY_TURNED`), which more
+time might have finished.
 """
 
 from __future__ import annotations
@@ -19,8 +21,10 @@ import torch
 from trainer.policy import Policy
 
 TEST_BOX = (0.3, 0.6)  # m, side lengths of the evaluation start region (x, y)
-# s per episode: the greedy demos take 190 s (median) to 325 s (max) from the wider training region.
+# s per episode: the greedy demos of the seed-31 dataset take 68 s (median) and 106 s (longest),
+# from a start region wider than the test region: the limit leaves them more than 2.5 times that.
 TIME_LIMIT = 300.0
+PARTLY_TURNED = 0.75  # a timeout "partly turned" the object if it ended within this fraction of its initial orientation error
 
 
 @dataclass(frozen=True)
@@ -31,6 +35,8 @@ class EvalResult:
     trajectories: list  # per episode: (T, S) executed states
     chunk_ms: float  # mean inference time of one batched action chunk
     dt: float = 0.1
+    initial_orientation_error: np.ndarray | None = None  # (N,) rad
+    time_limit: float = TIME_LIMIT
 
     def metrics(self) -> dict:
         def ms(x):
@@ -41,13 +47,20 @@ class EvalResult:
         om, os_ = ms(self.orientation_error)
         spm, sps = ms(self.position_error[ok])
         som, sos = ms(self.orientation_error[ok])
+        durations = np.array([(len(s) - 1) * self.dt for s in self.trajectories])
+        timeout = ~ok & (durations >= self.time_limit - 1e-6)
+        o0 = self.orientation_error if self.initial_orientation_error is None else self.initial_orientation_error
+        partly = timeout & (self.orientation_error <= PARTLY_TURNED * o0)
         return {"episodes": int(len(ok)), "success_rate": float(np.mean(ok)) if len(ok) else 0.0,
+                "failures": int(np.count_nonzero(~ok)), "timeouts": int(np.count_nonzero(timeout)),
+                "timeouts_partly_turned": int(np.count_nonzero(partly)),
                 "position_error_mean": pm, "position_error_std": ps,
                 "orientation_error_mean": om, "orientation_error_std": os_,
                 "success_position_error_mean": spm, "success_position_error_std": sps,
                 "success_orientation_error_mean": som, "success_orientation_error_std": sos,
                 "yaw_sign_changes_mean": float(np.mean([yaw_sign_changes(s, self.dt) for s in self.trajectories])),
-                "duration_s_mean": float(np.mean([(len(s) - 1) * self.dt for s in self.trajectories])),
+                "duration_s_mean": float(np.mean(durations)),
+                "success_duration_s_mean": float(np.mean(durations[ok])) if ok.any() else None,
                 "chunk_ms": round(self.chunk_ms, 2)}
 
 
@@ -62,6 +75,8 @@ def format_metrics(m: dict) -> str:
         f"orientation error {f(m['orientation_error_mean'], m['orientation_error_std'])} rad",
         f"  successful: position error {f(m['success_position_error_mean'], m['success_position_error_std'])} m, "
         f"orientation error {f(m['success_orientation_error_mean'], m['success_orientation_error_std'])} rad",
+        f"  failures {m['failures']}: {m['timeouts']} ran to the time limit, {m['timeouts_partly_turned']} of them with "
+        f"the object at least a quarter turned",
         f"  mean duration {m['duration_s_mean']:.1f} s, yaw-velocity sign changes per episode "
         f"{m['yaw_sign_changes_mean']:.1f}, {m['chunk_ms']:.0f} ms per batched chunk"])
 
@@ -97,12 +112,36 @@ class RolloutConfig:
     """How the policy is run: episode time limit, actions executed per chunk, warm start."""
 
     time_limit: float = TIME_LIMIT  # s
-    execute: int | None = None  # actions executed before replanning (default: the whole chunk, h_a)
+    execute: int | None = None  # actions executed before replanning (default: the policy's execute horizon)
     warm_start: bool = False  # start each chunk's denoising from the unexecuted rest of the previous one
+
+    def __post_init__(self):
+        if not 0 < self.time_limit <= 3600:
+            raise ValueError(f"time_limit must be in (0, 3600] s, got {self.time_limit}")
+        if self.execute is not None and self.execute < 1:
+            raise ValueError(f"execute must be at least 1, got {self.execute}")
+
+
+def check_rollout(cfg: RolloutConfig, h_a: int, execute_default: int) -> int:
+    """The number of actions executed per chunk; refuses settings the policy cannot run."""
+    execute = cfg.execute or execute_default
+    if not 1 <= execute <= h_a:
+        raise ValueError(f"execute must be in [1, {h_a}] (the policy's h_a), got {execute}")
+    if cfg.warm_start and execute == h_a:
+        raise ValueError(f"warm start needs an unexecuted rest of the chunk: execute ({execute}) must be below h_a ({h_a})")
+    return execute
+
+
+def warm_start_init(chunk: np.ndarray, execute: int) -> np.ndarray:
+    """The next chunk's starting guess: the unexecuted rest of `chunk` (h_a, A), continued for
+    `execute` steps at its last velocity (holding the last command would pull toward a stall)."""
+    rest = chunk[execute:]
+    v = rest[-1] - rest[-2] if len(rest) > 1 else chunk[-1] - chunk[-2]
+    return np.concatenate([rest, rest[-1] + v * np.arange(1, execute + 1)[:, None]]).astype(np.float32)
 
 
 def rollout(act: ActFn, task_name: str, dt: float, h_o: int, h_a: int, episodes: int, seed: int,
-            cfg: RolloutConfig = RolloutConfig(), starts=None) -> EvalResult:
+            cfg: RolloutConfig = RolloutConfig(), starts=None, execute_default: int | None = None) -> EvalResult:
     """Run `episodes` closed-loop episodes; `act` is called once per chunk for every episode still running.
 
     An episode stops when the object meets the task's success thresholds (the robot is done) or at
@@ -122,7 +161,8 @@ def rollout(act: ActFn, task_name: str, dt: float, h_o: int, h_a: int, episodes:
     goal = task.goal.astype(np.float32)
     running = np.array([not task.is_success(s[0][:3]) for s in states])
     steps = int(round(cfg.time_limit / dt))
-    execute = min(h_a, cfg.execute or h_a)
+    execute = check_rollout(cfg, h_a, execute_default or h_a)
+    initial_error = np.array([task.pose_errors(s[0][:3])[1] for s in states])
     last_chunk: dict[int, np.ndarray] = {}
     chunk_times, t, chunk = [], 0, 0
     while t < steps and running.any():
@@ -130,9 +170,7 @@ def rollout(act: ActFn, task_name: str, dt: float, h_o: int, h_a: int, episodes:
         obs = np.array([[states[i][max(0, len(states[i]) - h_o + j)] for j in range(h_o)] for i in live], np.float32)
         init = None
         if cfg.warm_start and last_chunk:
-            # The unexecuted tail of the previous chunk, held at its last action to fill h_a.
-            init = np.array([np.concatenate([last_chunk[i][execute:], np.repeat(last_chunk[i][-1:], execute, 0)])
-                             for i in live], np.float32)
+            init = np.array([warm_start_init(last_chunk[i], execute) for i in live], np.float32)
         t0 = time.perf_counter()
         actions = act(obs, np.tile(goal, (len(live), 1)), chunk_seed(seed, chunk), init)
         chunk_times.append((time.perf_counter() - t0) * 1e3)
@@ -152,7 +190,7 @@ def rollout(act: ActFn, task_name: str, dt: float, h_o: int, h_a: int, episodes:
     errs = np.array([task.pose_errors(p) for p in final])
     success = np.array([task.is_success(p) for p in final])
     return EvalResult(success, errs[:, 0], errs[:, 1], [np.array(s) for s in states],
-                      float(np.mean(chunk_times)) if chunk_times else 0.0, dt)
+                      float(np.mean(chunk_times)) if chunk_times else 0.0, dt, initial_error, cfg.time_limit)
 
 
 def evaluate(policy: Policy, episodes: int, seed: int, cfg: RolloutConfig = RolloutConfig(), starts=None) -> EvalResult:
@@ -161,7 +199,7 @@ def evaluate(policy: Policy, episodes: int, seed: int, cfg: RolloutConfig = Roll
         return policy.act(obs, goal, torch.Generator().manual_seed(s), init)
 
     return rollout(act, policy.meta["task"], float(policy.meta["dt"]), policy.cfg.obs_horizon,
-                   policy.cfg.action_horizon, episodes, seed, cfg, starts)
+                   policy.cfg.action_horizon, episodes, seed, cfg, starts, policy.cfg.execute)
 
 
 def _observe(world, prev_yaw: float) -> np.ndarray:

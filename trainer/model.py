@@ -139,12 +139,17 @@ class DDPM:
             ks = self.timesteps(steps)
         else:
             ks = self.timesteps(max(2, int(round(steps * strength))), int(round(strength * (self.T - 1))))
-        x = torch.randn(shape, generator=generator, device=obs.device)
+        dev = obs.device
+
+        def noise():  # drawn on the (CPU) generator, so CPU and CUDA runs draw the same noise
+            return torch.randn(shape, generator=generator).to(dev)
+
+        x = noise()
         if init is not None:
             x = ab[ks[0]].sqrt() * init + (1 - ab[ks[0]]).sqrt() * x
         for i, k in enumerate(ks):
             kk = torch.full((shape[0],), k, device=obs.device, dtype=torch.long)
-            eps = model(x, kk, obs, goal)
+            eps = model(x, kk, obs, goal).float()
             a_t = ab[k]
             a_prev = ab[ks[i + 1]] if i + 1 < len(ks) else torch.tensor(1.0, device=obs.device)
             x0 = ((x - (1 - a_t).sqrt() * eps) / a_t.sqrt()).clamp(-1.0, 1.0)
@@ -155,5 +160,5 @@ class DDPM:
             beta = 1 - a_t / a_prev
             mean = (a_prev.sqrt() * beta / (1 - a_t)) * x0 + ((1 - beta).sqrt() * (1 - a_prev) / (1 - a_t)) * x
             var = beta * (1 - a_prev) / (1 - a_t)
-            x = mean + var.clamp(min=1e-20).sqrt() * torch.randn(shape, generator=generator, device=obs.device)
+            x = mean + var.clamp(min=1e-20).sqrt() * noise()
         return x

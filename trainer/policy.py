@@ -10,9 +10,12 @@ import torch
 
 from trainer.config import TrainConfig
 from trainer.data import Normalizer
+from trainer.device import autocast
 from trainer.model import DDPM, GoalConditionedUnet
 
-CHECKPOINT_FORMAT = 2  # 2: actions are predicted as offsets from the current joints
+# 2: actions are predicted as offsets from the current joints; 3: windows and goals span runs of
+# continuing chunks, the split is by demo, the config carries run_tolerance and execute_horizon.
+CHECKPOINT_FORMAT = 3
 WARM_STRENGTH = 0.5  # a warm start re-noises the previous chunk halfway up the schedule
 
 
@@ -28,6 +31,7 @@ class Policy:
     normalizer: Normalizer
     cfg: TrainConfig
     meta: dict  # what the checkpoint records: dataset version, manifest hash, code version, seed, ...
+    device: torch.device = torch.device("cpu")
 
     @property
     def state_dim(self) -> int:
@@ -40,26 +44,33 @@ class Policy:
     @torch.no_grad()
     def act(self, obs: np.ndarray, goal: np.ndarray, generator: torch.Generator | None = None,
             init: np.ndarray | None = None, strength: float = WARM_STRENGTH) -> np.ndarray:
-        """obs (B, h_o, S), goal (B, 3) -> actions (B, h_a, A); `init` (B, h_a, A) warm-starts the denoising."""
-        n = self.normalizer
-        o = torch.as_tensor(n.normalize("state", np.asarray(obs, np.float32)), dtype=torch.float32)
-        g = torch.as_tensor(n.normalize("goal", np.asarray(goal, np.float32)), dtype=torch.float32)
+        """obs (B, h_o, S), goal (B, 3) -> actions (B, h_a, A); `init` (B, h_a, A) warm-starts the denoising
+        (its offsets are clipped to the trained range [-1, 1] first)."""
+        n, dev = self.normalizer, self.device
+
+        def t(x):
+            return torch.as_tensor(np.ascontiguousarray(x, np.float32)).to(dev)
+
+        o = t(n.normalize("state", np.asarray(obs, np.float32)))
+        g = t(n.normalize("goal", np.asarray(goal, np.float32)))
         q = np.asarray(obs, np.float32)[:, -1:, self.state_dim - self.action_dim:]  # actions are offsets from q
-        x0 = None if init is None else torch.as_tensor(n.normalize("delta", np.asarray(init, np.float32) - q),
-                                                        dtype=torch.float32)
+        x0 = None if init is None else t(np.clip(n.normalize("delta", np.asarray(init, np.float32) - q), -1.0, 1.0))
         shape = (o.shape[0], self.cfg.action_horizon, self.action_dim)
-        x = DDPM(self.cfg.train_steps).sample(self.model, shape, o, g, self.cfg.inference_steps, generator, x0, strength)
-        return n.unnormalize("delta", x.numpy()) + q
+        with autocast(dev):
+            x = DDPM(self.cfg.train_steps).sample(self.model, shape, o, g, self.cfg.inference_steps, generator, x0,
+                                                  strength)
+        return n.unnormalize("delta", x.float().cpu().numpy()) + q
 
 
-def load_policy(path: str | Path) -> Policy:
-    """The EMA policy stored in a checkpoint written by the trainer."""
+def load_policy(path: str | Path, device: torch.device | str = "cpu") -> Policy:
+    """The EMA policy stored in a checkpoint written by the trainer, on `device`."""
     ck = torch.load(path, map_location="cpu", weights_only=True)  # plain data and tensors only: no pickle code
     if ck.get("format") != CHECKPOINT_FORMAT:
-        raise ValueError(f"{path}: checkpoint format {ck.get('format')}, this trainer reads format {CHECKPOINT_FORMAT}")
+        raise ValueError(f"{path}: checkpoint format {ck.get('format')}, this trainer reads format {CHECKPOINT_FORMAT} "
+                         f"(retrain with this code version)")
     cfg = TrainConfig.from_dict(ck["config"])
     norm = Normalizer.from_dict(ck["normalizer"])
     model = build_model(cfg, len(norm.lo["state"]), len(norm.lo["action"]))
     model.load_state_dict(ck["ema"])
-    model.eval()
-    return Policy(model, norm, cfg, ck["meta"])
+    device = torch.device(device)
+    return Policy(model.to(device).eval(), norm, cfg, ck["meta"], device)

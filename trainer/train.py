@@ -15,10 +15,10 @@ import torch
 
 from factory.store import Store
 from trainer.config import TrainConfig
-from trainer.data import Normalizer, WindowSampler, delta_range, load_version, split_episodes
+from trainer.data import Normalizer, WindowSampler, delta_range, load_version, split_demos
+from trainer.device import autocast
 from trainer.model import DDPM
 from trainer.policy import CHECKPOINT_FORMAT, Policy, build_model
-
 
 
 class EMA:
@@ -53,35 +53,58 @@ class Batch:
     goal: torch.Tensor
 
 
-def make_batch(sampler: WindowSampler, norm: Normalizer, rng: np.random.Generator, size: int, index=None) -> Batch:
+def make_batch(sampler: WindowSampler, norm: Normalizer, rng: np.random.Generator, size: int, index=None,
+               device: torch.device | str = "cpu") -> Batch:
     """Normalised windows; the actions become offsets from the last observed joints."""
     o, a, g, _ = sampler.sample(rng, size, index)
     delta = a - o[:, -1:, o.shape[2] - a.shape[2]:]
-    return Batch(torch.from_numpy(norm.normalize("state", o)).float(), torch.from_numpy(norm.normalize("delta", delta)).float(),
-                 torch.from_numpy(norm.normalize("goal", g)).float())
+
+    def t(x):
+        return torch.from_numpy(np.ascontiguousarray(x, np.float32)).to(device)
+
+    return Batch(t(norm.normalize("state", o)), t(norm.normalize("delta", delta)), t(norm.normalize("goal", g)))
 
 
 def diffusion_loss(model, ddpm: DDPM, batch: Batch, gen: torch.Generator) -> torch.Tensor:
-    """Noise-prediction MSE at random diffusion steps."""
-    noise = torch.randn(batch.actions.shape, generator=gen)
-    k = torch.randint(0, ddpm.T, (batch.actions.shape[0],), generator=gen)
-    return torch.nn.functional.mse_loss(model(ddpm.add_noise(batch.actions, noise, k), k, batch.obs, batch.goal), noise)
+    """Noise-prediction MSE at random diffusion steps (noise drawn on the CPU generator, so a run's
+    random stream does not depend on the device)."""
+    device = batch.actions.device
+    noise = torch.randn(batch.actions.shape, generator=gen).to(device)
+    k = torch.randint(0, ddpm.T, (batch.actions.shape[0],), generator=gen).to(device)
+    with autocast(device):
+        pred = model(ddpm.add_noise(batch.actions, noise, k), k, batch.obs, batch.goal)
+    return torch.nn.functional.mse_loss(pred.float(), noise)
+
+
+def _cpu(tree):
+    """A state dict (or optimiser state) with every tensor on the CPU: checkpoints are device-free."""
+    if isinstance(tree, torch.Tensor):
+        return tree.detach().cpu()
+    if isinstance(tree, dict):
+        return {k: _cpu(v) for k, v in tree.items()}
+    if isinstance(tree, (list, tuple)):
+        return type(tree)(_cpu(v) for v in tree)
+    return tree
 
 
 class Trainer:
     """One training run of one dataset version into one output folder."""
 
-    def __init__(self, store: Store, version: str, cfg: TrainConfig, out: Path, meta: dict):
-        self.cfg, self.out = cfg, Path(out)
+    def __init__(self, store: Store, version: str, cfg: TrainConfig, out: Path, meta: dict,
+                 device: torch.device | str = "cpu", snapshot_steps: tuple[int, ...] = ()):
+        self.cfg, self.out, self.device = cfg, Path(out), torch.device(device)
+        self.snapshot_steps = frozenset(snapshot_steps)
         episodes, self.manifest, self.manifest_sha = load_version(store, version)
         # Offsets are not in the manifest: their range is computed once from the whole dataset.
-        self.norm = Normalizer.from_manifest(self.manifest, delta_range(episodes, cfg.action_horizon))
-        train_ep, val_ep = split_episodes(episodes.num_episodes, cfg.val_fraction, cfg.seed)
-        self.train = WindowSampler(episodes.subset(train_ep), cfg.obs_horizon, cfg.action_horizon, cfg.demo_goal_fraction)
-        self.val = WindowSampler(episodes.subset(val_ep), cfg.obs_horizon, cfg.action_horizon,
-                                 cfg.demo_goal_fraction) if len(val_ep) else None
+        self.norm = Normalizer.from_manifest(self.manifest, delta_range(episodes, cfg.action_horizon, cfg.run_tolerance))
+        train_ep, val_ep = split_demos(episodes, cfg.val_fraction, cfg.seed)
+        self.train = WindowSampler(train_ep, cfg.obs_horizon, cfg.action_horizon, cfg.run_tolerance)
+        self.val = WindowSampler(val_ep, cfg.obs_horizon, cfg.action_horizon, cfg.run_tolerance) \
+            if val_ep is not None else None
+        if self.val is not None and not self.val.num_windows:
+            self.val = None
         torch.manual_seed(cfg.seed)
-        self.model = build_model(cfg, episodes.states.shape[1], episodes.actions.shape[1])
+        self.model = build_model(cfg, episodes.states.shape[1], episodes.actions.shape[1]).to(self.device)
         self.ema = EMA(self.model, cfg.ema_power, cfg.ema_max_decay)
         self.opt = torch.optim.AdamW(self.model.parameters(), lr=cfg.lr, betas=(0.95, 0.999), weight_decay=cfg.weight_decay)
         self.ddpm = DDPM(cfg.train_steps)
@@ -93,13 +116,14 @@ class Trainer:
         self.step, self.epoch, self.best = 0, 0, math.inf
         self.meta = {**meta, "dataset_version": version, "manifest_sha256": self.manifest_sha,
                      "task": self.manifest["task"], "planner": self.manifest["planner"], "dt": self.manifest["dt"],
-                     "seed": cfg.seed}
+                     "seed": cfg.seed, "device": self.device.type, "train_windows": self.train.num_windows,
+                     "train_demos": int(len(np.unique(train_ep.demo)))}
 
     # --- checkpoints -------------------------------------------------------------------------
     def state(self) -> dict:
         return {"format": CHECKPOINT_FORMAT, "config": self.cfg.to_dict(), "normalizer": self.norm.to_dict(),
-                "meta": self.meta, "model": self.model.state_dict(), "ema": self.ema.model.state_dict(),
-                "ema_step": self.ema.step, "optimizer": self.opt.state_dict(), "step": self.step,
+                "meta": self.meta, "model": _cpu(self.model.state_dict()), "ema": _cpu(self.ema.model.state_dict()),
+                "ema_step": self.ema.step, "optimizer": _cpu(self.opt.state_dict()), "step": self.step,
                 "epoch": self.epoch, "best": self.best, "rng": self.rng.bit_generator.state,
                 "gen": self.gen.get_state(), "torch_rng": torch.get_rng_state()}
 
@@ -129,13 +153,16 @@ class Trainer:
         for group in self.opt.param_groups:
             group["lr"] = self.cfg.lr * lr_factor(self.step, self.cfg.warmup_steps, self.total_steps)
         self.model.train()
-        loss = diffusion_loss(self.model, self.ddpm, make_batch(self.train, self.norm, self.rng, self.cfg.batch_size),
+        loss = diffusion_loss(self.model, self.ddpm,
+                              make_batch(self.train, self.norm, self.rng, self.cfg.batch_size, device=self.device),
                               self.gen)
         self.opt.zero_grad(set_to_none=True)
         loss.backward()
         self.opt.step()
         self.ema.update(self.model)
         self.step += 1
+        if self.step in self.snapshot_steps:  # for the learning curve (bench/learning_curve.py)
+            self.save(f"step-{self.step:07d}.pt")
         return loss.item()
 
     @torch.no_grad()
@@ -144,16 +171,19 @@ class Trainer:
         sampler = self.val or self.train
         rng, gen = np.random.default_rng(12345), torch.Generator().manual_seed(12345)
         idx = rng.integers(0, sampler.num_windows, n)
-        return float(diffusion_loss(self.ema.model, self.ddpm, make_batch(sampler, self.norm, rng, n, idx), gen))
+        return float(diffusion_loss(self.ema.model, self.ddpm, make_batch(sampler, self.norm, rng, n, idx, self.device), gen))
 
     @torch.no_grad()
-    def action_error(self, n: int = 64) -> float:
-        """Mean |sampled - recorded| action (rad) of the EMA policy on fixed held-out windows."""
+    def action_error(self, n: int = 256, samples: int = 2) -> float:
+        """Mean |sampled - recorded| action (rad) over the executed part of the chunk, of the EMA
+        policy on fixed held-out windows (whole demos the training never saw), `samples` draws each."""
         sampler = self.val or self.train
         rng = np.random.default_rng(54321)
         o, a, g, _ = sampler.sample(rng, n, rng.integers(0, sampler.num_windows, n))
-        policy = Policy(self.ema.model, self.norm, self.cfg, self.meta)
-        return float(np.abs(policy.act(o, g, torch.Generator().manual_seed(0)) - a).mean())
+        policy = Policy(self.ema.model, self.norm, self.cfg, self.meta, self.device)
+        k = self.cfg.execute
+        return float(np.mean([np.abs(policy.act(o, g, torch.Generator().manual_seed(s))[:, :k] - a[:, :k]).mean()
+                              for s in range(samples)]))
 
     def run(self, progress=None, log=None) -> Path:
         """Train to the configured epoch count; returns the best checkpoint's path."""

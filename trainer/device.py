@@ -1,0 +1,35 @@
+"""Where the network runs: `--device auto|cpu|cuda`, and what CUDA turns on (TF32 matmuls, bf16 autocast)."""
+
+from __future__ import annotations
+
+import contextlib
+
+import torch
+
+DEVICES = ("auto", "cpu", "cuda")
+
+
+class DeviceUnavailable(ValueError):
+    """The requested device does not exist on this machine."""
+
+
+def resolve_device(name: str) -> torch.device:
+    """The torch device for a `--device` value; CUDA also gets TF32 matmuls and convolutions."""
+    if name not in DEVICES:
+        raise DeviceUnavailable(f"--device must be one of {', '.join(DEVICES)}, got {name!r}")
+    if name == "auto":
+        name = "cuda" if torch.cuda.is_available() else "cpu"
+    if name == "cuda":
+        if not torch.cuda.is_available():
+            build = f"built for CUDA {torch.version.cuda}" if torch.version.cuda else "a CPU-only build"
+            raise DeviceUnavailable(f"--device cuda: no CUDA device is available (torch {torch.__version__}, {build})")
+        torch.backends.cuda.matmul.allow_tf32 = True
+        torch.backends.cudnn.allow_tf32 = True
+    return torch.device(name)
+
+
+def autocast(device: torch.device):
+    """bf16 autocast on CUDA (weights, optimiser and checkpoints stay float32); nothing on CPU."""
+    if device.type == "cuda":
+        return torch.autocast("cuda", dtype=torch.bfloat16)
+    return contextlib.nullcontext()
