@@ -4,6 +4,7 @@ import json
 import shutil
 import subprocess
 import sys
+from pathlib import Path
 
 import numpy as np
 import pytest
@@ -226,3 +227,26 @@ def test_device_cuda_without_cuda_is_a_one_line_error(cmd, tiny_checkpoint):
     r = subprocess.run([sys.executable, "-m", *args, "--device", "cuda"], capture_output=True, text=True, timeout=120)
     assert r.returncode == 2 and "no CUDA device is available" in r.stderr
     assert len(r.stderr.strip().splitlines()) == 1  # the message alone, no traceback
+
+
+def test_learning_curve_script_draws_the_snapshots(tiny_dataset, tmp_path):
+    store, version = tiny_dataset
+    run = tmp_path / "run"
+    tr = Trainer(store, version, preset("tiny", seed=5, epochs=1), run, {}, snapshot_steps=(3, 6))
+    tr.run()
+    assert sorted(p.name for p in run.glob("step-*.pt")) == ["step-0000003.pt", "step-0000006.pt"]
+    png = tmp_path / "curve.png"
+    script = str(Path(__file__).resolve().parent.parent / "bench" / "learning_curve.py")
+    cmd = [sys.executable, script, "--run", f"tiny={run}", "--episodes", "2", "--time-limit", "3",
+           "--png", str(png)]
+    r = subprocess.run(cmd, capture_output=True, text=True, timeout=600)
+    assert r.returncode == 0, r.stderr
+    out = json.loads(r.stdout.strip().splitlines()[-1])
+    assert [p["step"] for p in out["curves"]["tiny"]] == [3, 6] and all(p["episodes"] == 2 for p in out["curves"]["tiny"])
+    assert png.read_bytes()[:8] == b"\x89PNG\r\n\x1a\n"
+    cached = json.loads((run / "curve.json").read_text())
+    assert len(cached) == 2  # a second call re-evaluates nothing
+    r = subprocess.run(cmd[:-2] + ["--png", str(tmp_path / "again.png")], capture_output=True, text=True, timeout=600)
+    assert r.returncode == 0 and json.loads(r.stdout.strip().splitlines()[-1])["curves"] == out["curves"]
+    r = subprocess.run([sys.executable, script, "--run", f"x={tmp_path}"], capture_output=True, text=True)
+    assert r.returncode == 2 and "no step-*.pt" in r.stderr
