@@ -250,3 +250,37 @@ def test_learning_curve_script_draws_the_snapshots(tiny_dataset, tmp_path):
     assert r.returncode == 0 and json.loads(r.stdout.strip().splitlines()[-1])["curves"] == out["curves"]
     r = subprocess.run([sys.executable, script, "--run", f"x={tmp_path}"], capture_output=True, text=True)
     assert r.returncode == 2 and "no step-*.pt" in r.stderr
+
+
+def test_sampler_recovers_the_sequence_an_exact_denoiser_knows():
+    """With a denoiser that predicts the true noise for a known x0, the strided ancestral sampler
+    (and its warm-started variant) must land on x0, and caching the condition changes nothing."""
+    from trainer.model import DDPM
+
+    ddpm = DDPM(100)
+    x0 = torch.linspace(-0.9, 0.9, 2 * 8 * 3).reshape(2, 8, 3)
+
+    class Exact(torch.nn.Module):
+        def forward(self, x, k, obs, goal):
+            ab = ddpm.alpha_bar[k].view(-1, 1, 1)
+            return (x - ab.sqrt() * x0) / (1 - ab).sqrt()
+
+    class Cached(Exact):
+        calls = 0
+
+        def encode(self, obs, goal):
+            Cached.calls += 1
+            return obs
+
+        def denoise(self, x, k, context):
+            return self.forward(x, k, context, None)
+
+    obs, goal = torch.zeros(2, 1, 1), torch.zeros(2, 3)
+    for steps in (20, 5):
+        x = ddpm.sample(Exact(), x0.shape, obs, goal, steps, torch.Generator().manual_seed(0))
+        assert torch.allclose(x, x0, atol=1e-4)
+        y = ddpm.sample(Cached(), x0.shape, obs, goal, steps, torch.Generator().manual_seed(0))
+        assert torch.equal(x, y)
+    assert Cached.calls == 2  # one encoding per chunk, not one per denoising step
+    warm = ddpm.sample(Exact(), x0.shape, obs, goal, 20, torch.Generator().manual_seed(0), init=x0 + 0.05)
+    assert torch.allclose(warm, x0, atol=1e-4)

@@ -144,16 +144,23 @@ def _eval(argv) -> int:
     p.add_argument("--checkpoint", required=True)
     add_rollout_args(p)
     p.add_argument("--video", default=None, help="MP4 of the first episode")
+    p.add_argument("--threads", type=int, default=None, help="torch CPU threads (1 on a loaded machine)")
     add_device_arg(p)
     args = p.parse_args(argv)
     check_rollout_args(p, args)
+    if args.threads is not None and args.threads < 1:
+        p.error("--threads must be at least 1")
     if not Path(args.checkpoint).is_file():
         p.error(f"--checkpoint: no such file {args.checkpoint}")
     device = device_or_exit(p, args.device)
 
+    import torch
+
     from trainer.evaluate import evaluate, format_metrics
     from trainer.policy import load_policy
 
+    if args.threads:
+        torch.set_num_threads(args.threads)
     try:
         policy = load_policy(args.checkpoint, device)
     except ValueError as e:

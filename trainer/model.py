@@ -93,7 +93,14 @@ class GoalConditionedUnet(nn.Module):
         self.out = nn.Sequential(ConvBlock(dims[1], dims[1], k, g), nn.Conv1d(dims[1], action_dim, 1))
 
     def forward(self, x: torch.Tensor, k: torch.Tensor, obs: torch.Tensor, goal: torch.Tensor) -> torch.Tensor:
-        cond = torch.cat([self.encoder(obs, goal), self.step(k)], dim=-1)
+        return self.denoise(x, k, self.encode(obs, goal))
+
+    def encode(self, obs: torch.Tensor, goal: torch.Tensor) -> torch.Tensor:
+        """The observation-goal condition; the same at every denoising step, so the sampler computes it once."""
+        return self.encoder(obs, goal)
+
+    def denoise(self, x: torch.Tensor, k: torch.Tensor, context: torch.Tensor) -> torch.Tensor:
+        cond = torch.cat([context, self.step(k)], dim=-1)
         h = x.transpose(1, 2)  # (B, A, h_a): convolve along time
         skips = []
         for r1, r2, down in self.down:
@@ -147,9 +154,10 @@ class DDPM:
         x = noise()
         if init is not None:
             x = ab[ks[0]].sqrt() * init + (1 - ab[ks[0]]).sqrt() * x
+        context = model.encode(obs, goal) if hasattr(model, "encode") else None
         for i, k in enumerate(ks):
             kk = torch.full((shape[0],), k, device=obs.device, dtype=torch.long)
-            eps = model(x, kk, obs, goal).float()
+            eps = (model(x, kk, obs, goal) if context is None else model.denoise(x, kk, context)).float()
             a_t = ab[k]
             a_prev = ab[ks[i + 1]] if i + 1 < len(ks) else torch.tensor(1.0, device=obs.device)
             x0 = ((x - (1 - a_t).sqrt() * eps) / a_t.sqrt()).clamp(-1.0, 1.0)
