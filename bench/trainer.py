@@ -1,14 +1,15 @@
 """Trainer speed: training samples/s at batch 256, sampler windows/s, and the latency of one
 20-step action chunk at batch 1 and batch 100, against a reference 1D U-Net of the same widths.
 
-    python bench/trainer.py [--preset cpu|paper|tiny] [--threads N] [--steps 5]
+    python bench/trainer.py [--preset cpu|paper|tiny] [--threads N] [--steps 5] [--compile]
 
 The reference is written here from the Diffusion Policy paper's description of its CNN denoiser:
 residual blocks of Conv1d-GroupNorm-Mish with FiLM from one global condition (the diffusion-step
 embedding concatenated with the flattened observations and goal), two blocks and a stride-2
 convolution per level, transposed convolutions up. It has no encoder: the condition is the raw
-vector. `ratio_vs_reference` is our training rate over its training rate, timed alternately in
-the same process.
+vector. `ratio_vs_reference` is our training rate over its training rate, timed in the same
+process; with `--compile` ours is also timed under torch.compile (`trainer --compile`) and
+`compiled_ratio_vs_reference` compares that with the eager reference.
 
 Uses synthetic episodes shaped like IiwaBimanual data (100 demos' worth of steps, 9-dim state,
 6-dim action) so it needs no dataset. Last line: one JSON object.
@@ -122,6 +123,7 @@ def main() -> int:
     ap.add_argument("--preset", default="cpu")
     ap.add_argument("--threads", type=int, default=None)
     ap.add_argument("--steps", type=int, default=5, help="timed training steps")
+    ap.add_argument("--compile", action="store_true", help="also time our U-Net under torch.compile")
     args = ap.parse_args()
     if args.threads:
         torch.set_num_threads(args.threads)
@@ -150,6 +152,8 @@ def main() -> int:
     b = 256
     train_per_s = train_rate(model, sampler, norm, ddpm, b, args.steps)
     ref_per_s = train_rate(ref, sampler, norm, ddpm, b, args.steps)
+    compiled_per_s = train_rate(torch.compile(build_model(cfg, 9, 6)), sampler, norm, ddpm, b, args.steps) \
+        if args.compile else None
 
     model.eval()
     policy = Policy(model, norm, cfg, {})
@@ -176,6 +180,8 @@ def main() -> int:
     out = {"preset": cfg.preset, "params": params, "reference_params": ref_params, "threads": torch.get_num_threads(),
            "train_samples_per_s": round(train_per_s, 1), "reference_train_samples_per_s": round(ref_per_s, 1),
            "ratio_vs_reference": round(train_per_s / ref_per_s, 3),
+           **({"compiled_train_samples_per_s": round(compiled_per_s, 1),
+               "compiled_ratio_vs_reference": round(compiled_per_s / ref_per_s, 3)} if compiled_per_s else {}),
            "reference_chunk_ms_batch1": round(ref_lat, 2),
            "sampler_windows_per_s": round(windows_per_s, 1),
            "sampler_over_train": round(windows_per_s / train_per_s, 1),

@@ -23,6 +23,8 @@ def _train(argv) -> int:
     p.add_argument("--home", default=None, help="dataset home (default $FACTORY_HOME, else ./factory-data)")
     p.add_argument("--threads", type=int, default=None, help="torch CPU threads")
     add_device_arg(p)
+    p.add_argument("--compile", action="store_true", help="torch.compile the training step (faster after a "
+                   "compile of a few minutes; needs a C++ compiler on CPU)")
     p.add_argument("--snapshots", default="", help="comma-separated training steps at which to keep a "
                    "step-NNNNNNN.pt checkpoint (for bench/learning_curve.py)")
     args = p.parse_args(argv)
@@ -53,7 +55,8 @@ def _train(argv) -> int:
     store = Store(args.home)
     out = Path(args.out) if args.out else store.home / "runs" / f"{args.dataset}-{cfg.preset}-seed{cfg.seed}"
     try:
-        tr = Trainer(store, args.dataset, cfg, out, {"code_version": code_version()}, device, snapshots)
+        tr = Trainer(store, args.dataset, cfg, out, {"code_version": code_version()}, device, snapshots,
+                     args.compile)
     except (StoreError, ValueError) as e:
         print(f"trainer: error: {e}", file=sys.stderr)
         return 2

@@ -91,7 +91,7 @@ class Trainer:
     """One training run of one dataset version into one output folder."""
 
     def __init__(self, store: Store, version: str, cfg: TrainConfig, out: Path, meta: dict,
-                 device: torch.device | str = "cpu", snapshot_steps: tuple[int, ...] = ()):
+                 device: torch.device | str = "cpu", snapshot_steps: tuple[int, ...] = (), compile: bool = False):
         self.cfg, self.out, self.device = cfg, Path(out), torch.device(device)
         self.snapshot_steps = frozenset(snapshot_steps)
         episodes, self.manifest, self.manifest_sha = load_version(store, version)
@@ -106,6 +106,10 @@ class Trainer:
         torch.manual_seed(cfg.seed)
         self.model = build_model(cfg, episodes.states.shape[1], episodes.actions.shape[1]).to(self.device)
         self.ema = EMA(self.model, cfg.ema_power, cfg.ema_max_decay)
+        # torch.compile fuses the U-Net's small GroupNorm/Mish/FiLM kernels (about 1.4x the training
+        # rate on one CPU core, README "Speed") for a compile of a few minutes; it shares the
+        # parameters, so checkpoints, the EMA and evaluation use the plain module.
+        self.train_model = torch.compile(self.model) if compile else self.model
         self.opt = torch.optim.AdamW(self.model.parameters(), lr=cfg.lr, betas=(0.95, 0.999), weight_decay=cfg.weight_decay)
         self.ddpm = DDPM(cfg.train_steps)
         self.windows = cfg.windows_per_epoch or self.train.num_windows
@@ -116,7 +120,7 @@ class Trainer:
         self.step, self.epoch, self.best = 0, 0, math.inf
         self.meta = {**meta, "dataset_version": version, "manifest_sha256": self.manifest_sha,
                      "task": self.manifest["task"], "planner": self.manifest["planner"], "dt": self.manifest["dt"],
-                     "seed": cfg.seed, "device": self.device.type, "train_windows": self.train.num_windows,
+                     "seed": cfg.seed, "device": self.device.type, "compiled": compile, "train_windows": self.train.num_windows,
                      "train_demos": int(len(np.unique(train_ep.demo)))}
 
     # --- checkpoints -------------------------------------------------------------------------
@@ -153,7 +157,7 @@ class Trainer:
         for group in self.opt.param_groups:
             group["lr"] = self.cfg.lr * lr_factor(self.step, self.cfg.warmup_steps, self.total_steps)
         self.model.train()
-        loss = diffusion_loss(self.model, self.ddpm,
+        loss = diffusion_loss(self.train_model, self.ddpm,
                               make_batch(self.train, self.norm, self.rng, self.cfg.batch_size, device=self.device),
                               self.gen)
         self.opt.zero_grad(set_to_none=True)
