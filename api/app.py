@@ -15,18 +15,18 @@ from fastapi import Depends, FastAPI, Header, HTTPException, Path as PathParam, 
 from fastapi.responses import JSONResponse
 from fastapi.sse import EventSourceResponse, ServerSentEvent
 
-from api.db import TERMINAL, JobDB, KeyConflict
+from api.db import JobDB, KeyConflict
 from api.jobs import JobManager
-from factory.net import bearer_ok, is_loopback
-from factory.report import manifest_summary
-from factory.store import Store, StoreError
+from api.security import TokenGuard
+from factory.store import VERSION_PATTERN, Store, StoreError, UnreadableFormat
 from schemas.api import DatasetList, DatasetSummary, DemoTrajectories, Health, Job, JobEvent, JobList
-from schemas.job import JobSpec
+from schemas.job import JOB_ID_PATTERN, TERMINAL_STATES, JobSpec, JobState
+from schemas.manifest import DatasetViews, Manifest, load_manifest, load_views
 
 TOKEN_ENV = "FACTORY_API_TOKEN"
 MAX_BODY = 64 * 1024  # bytes; a job spec is a few hundred
-VersionParam = Annotated[str, PathParam(pattern=r"^v[1-9][0-9]{0,8}$", description="v1, v2, ...")]
-JobIdParam = Annotated[str, PathParam(pattern=r"^job-[0-9a-f]{12}$", max_length=16)]
+VersionParam = Annotated[str, PathParam(pattern=VERSION_PATTERN, description="v1, v2, ...")]
+JobIdParam = Annotated[str, PathParam(pattern=JOB_ID_PATTERN, max_length=16)]
 KeyHeader = Annotated[str | None, Header(alias="Idempotency-Key", max_length=200, pattern=r"^[\x21-\x7e]+$")]
 
 
@@ -36,9 +36,7 @@ def _job_out(row: dict) -> Job:
 
 def create_app(home=None, host: str = "127.0.0.1", token: str | None = None, max_running: int = 4) -> FastAPI:
     """The FastAPI app; refuses to build without a token when it will listen beyond loopback."""
-    token = token or os.environ.get(TOKEN_ENV) or None
-    if not is_loopback(host) and not token:
-        raise RuntimeError(f"binding to {host} needs a bearer token: set {TOKEN_ENV}")
+    require_token = TokenGuard(host, token, TOKEN_ENV)  # mutating routes depend on it
     store = Store(home)
 
     @asynccontextmanager
@@ -68,20 +66,17 @@ def create_app(home=None, host: str = "127.0.0.1", token: str | None = None, max
                                              "type": "too_large"}]}, status_code=413)
         return await call_next(request)
 
-    def require_token(authorization: Annotated[str | None, Header()] = None) -> None:
-        """Mutating routes need `Authorization: Bearer <token>` when a token is configured."""
-        if not bearer_ok(authorization, token):
-            raise HTTPException(401, "missing or wrong bearer token", headers={"WWW-Authenticate": "Bearer"})
-
     def get_job(request: Request, job_id: str) -> dict:
         row = request.app.state.db.get(job_id)
         if row is None:
             raise HTTPException(404, f"job {job_id} not found")
         return row
 
-    def get_manifest(version: str) -> dict:
+    def get_manifest(version: str) -> Manifest:
         try:
-            return store.manifest(version)
+            return load_manifest(store, version)
+        except UnreadableFormat as e:
+            raise HTTPException(409, str(e))
         except StoreError as e:
             raise HTTPException(404, str(e))
 
@@ -102,7 +97,7 @@ def create_app(home=None, host: str = "127.0.0.1", token: str | None = None, max
         return _job_out(row)
 
     @app.get("/jobs", response_model=JobList)
-    def list_jobs(request: Request, state: Annotated[str | None, Query(pattern=r"^(queued|running|succeeded|failed|cancelled)$")] = None,
+    def list_jobs(request: Request, state: Annotated[JobState | None, Query()] = None,
                   limit: Annotated[int, Query(ge=1, le=1000)] = 100,
                   offset: Annotated[int, Query(ge=0, le=10**9)] = 0) -> JobList:
         """Jobs, newest first."""
@@ -137,7 +132,7 @@ def create_app(home=None, host: str = "127.0.0.1", token: str | None = None, max
                 yield ServerSentEvent(data=JobEvent(**ev).model_dump(), event=ev["type"], id=str(ev["id"]))
             if not events:
                 job = await asyncio.to_thread(db.get, job_id)
-                if job["state"] in TERMINAL and not await asyncio.to_thread(db.events, job_id, after):
+                if job["state"] in TERMINAL_STATES and not await asyncio.to_thread(db.events, job_id, after):
                     return
                 if await request.is_disconnected():
                     return
@@ -147,12 +142,20 @@ def create_app(home=None, host: str = "127.0.0.1", token: str | None = None, max
     @app.get("/datasets", response_model=DatasetList)
     def list_datasets() -> DatasetList:
         """Published versions, oldest first, with their headline figures."""
-        return DatasetList(datasets=[DatasetSummary(**manifest_summary(store.manifest(v))) for v in store.versions()])
+        return DatasetList(datasets=[DatasetSummary.from_manifest(get_manifest(v)) for v in store.versions()])
 
-    @app.get("/datasets/{version}", responses={404: {"description": "unknown version"}})
-    def read_dataset(version: VersionParam) -> dict:
+    @app.get("/datasets/{version}", response_model=Manifest,
+             responses={404: {"description": "unknown version"}, 409: {"description": "manifest format not readable"}})
+    def read_dataset(version: VersionParam) -> Manifest:
         """The version's whole manifest."""
         return get_manifest(version)
+
+    @app.get("/datasets/{version}/views", response_model=DatasetViews,
+             responses={404: {"description": "unknown version"}, 409: {"description": "manifest format not readable"}})
+    def read_views(version: VersionParam) -> DatasetViews:
+        """What the dashboard draws of the version: distance curves and example object paths."""
+        get_manifest(version)
+        return load_views(store, version)
 
     @app.get("/datasets/{version}/demos/{demo}", response_model=DemoTrajectories,
              responses={404: {"description": "unknown version or demo"}})
@@ -161,8 +164,8 @@ def create_app(home=None, host: str = "127.0.0.1", token: str | None = None, max
         from api.demo_data import demo_trajectories
 
         man = get_manifest(version)
-        if demo >= man["num_demos"]:
-            raise HTTPException(404, f"{version} has {man['num_demos']} demos (0 to {man['num_demos'] - 1})")
+        if demo >= man.num_demos:
+            raise HTTPException(404, f"{version} has {man.num_demos} demos (0 to {man.num_demos - 1})")
         return demo_trajectories(store, version, demo, man)
 
     @app.get("/healthz", response_model=Health)

@@ -13,12 +13,15 @@ from fastapi.responses import FileResponse, HTMLResponse, JSONResponse, Response
 from fastapi.templating import Jinja2Templates
 
 from api.figures import dataset_figures
-from factory.report import ROWS, manifest_summary
-from factory.store import Store, StoreError
+from api.report import ROWS
+from factory.fsio import atomic_target
+from factory.store import VERSION_PATTERN, Store, StoreError, UnreadableFormat
+from schemas.api import DatasetSummary
+from schemas.manifest import Manifest, load_manifest, load_views
 
 TEMPLATES = Jinja2Templates(directory=str(Path(__file__).parent / "templates"))
-VersionParam = Annotated[str, PathParam(pattern=r"^v[1-9][0-9]{0,8}$")]
-VersionQuery = Annotated[str, Query(pattern=r"^v[1-9][0-9]{0,8}$")]
+VersionParam = Annotated[str, PathParam(pattern=VERSION_PATTERN)]
+VersionQuery = Annotated[str, Query(pattern=VERSION_PATTERN)]
 PLOTS = (("velocity_linear", "Linear velocity-direction entropy per 5 cm cell (white: no data)"),
          ("velocity_angular", "Angular velocity-direction entropy per 5 cm cell"),
          ("distance", "Normalised distance to goal against completion; dots are regrasps, bars the regrasp entropy"),
@@ -74,15 +77,14 @@ class Previews:
         from factory.tasks import get_task
 
         try:
-            man = self.store.manifest(version)
+            man = load_manifest(self.store, version)
             g = self.store.open(version)
             a, b, _ = demo_span(g, 0)
             clip = Recorded(g["data/object_pose"][a:b], g["data/robot_q"][a:b])
             out = self.path(version)
             out.parent.mkdir(parents=True, exist_ok=True)
-            tmp = out.with_name(out.stem + ".tmp.mp4")
-            write_video(get_task(man["task"]), clip, tmp, width=480, height=360, stride=4)
-            tmp.replace(out)
+            with atomic_target(out) as tmp:
+                write_video(get_task(man.task), clip, tmp, width=480, height=360, stride=4)
         finally:
             with self._lock:
                 self._busy.discard(version)
@@ -91,27 +93,27 @@ class Previews:
 def add_dashboard(app: FastAPI, store: Store) -> None:
     previews = Previews(store)
 
-    def manifest(version: str) -> dict:
+    def manifest(version: str) -> Manifest:
         try:
-            return store.manifest(version)
+            return load_manifest(store, version)
         except StoreError as e:
-            raise HTTPException(404, str(e))
+            raise HTTPException(409 if isinstance(e, UnreadableFormat) else 404, str(e))
 
     def page(request: Request, versions: list[str]) -> HTMLResponse:
         mans = [manifest(v) for v in versions]
-        sums = [manifest_summary(m) for m in mans]
+        sums = [DatasetSummary.from_manifest(m) for m in mans]
         rows = []
         for key, label, spec in ROWS:
-            rows.append((label, [(_fmt(s[key], spec) if spec and s[key] is not None else ("–" if s[key] is None else s[key]))
-                                 for s in sums]))
-        rows.append(("size", [_size(s["size_bytes"]) for s in sums]))
-        figs = {m["version"]: dataset_figures(m) for m in mans}
+            cells = [getattr(s, key) for s in sums]
+            rows.append((label, [(_fmt(v, spec) if spec and v is not None else ("–" if v is None else v)) for v in cells]))
+        rows.append(("size", [_size(s.size_bytes) for s in sums]))
+        figs = {m.version: dataset_figures(m, load_views(store, m.version)) for m in mans}
         return TEMPLATES.TemplateResponse(request, "dataset.html", {
             "versions": versions, "rows": rows, "plots": PLOTS, "figures_json": json.dumps(figs)})
 
     @app.get("/", response_class=HTMLResponse, include_in_schema=False)
     def index(request: Request):
-        sums = [manifest_summary(store.manifest(v)) for v in store.versions()]
+        sums = [DatasetSummary.from_manifest(manifest(v)) for v in store.versions()]
         return TEMPLATES.TemplateResponse(request, "index.html", {
             "datasets": sums, "fmt": _fmt, "pct": lambda v: _fmt(v, ".0%"), "size": _size})
 

@@ -12,6 +12,9 @@ import threading
 import time
 from pathlib import Path
 
+from api.errors import ApiError
+from schemas.job import JobState
+
 SCHEMA = """
 CREATE TABLE IF NOT EXISTS jobs (
     id TEXT PRIMARY KEY,
@@ -39,13 +42,11 @@ CREATE TABLE IF NOT EXISTS events (
 CREATE INDEX IF NOT EXISTS events_job ON events(job_id, id);
 """
 
-QUEUED, RUNNING, SUCCEEDED, FAILED, CANCELLED = "queued", "running", "succeeded", "failed", "cancelled"
-TERMINAL = (SUCCEEDED, FAILED, CANCELLED)
 COLUMNS = ("id", "spec", "spec_sha256", "state", "created_at", "started_at", "finished_at", "attempted",
            "accepted", "rejected", "demos_per_minute", "error", "version", "idempotency_key")
 
 
-class KeyConflict(Exception):
+class KeyConflict(ApiError):
     """An Idempotency-Key reused with a different request body."""
 
 
@@ -83,9 +84,9 @@ class JobDB:
             self._con.execute("BEGIN IMMEDIATE")
             try:
                 self._con.execute("INSERT INTO jobs (id, spec, spec_sha256, state, created_at, idempotency_key) "
-                                  "VALUES (?,?,?,?,?,?)", (job_id, json.dumps(spec), spec_sha256, QUEUED, now, key))
+                                  "VALUES (?,?,?,?,?,?)", (job_id, json.dumps(spec), spec_sha256, JobState.QUEUED.value, now, key))
                 self._con.execute("INSERT INTO events (job_id, created_at, type, data) VALUES (?,?,?,?)",
-                                  (job_id, now, "state", json.dumps({"state": QUEUED})))
+                                  (job_id, now, "state", json.dumps({"state": JobState.QUEUED.value})))
                 self._con.execute("COMMIT")
             except BaseException:
                 self._con.execute("ROLLBACK")

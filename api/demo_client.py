@@ -38,7 +38,7 @@ def start_service(home: Path, port: int) -> str:
         return url
     home.mkdir(parents=True, exist_ok=True)
     log = open(home / "service.log", "ab")
-    proc = subprocess.Popen([sys.executable, "-m", "factory.cli", "serve", "--port", str(port), "--home", str(home)],
+    proc = subprocess.Popen([sys.executable, "-m", "api.cli", "serve", "--port", str(port), "--home", str(home)],
                             stdout=log, stderr=log, start_new_session=True)
     (home / "service.pid").write_text(str(proc.pid))
     deadline = time.monotonic() + 120

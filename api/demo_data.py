@@ -6,6 +6,7 @@ import numpy as np
 
 from factory.store import Store
 from schemas.api import DemoTrajectories, Trajectory
+from schemas.manifest import Manifest
 
 
 def demo_span(g, demo: int) -> tuple[int, int, np.ndarray]:
@@ -16,7 +17,7 @@ def demo_span(g, demo: int) -> tuple[int, int, np.ndarray]:
     return start, int(ends[idx[-1]]), idx
 
 
-def demo_trajectories(store: Store, version: str, demo: int, manifest: dict) -> DemoTrajectories:
+def demo_trajectories(store: Store, version: str, demo: int, manifest: Manifest) -> DemoTrajectories:
     g = store.open(version)
     a, b, idx = demo_span(g, demo)
     ends = (g["meta/episode_ends"][:][idx] - a).tolist()
@@ -28,4 +29,4 @@ def demo_trajectories(store: Store, version: str, demo: int, manifest: dict) -> 
                           episode_ends=ends, episode_contact_end=cend)
 
     return DemoTrajectories(version=version, demo=demo, seed=int(g["meta/demo_seed"][demo]),
-                            dt=manifest["dt"], executed=traj("data"), planned=traj("plan"))
+                            dt=manifest.dt, executed=traj("data"), planned=traj("plan"))

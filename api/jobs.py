@@ -6,11 +6,10 @@ from __future__ import annotations
 import logging
 import threading
 import time
-import uuid
 
-from api.db import CANCELLED, FAILED, QUEUED, RUNNING, SUCCEEDED, TERMINAL, JobDB
+from api.db import JobDB
 from factory.store import Store
-from schemas.job import JobSpec
+from schemas.job import TERMINAL_STATES, JobSpec, JobState, new_job_id
 from workers.job import CancelToken, JobCancelled, JobFailed, run_job
 
 log = logging.getLogger("factory.api")
@@ -31,10 +30,10 @@ class JobManager:
     # --- lifecycle ---------------------------------------------------------------------------
     def recover(self) -> dict:
         """After a restart: resume running and queued jobs, remove staging nobody will use."""
-        pending = self.db.in_states((QUEUED, RUNNING))
+        pending = self.db.in_states((JobState.QUEUED, JobState.RUNNING))
         removed = self.store.clean_staging(keep={j["id"] for j in pending})
         for job in pending:
-            if job["state"] == RUNNING:
+            if job["state"] == JobState.RUNNING:
                 self.db.add_event(job["id"], "resumed", {"note": "service restarted; resuming from finished shards"})
             self._start(job["id"], JobSpec.model_validate(job["spec"]))
         return {"resumed": [j["id"] for j in pending], "staging_removed": removed}
@@ -54,7 +53,7 @@ class JobManager:
 
     # --- requests ----------------------------------------------------------------------------
     def submit(self, spec: JobSpec, key: str | None = None) -> tuple[dict, bool]:
-        job_id = f"job-{uuid.uuid4().hex[:12]}"
+        job_id = new_job_id()
         job, created = self.db.insert_job(job_id, spec.model_dump(), spec.sha256(), key)
         if created:
             self._start(job_id, spec)
@@ -67,7 +66,7 @@ class JobManager:
         if token is not None:
             token.set()
         # A queued job is cancelled at once; a running one when its thread sees the token.
-        self.db.update(job_id, event="state", expect=(QUEUED,), state=CANCELLED, finished_at=time.time())
+        self.db.update(job_id, event="state", expect=(JobState.QUEUED,), state=JobState.CANCELLED, finished_at=time.time())
         return self.db.get(job_id)
 
     def wait(self, job_id: str, timeout: float) -> dict:
@@ -94,7 +93,7 @@ class JobManager:
                     return
             if token.is_set() or self._stopping:
                 return
-            if not self.db.update(job_id, event="state", expect=(QUEUED, RUNNING), state=RUNNING,
+            if not self.db.update(job_id, event="state", expect=(JobState.QUEUED, JobState.RUNNING), state=JobState.RUNNING,
                                   started_at=time.time()):
                 return  # cancelled while queued
 
@@ -106,18 +105,18 @@ class JobManager:
                 res = run_job(spec, self.store.home, job_id=job_id, on_progress=progress, cancel=token, clean=False)
             except JobCancelled:
                 if not (self._stopping and token.keep_staging):
-                    self.db.update(job_id, event="state", state=CANCELLED, finished_at=time.time())
+                    self.db.update(job_id, event="state", state=JobState.CANCELLED, finished_at=time.time())
             except JobFailed as e:
-                self.db.update(job_id, event="state", state=FAILED, error=str(e), finished_at=time.time())
+                self.db.update(job_id, event="state", state=JobState.FAILED, error=str(e), finished_at=time.time())
             except Exception as e:  # anything else: the job fails with the reason, the service stays up
                 log.exception("job %s failed", job_id)
-                self.db.update(job_id, event="state", state=FAILED, error=f"{type(e).__name__}: {e}",
+                self.db.update(job_id, event="state", state=JobState.FAILED, error=f"{type(e).__name__}: {e}",
                                finished_at=time.time())
             else:
                 p = res.progress
-                self.db.update(job_id, event="state", state=SUCCEEDED, version=res.version,
+                self.db.update(job_id, event="state", state=JobState.SUCCEEDED, version=res.version,
                                attempted=p.attempted, accepted=p.accepted,
-                               rejected=p.rejected, demos_per_minute=res.manifest["generation"]["demos_per_minute"],
+                               rejected=p.rejected, demos_per_minute=res.manifest.generation.demos_per_minute or 0.0,
                                finished_at=time.time())
         finally:
             if acquired:
@@ -128,4 +127,4 @@ class JobManager:
 
 
 def is_terminal(job: dict) -> bool:
-    return job["state"] in TERMINAL
+    return job["state"] in TERMINAL_STATES

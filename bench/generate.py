@@ -49,11 +49,11 @@ def main() -> int:
     for workers in (1, 2):
         spec = JobSpec(planner=args.planner, num_demos=args.num_demos, seed=args.seed, workers=workers)
         wall, man, store = timed_job(spec, root / f"w{workers}")
-        dpm = 60.0 * man["num_demos_attempted"] / wall
-        files[workers] = man["files"]
+        dpm = 60.0 * man.num_demos_attempted / wall
+        files[workers] = man.files
         out[f"demos_per_minute_{workers}_worker" + ("s" if workers > 1 else "")] = round(dpm, 2)
         out[f"wall_s_{workers}"] = round(wall, 1)
-        print(f"{workers} worker(s): {man['num_demos']} demos ({man['num_demos_attempted']} attempted) in "
+        print(f"{workers} worker(s): {man.num_demos} demos ({man.num_demos_attempted} attempted) in "
               f"{wall:.1f} s = {dpm:.1f} demos/min", flush=True)
     out["speedup"] = round(out["demos_per_minute_2_workers"] / out["demos_per_minute_1_worker"], 3)
     out["identical"] = files[1] == files[2]
@@ -63,9 +63,9 @@ def main() -> int:
         wall, man, _ = timed_job(spec, Path(args.full_home) if args.full_home else root / "full")
         out["full_demos"] = args.full_demos
         out["full_wall_s"] = round(wall, 1)
-        out["full_attempted"] = man["num_demos_attempted"]
+        out["full_attempted"] = man.num_demos_attempted
         print(f"{args.full_demos} {args.planner} demos with 2 workers: {wall:.1f} s "
-              f"({wall / 60:.1f} min, {man['num_demos_attempted']} attempted), published as {man['version']}")
+              f"({wall / 60:.1f} min, {man.num_demos_attempted} attempted), published as {man.version}")
     print(f"(data left in {root})")
     print(json.dumps(out))
     return 0

@@ -23,6 +23,7 @@ os.environ.setdefault("MUJOCO_GL", "egl")
 
 def evaluate_run(run: Path, episodes: int, seed: int, time_limit: float) -> list[dict]:
     """One record per step checkpoint of `run`, oldest first (cached in run/curve.json)."""
+    from factory.fsio import atomic_write_json
     from factory.store import sha256_file
     from trainer.evaluate import RolloutConfig, evaluate
     from trainer.policy import load_policy
@@ -40,9 +41,7 @@ def evaluate_run(run: Path, episodes: int, seed: int, time_limit: float) -> list
                           "planner": policy.meta.get("planner"), "dataset_version": policy.meta.get("dataset_version"),
                           **{k: m[k] for k in ("episodes", "success_rate", "orientation_error_mean",
                                                "position_error_mean", "timeouts", "yaw_sign_changes_mean")}}
-            tmp = cache_path.with_name(cache_path.name + ".tmp")
-            tmp.write_text(json.dumps(cache, indent=1))
-            tmp.replace(cache_path)
+            atomic_write_json(cache_path, cache, sort_keys=False)
         out.append(cache[key])
     return sorted(out, key=lambda r: r["step"])
 

@@ -33,7 +33,7 @@ def _one(args):
 
     task = get_task("iiwa_bimanual")
     t0 = time.perf_counter()
-    d = make_demo(task, planner, seed, rrt_cfg=RRTConfig(max_nodes=rrt_nodes),
+    d = make_demo(task, planner, seed, planner_cfg=RRTConfig(max_nodes=rrt_nodes) if planner == "rrt" else None,
                   rollout_cfg=RolloutConfig(execution=execution))
     wall = time.perf_counter() - t0
     s = d.summary(task)

@@ -10,9 +10,10 @@ from __future__ import annotations
 import numpy as np
 
 from deploy.codec import packb, unpackb
+from deploy.errors import DeployError
 
 
-class PolicyServerError(RuntimeError):
+class PolicyServerError(DeployError, RuntimeError):
     """The server refused a request; `field` names what was wrong."""
 
     def __init__(self, field: str, message: str, status: int | None = None):

@@ -12,10 +12,12 @@ from typing import Any
 import msgpack
 import numpy as np
 
+from deploy.errors import DeployError
+
 _KINDS = set("biuf")  # bool, signed and unsigned integers, floats
 
 
-class CodecError(ValueError):
+class CodecError(DeployError, ValueError):
     """A frame that is not valid msgpack or holds a malformed array."""
 
 

@@ -24,7 +24,7 @@ from fastapi.exceptions import RequestValidationError
 
 from deploy.codec import CodecError, packb, unpackb
 from deploy.validation import MAX_BATCH, ActInput, InputError, Spaces, check_request
-from factory.net import bearer_ok, is_loopback
+from api.security import TokenGuard
 from factory.store import sha256_file
 from schemas.policy import ActRequest, ActResponse, Health, Metadata, Space
 
@@ -78,16 +78,11 @@ def load_served(checkpoint: str | Path, device: str | torch.device = "cpu") -> S
 def create_app(checkpoint: str | Path, host: str = "127.0.0.1", token: str | None = None,
                device: str | torch.device = "cpu") -> FastAPI:
     """The app for one checkpoint; refuses to build without a token when it will listen beyond loopback."""
-    token = token or os.environ.get(TOKEN_ENV) or None
-    if not is_loopback(host) and not token:
-        raise RuntimeError(f"binding to {host} needs a bearer token: set {TOKEN_ENV}")
+    require_token = TokenGuard(host, token, TOKEN_ENV)
     served = load_served(checkpoint, device)
     app = FastAPI(title="contact-factory policy server", version="1")
     app.state.served = served
 
-    def require_token(authorization: Annotated[str | None, Header()] = None) -> None:
-        if not bearer_ok(authorization, token):
-            raise HTTPException(401, "missing or wrong bearer token", headers={"WWW-Authenticate": "Bearer"})
 
     @app.get("/healthz", response_model=Health)
     def healthz():
@@ -112,7 +107,7 @@ def create_app(checkpoint: str | Path, host: str = "127.0.0.1", token: str | Non
 
     @app.websocket("/ws")
     async def ws(websocket: WebSocket):
-        if not bearer_ok(websocket.headers.get("authorization"), token):
+        if not require_token.ok(websocket.headers.get("authorization")):
             await websocket.close(code=1008, reason="missing or wrong bearer token")
             return
         await websocket.accept()

@@ -8,10 +8,12 @@ from numbers import Real
 
 import numpy as np
 
+from deploy.errors import DeployError
+
 MAX_BATCH = 256
 
 
-class InputError(ValueError):
+class InputError(DeployError, ValueError):
     """One bad field of a request."""
 
     def __init__(self, field: str, message: str):

@@ -1,4 +1,4 @@
-"""One demonstration end to end: seeded start state, plan (greedy or Contact-RRT), chunked rollout."""
+"""One demonstration end to end: seeded start state, plan (any registered planner), chunked rollout."""
 
 from __future__ import annotations
 
@@ -8,15 +8,14 @@ from dataclasses import asdict, dataclass
 import numpy as np
 
 from factory.contact import ContactModel
+from factory.errors import FactoryError
 from factory.mujoco_model import MujocoWorld, build_mujoco_world
 from factory.planning.collision import min_clearance
-from factory.planning.greedy import GreedyConfig, greedy_search
 from factory.planning.plan import Plan
-from factory.planning.rrt import RRTConfig, contact_rrt
+from factory.planning.registry import PLANNERS
 from factory.rollout import Rollout, RolloutConfig, rollout_plan
 from factory.tasks import Task
 
-PLANNERS = ("greedy", "rrt")
 START_SPREAD = 0.5  # rad: start joints are drawn within this of the park pose
 
 
@@ -35,7 +34,11 @@ def start_state(cm: ContactModel, task: Task, rng: np.random.Generator, margin: 
         q = np.concatenate([q_obj, r])
         if min_clearance(cm, q) > margin:
             return q
-    raise RuntimeError("no collision-free start configuration")
+    raise NoStartState("no collision-free start configuration")
+
+
+class NoStartState(FactoryError, RuntimeError):
+    """The start-state sampler found no collision-free configuration."""
 
 
 @dataclass(frozen=True)
@@ -75,12 +78,11 @@ class DemoResult:
         }
 
 
-def demo_config(task: Task, planner: str, greedy_cfg: GreedyConfig = GreedyConfig(),
-                rrt_cfg: RRTConfig = RRTConfig(), rollout_cfg: RolloutConfig = RolloutConfig()) -> dict:
+def demo_config(task: Task, planner: str, planner_cfg=None, rollout_cfg: RolloutConfig = RolloutConfig()) -> dict:
     """Every setting that shapes a demo besides its seed: planner, execution and both simulators."""
     scene = task.scene
     return {
-        "planner": asdict(greedy_cfg if planner == "greedy" else rrt_cfg),
+        "planner": asdict(PLANNERS.get(planner).config(planner_cfg)),
         "rollout": asdict(rollout_cfg),
         "contact_model": asdict(scene.contact),
         "mujoco": {**asdict(scene.sim), "table": None if scene.table is None else asdict(scene.table),
@@ -91,21 +93,18 @@ def demo_config(task: Task, planner: str, greedy_cfg: GreedyConfig = GreedyConfi
 
 
 def make_demo(task: Task, planner: str, seed: int, cm: ContactModel | None = None,
-              world: MujocoWorld | None = None, greedy_cfg: GreedyConfig = GreedyConfig(),
-              rrt_cfg: RRTConfig = RRTConfig(), rollout_cfg: RolloutConfig = RolloutConfig(),
+              world: MujocoWorld | None = None, planner_cfg=None, rollout_cfg: RolloutConfig = RolloutConfig(),
               q0: np.ndarray | None = None) -> DemoResult:
-    """Plan and execute one demo; everything random is drawn from `seed`."""
-    if planner not in PLANNERS:
-        raise ValueError(f"unknown planner {planner!r}; known planners: {', '.join(PLANNERS)}")
+    """Plan and execute one demo with `planner`'s settings `planner_cfg` (its defaults when None);
+    everything random is drawn from `seed`."""
+    entry = PLANNERS.get(planner)
+    cfg = entry.config(planner_cfg)
     cm = cm or ContactModel(task.scene)
     world = world or build_mujoco_world(task.scene)
     rng = np.random.default_rng(seed)
     start = start_state(cm, task, rng) if q0 is None else np.asarray(q0, float)
     t0 = time.perf_counter()
-    if planner == "greedy":
-        plan = greedy_search(cm, task, start, rng, greedy_cfg)
-    else:
-        plan = contact_rrt(cm, task, start, rng, rrt_cfg)
+    plan = entry.plan(cm, task, start, rng, cfg)
     t1 = time.perf_counter()
     ro = rollout_plan(task, world, plan, rollout_cfg, cm)
     t2 = time.perf_counter()

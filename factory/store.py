@@ -27,18 +27,42 @@ from pathlib import Path
 
 import numpy as np
 
-FORMAT_VERSION = 1
+from factory.errors import FactoryError
+from factory.fsio import atomic_open, atomic_write_json, fsync_path
+
+# Format 2: the manifest is typed (schemas/manifest.py), holds the planner and rollout settings,
+# and the dashboard's views live in their own document (views.json). Format 1 is not read: its
+# views sat in the manifest and its settings were incomplete.
+FORMAT_VERSION = 2
+READABLE_FORMATS = (2,)
 FIELDS = ("object_pose", "robot_q", "action")
 META_FIELDS = ("episode_ends", "episode_demo", "episode_contact_end")
 CHUNK_ROWS = 10_000  # time-chunk length of every array
 MANIFEST = "manifest.json"
-VERSION_RE = re.compile(r"^v[1-9][0-9]{0,8}$")
+VIEWS = "views.json"
+VERSION_PATTERN = r"^v[1-9][0-9]{0,8}$"  # the one rule for version names (v1, v2, ...)
+VERSION_RE = re.compile(VERSION_PATTERN)
 HOME_ENV = "FACTORY_HOME"
 FAILPOINT_ENV = "FACTORY_FAILPOINT"
 
 
-class StoreError(Exception):
+class StoreError(FactoryError):
     """A dataset store problem a user can act on (unknown version, bad name, ...)."""
+
+
+class UnreadableFormat(StoreError):
+    """A version written in a manifest format this code does not read."""
+
+
+def check_format(version: str, manifest: dict) -> None:
+    """UnreadableFormat unless the manifest's format_version is one this code reads."""
+    fmt = manifest.get("format_version")
+    if fmt not in READABLE_FORMATS:
+        readable = ", ".join(str(v) for v in READABLE_FORMATS)
+        newer = isinstance(fmt, int) and fmt > max(READABLE_FORMATS)
+        hint = "a newer contact-factory wrote it" if newer else "regenerate it with this version"
+        raise UnreadableFormat(f"dataset {version} has manifest format {fmt!r}; this contact-factory "
+                               f"reads format {readable} ({hint})")
 
 
 def resolve_home(home: str | os.PathLike | None = None) -> Path:
@@ -72,24 +96,6 @@ def hashed_files(root: Path) -> dict[str, str]:
         if rel not in (MANIFEST, "zarr.json"):
             out[rel] = sha256_file(p)
     return out
-
-
-def _fsync_path(path: Path) -> None:
-    fd = os.open(path, os.O_RDONLY)
-    try:
-        os.fsync(fd)
-    finally:
-        os.close(fd)
-
-
-def _write_json_atomic(path: Path, obj) -> None:
-    tmp = path.with_name(path.name + ".tmp")
-    with open(tmp, "w") as f:
-        json.dump(obj, f, indent=1, sort_keys=True)
-        f.write("\n")
-        f.flush()
-        os.fsync(f.fileno())
-    os.replace(tmp, path)
 
 
 def _make_writable(root: Path) -> None:
@@ -189,9 +195,16 @@ class Store:
         hit = self._manifests.get(version)
         if hit is None or hit[0] != mtime:
             with open(path) as f:
-                hit = (mtime, json.load(f))
+                man = json.load(f)
+            check_format(version, man)
+            hit = (mtime, man)
             self._manifests[version] = hit
         return hit[1]
+
+    def document(self, version: str, name: str) -> dict:
+        """A JSON document of a published version (e.g. VIEWS), as parsed JSON."""
+        with open(self.path(version) / name) as f:
+            return json.load(f)
 
     def manifest_sha256(self, version: str) -> str:
         return sha256_file(self.path(version) / MANIFEST)
@@ -269,16 +282,16 @@ class Store:
             man = {**manifest, "format_version": FORMAT_VERSION, "version": version, "size_bytes": size}
             failpoint("publish:before_manifest")
             _write_zarr_attrs(src, man)
-            _write_json_atomic(src / MANIFEST, {**man, "files": files})
+            atomic_write_json(src / MANIFEST, {**man, "files": files})
             failpoint("publish:after_manifest")
             for p in _files(src):
-                _fsync_path(p)
+                fsync_path(p)
                 p.chmod(0o444)
             for d in sorted({p.parent for p in _files(src)} | {src}, key=lambda d: -len(d.parts)):
-                _fsync_path(d)
+                fsync_path(d)
             dst = self.datasets / version
             os.rename(src, dst)
-            _fsync_path(self.datasets)
+            fsync_path(self.datasets)
             failpoint("publish:after_rename")
             for d in sorted([dst, *(p for p in dst.rglob("*") if p.is_dir())], key=lambda d: -len(d.parts)):
                 d.chmod(0o555)
@@ -307,9 +320,5 @@ def _write_zarr_attrs(root: Path, attrs: dict) -> None:
     with open(path) as f:
         meta = json.load(f)
     meta["attributes"] = attrs
-    tmp = path.with_name("zarr.json.tmp")
-    with open(tmp, "w") as f:
-        json.dump(meta, f, indent=2)
-        f.flush()
-        os.fsync(f.fileno())
-    os.replace(tmp, path)
+    with atomic_open(path) as f:
+        f.write(json.dumps(meta, indent=2).encode())

@@ -2,13 +2,17 @@
 
 from __future__ import annotations
 
+import statistics
 from typing import Any, Literal
 
 from pydantic import BaseModel
 
-from schemas.job import JobSpec
+from schemas.job import JobSpec, JobState
+from schemas.manifest import Manifest
 
-JobState = Literal["queued", "running", "succeeded", "failed", "cancelled"]
+
+def _median(values: list[float]) -> float | None:
+    return float(statistics.median(values)) if values else None
 
 
 class Job(BaseModel):
@@ -41,6 +45,20 @@ class JobEvent(BaseModel):
 
 class DatasetSummary(BaseModel):
     """One version's headline figures, straight from its manifest."""
+
+    @classmethod
+    def from_manifest(cls, man: Manifest) -> DatasetSummary:
+        ent, rates = man.entropy, man.rates
+        return cls(
+            version=man.version, task=man.task, planner=man.planner, execution=man.execution, seed=man.seed,
+            demos=man.num_demos, attempted=man.num_demos_attempted, episodes=man.num_episodes, steps=man.num_steps,
+            plan_success=rates.plan_success, accepted=rates.accepted, execution_success=rates.execution_success,
+            velocity_linear_entropy=ent.velocity_linear.mean, velocity_angular_entropy=ent.velocity_angular.mean,
+            progress_entropy=ent.progress.entropy, progress_negative_fraction=ent.progress.negative_fraction,
+            contact_segments=len(ent.progress.values),
+            segments_per_demo_median=_median([d.num_segments for d in man.demos]),
+            demo_seconds_median=_median([d.num_steps * man.dt for d in man.demos]),
+            regrasp_entropy=ent.regrasp.mean, size_bytes=man.size_bytes, created_at=man.created_at)
 
     version: str
     task: str

@@ -4,16 +4,51 @@ from __future__ import annotations
 
 import hashlib
 import json
-from typing import Literal
+import uuid
+from enum import StrEnum
+from typing import Annotated, Literal
 
-from pydantic import BaseModel, ConfigDict, Field
+from pydantic import AfterValidator, BaseModel, ConfigDict, Field
+
+from factory.planning.registry import PLANNERS
+from factory.registry import Registry
+from factory.rollout import EXECUTION_MODES
+from factory.tasks import TASKS
 
 MAX_DEMOS = 100_000
 MAX_WORKERS = 256
+JOB_ID_PATTERN = r"^job-[0-9a-f]{12}$"  # the one job-id format, for the CLI and the service alike
 
-TaskName = Literal["iiwa_bimanual"]
-PlannerName = Literal["greedy", "rrt"]
-ExecutionMode = Literal["open-loop", "closed-loop"]  # factory.rollout.EXECUTION_MODES
+
+def new_job_id() -> str:
+    return f"job-{uuid.uuid4().hex[:12]}"
+
+
+class JobState(StrEnum):
+    """A job's life: queued -> running -> one of the terminal states."""
+
+    QUEUED = "queued"
+    RUNNING = "running"
+    SUCCEEDED = "succeeded"
+    FAILED = "failed"
+    CANCELLED = "cancelled"
+
+
+TERMINAL_STATES = frozenset({JobState.SUCCEEDED, JobState.FAILED, JobState.CANCELLED})
+
+
+def _registered(registry: Registry):
+    """A string field whose value must name an entry of `registry` (the schema lists them)."""
+    def check(name: str) -> str:
+        if name not in registry:
+            raise ValueError(f"unknown {registry.kind} {name!r}; known {registry.kind}s: {', '.join(registry.names())}")
+        return name
+    return Annotated[str, AfterValidator(check), Field(json_schema_extra={"enum": list(registry.names())})]
+
+
+TaskName = _registered(TASKS)
+PlannerName = _registered(PLANNERS)
+ExecutionMode = Literal[EXECUTION_MODES]  # type: ignore[valid-type]
 
 
 class JobSpec(BaseModel):
@@ -41,7 +76,8 @@ class JobSpec(BaseModel):
         return max(self.num_demos, int(round(self.num_demos * self.max_attempts_factor)))
 
     def data_identity(self) -> dict:
-        """The fields that determine the published bytes (not how many workers made them)."""
+        """The spec's fields that determine the published bytes (not how many workers made them);
+        the job adds the planner, rollout and simulator settings (workers.job.data_identity)."""
         return {k: v for k, v in self.model_dump().items() if k in ("task", "planner", "execution", "num_demos", "seed", "shard_size")}
 
     def sha256(self) -> str:

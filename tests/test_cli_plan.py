@@ -13,7 +13,7 @@ import pytest
     (["--execution", "closed"], "--execution"),
 ])
 def test_bad_input_is_one_line_and_exit_2(args, needle):
-    r = subprocess.run([sys.executable, "-m", "factory.cli", "plan", *args], capture_output=True, text=True)
+    r = subprocess.run([sys.executable, "-m", "api.cli", "plan", *args], capture_output=True, text=True)
     assert r.returncode == 2
     lines = r.stderr.strip().splitlines()
     assert len(lines) == 1 and needle in lines[0]

@@ -82,7 +82,7 @@ def test_identical_bytes_with_one_and_two_workers(one_worker, tmp_path):
     store2 = Store(tmp_path)
     res = run_job(JobSpec(**SPEC, workers=2), store2.home)
     assert data_bytes(store2, res.version) == data_bytes(store1, "v1")
-    m1, m2 = store1.manifest("v1"), res.manifest
+    m1, m2 = store1.manifest("v1"), res.manifest.model_dump(mode="json")
     assert m1["files"] == m2["files"] and m1["entropy"] == m2["entropy"]
 
 
@@ -137,7 +137,7 @@ def test_a_demo_replays_from_its_recorded_seed(one_worker):
 
 
 def cli(*args, home, **kw):
-    return subprocess.run([sys.executable, "-m", "factory.cli", *args, "--home", str(home)],
+    return subprocess.run([sys.executable, "-m", "api.cli", *args, "--home", str(home)],
                           capture_output=True, text=True, **kw)
 
 
@@ -178,7 +178,7 @@ def test_generate_prints_the_version_last_and_ctrl_c_publishes_nothing(tmp_path)
     assert r.returncode == 0, r.stderr
     assert r.stdout.strip().splitlines()[-1] == "v1"
     # Ctrl-C in the middle of a job: no new version, staging removed.
-    p = subprocess.Popen([sys.executable, "-m", "factory.cli", "generate", "--num-demos", "20", "--workers", "1",
+    p = subprocess.Popen([sys.executable, "-m", "api.cli", "generate", "--num-demos", "20", "--workers", "1",
                           "--quiet", "--home", str(tmp_path)], stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
     deadline = time.monotonic() + 180
     while time.monotonic() < deadline and not list((tmp_path / "staging").glob("*/shards/shard-*.npz")):

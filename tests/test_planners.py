@@ -32,7 +32,7 @@ def start(task):
 
 @pytest.fixture(scope="module")
 def small_demo(small_task, start, cm):
-    return make_demo(small_task, "greedy", seed=3, cm=cm, greedy_cfg=SMALL, q0=start)
+    return make_demo(small_task, "greedy", seed=3, cm=cm, planner_cfg=SMALL, q0=start)
 
 
 def test_greedy_rotates_the_cylinder_by_a_modest_angle(small_demo, small_task):
@@ -71,7 +71,7 @@ from factory.tasks import get_task
 t = get_task("iiwa_bimanual")
 start = np.array([0.65, 0.0, 0.0])
 d = make_demo(replace(t, goal=start + [0, 0, 0.4]), "greedy", 3,
-              greedy_cfg=GreedyConfig(max_grasps=20, max_segments=8), q0=np.concatenate([start, t.park]))
+              planner_cfg=GreedyConfig(max_grasps=20, max_segments=8), q0=np.concatenate([start, t.park]))
 h = hashlib.sha256()
 for e in d.rollout.episodes:
     for a in (e.object_pose, e.robot_q, e.action, e.plan_object_pose, e.plan_robot_q):

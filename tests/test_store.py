@@ -10,7 +10,7 @@ import textwrap
 import numpy as np
 import pytest
 
-from factory.store import Store, StoreError, write_layout
+from factory.store import FORMAT_VERSION, Store, StoreError, write_layout
 
 WRITER = textwrap.dedent("""
     import sys, numpy as np
@@ -78,7 +78,7 @@ def test_published_version_is_read_only_and_verified(tmp_path):
         assert not p.stat().st_mode & (stat.S_IWUSR | stat.S_IWGRP | stat.S_IWOTH), p
     assert store.verify(v) == []
     man = store.manifest(v)
-    assert man["version"] == v and man["format_version"] == 1
+    assert man["version"] == v and man["format_version"] == FORMAT_VERSION
     # Every data file is hashed; the group's attributes are the manifest without the hashes.
     assert "data/object_pose/c/0/0" in man["files"]
     attrs = json.loads((root / "zarr.json").read_text())["attributes"]

@@ -72,14 +72,14 @@ def test_push_moves_cylinder_the_same_way_in_both(task, seed):
 
 
 def test_factory_push_cli_prints_json_last(tmp_path):
-    out = subprocess.run([sys.executable, "-m", "factory.cli", "push", "--seed", "4"],
+    out = subprocess.run([sys.executable, "-m", "api.cli", "push", "--seed", "4"],
                          capture_output=True, text=True, timeout=120)
     assert out.returncode == 0, out.stderr
     summary = json.loads(out.stdout.strip().splitlines()[-1])
     assert summary["seed"] == 4 and summary["direction_cosine"] > 0.95
-    bad = subprocess.run([sys.executable, "-m", "factory.cli", "push", "--steps", "0"],
+    bad = subprocess.run([sys.executable, "-m", "api.cli", "push", "--steps", "0"],
                          capture_output=True, text=True, timeout=120)
     assert bad.returncode == 2 and "--steps" in bad.stderr
-    bad = subprocess.run([sys.executable, "-m", "factory.cli", "push", "--task", "nope"],
+    bad = subprocess.run([sys.executable, "-m", "api.cli", "push", "--task", "nope"],
                          capture_output=True, text=True, timeout=120)
     assert bad.returncode == 2 and "nope" in bad.stderr

@@ -70,7 +70,7 @@ def _train(argv) -> int:
         print(f"trainer: error: {out} already holds a run; pass --resume or another --out", file=sys.stderr)
         return 2
     n_params = sum(p.numel() for p in tr.model.parameters())
-    print(f"{args.dataset} ({tr.manifest['planner']}, {tr.manifest['num_demos']} demos, {tr.train.num_windows} train windows); "
+    print(f"{args.dataset} ({tr.manifest.planner}, {tr.manifest.num_demos} demos, {tr.train.num_windows} train windows); "
           f"preset {cfg.preset}, {n_params / 1e6:.2f} M parameters, {cfg.epochs} epochs x {tr.steps_per_epoch} steps "
           f"on {device.type}; "
           f"run folder {out}", file=sys.stderr)

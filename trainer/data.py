@@ -17,9 +17,11 @@ from dataclasses import dataclass
 import numpy as np
 
 from factory.store import Store, StoreError
+from schemas.manifest import Manifest, load_manifest
+from trainer.errors import TrainerError
 
 
-class DatasetRefused(StoreError):
+class DatasetRefused(TrainerError, StoreError):
     """The version exists but fails verification."""
 
 
@@ -84,8 +86,9 @@ def _continues(last: np.ndarray, first: np.ndarray, n_obj: int, tol: RunToleranc
     return bool(np.linalg.norm(d[:2]) <= tol.position and d[2] <= tol.yaw and d[n_obj:].max() <= tol.joints)
 
 
-def load_version(store: Store, version: str) -> tuple[Episodes, dict, str]:
+def load_version(store: Store, version: str) -> tuple[Episodes, Manifest, str]:
     """Verify a version's hashes, then load its arrays; returns (episodes, manifest, manifest sha256)."""
+    manifest = load_manifest(store, version)  # refuses an unreadable format before any array is read
     problems = store.verify(version)
     if problems:
         raise DatasetRefused(f"dataset {version} failed verification ({len(problems)} problems, first: {problems[0]})")
@@ -95,7 +98,7 @@ def load_version(store: Store, version: str) -> tuple[Episodes, dict, str]:
     starts = np.concatenate([[0], ends[:-1]]).astype(np.int64)
     demo = g["meta/episode_demo"][:].astype(np.int64)
     return Episodes(states, g["data/action"][:].astype(np.float32), starts, ends, demo), \
-        store.manifest(version), store.manifest_sha256(version)
+        manifest, store.manifest_sha256(version)
 
 
 @dataclass(frozen=True)
@@ -107,12 +110,14 @@ class Normalizer:
     hi: dict[str, np.ndarray]
 
     @staticmethod
-    def from_manifest(man: dict, delta: tuple[np.ndarray, np.ndarray] | None = None) -> "Normalizer":
+    def from_manifest(man: Manifest, delta: tuple[np.ndarray, np.ndarray] | None = None) -> "Normalizer":
         """State, goal and action ranges from the manifest; `delta` adds the range of action offsets."""
-        f = man["fields"]
+        f = man.fields
         pose, q, act = f["data/object_pose"], f["data/robot_q"], f["data/action"]
-        lo = {"state": np.array(pose["min"] + q["min"]), "action": np.array(act["min"]), "goal": np.array(pose["min"])}
-        hi = {"state": np.array(pose["max"] + q["max"]), "action": np.array(act["max"]), "goal": np.array(pose["max"])}
+        if None in (pose.min, pose.max, q.min, q.max, act.min, act.max):
+            raise DatasetRefused("the manifest has no ranges for data/object_pose, data/robot_q or data/action")
+        lo = {"state": np.array(pose.min + q.min), "action": np.array(act.min), "goal": np.array(pose.min)}
+        hi = {"state": np.array(pose.max + q.max), "action": np.array(act.max), "goal": np.array(pose.max)}
         if delta is not None:
             lo["delta"], hi["delta"] = delta
         return Normalizer({k: np.asarray(v, np.float32) for k, v in lo.items()},

@@ -6,10 +6,12 @@ import contextlib
 
 import torch
 
+from trainer.errors import TrainerError
+
 DEVICES = ("auto", "cpu", "cuda")
 
 
-class DeviceUnavailable(ValueError):
+class DeviceUnavailable(TrainerError, ValueError):
     """The requested device does not exist on this machine."""
 
 

@@ -13,6 +13,7 @@ from pathlib import Path
 import numpy as np
 import torch
 
+from factory.fsio import atomic_open
 from factory.store import Store
 from trainer.config import TrainConfig
 from trainer.data import Normalizer, WindowSampler, delta_range, load_version, split_demos
@@ -119,7 +120,7 @@ class Trainer:
         self.gen = torch.Generator().manual_seed(cfg.seed)
         self.step, self.epoch, self.best = 0, 0, math.inf
         self.meta = {**meta, "dataset_version": version, "manifest_sha256": self.manifest_sha,
-                     "task": self.manifest["task"], "planner": self.manifest["planner"], "dt": self.manifest["dt"],
+                     "task": self.manifest.task, "planner": self.manifest.planner, "dt": self.manifest.dt,
                      "seed": cfg.seed, "device": self.device.type, "compiled": compile, "train_windows": self.train.num_windows,
                      "train_demos": int(len(np.unique(train_ep.demo)))}
 
@@ -134,9 +135,8 @@ class Trainer:
     def save(self, name: str) -> Path:
         self.out.mkdir(parents=True, exist_ok=True)
         path = self.out / name
-        tmp = path.with_name(path.name + ".tmp")
-        torch.save(self.state(), tmp)
-        tmp.replace(path)  # a reader never sees half a checkpoint
+        with atomic_open(path) as f:  # a reader never sees half a checkpoint
+            torch.save(self.state(), f)
         return path
 
     def load(self, path: Path) -> None:

@@ -8,13 +8,13 @@ so the data is byte-identical for any number of workers and after any retries.
 
 from __future__ import annotations
 
+import json
 import math
 import os
 import platform
 import sys
 import threading
 import time
-import uuid
 from collections import Counter
 from dataclasses import dataclass, field
 from datetime import datetime, timezone
@@ -22,30 +22,33 @@ from typing import Callable
 
 import numpy as np
 
-from factory.demo import demo_config
 from factory.entropy import Grid, entropy_report
-from factory.rollout import RolloutConfig
+from factory.fsio import atomic_write_json
 from factory.provenance import code_version, package_versions
-from factory.store import FAILPOINT_ENV, Store, StoreError, field_stats, write_layout
-from schemas.job import JobSpec
+from factory.store import FAILPOINT_ENV, VIEWS, Store, field_stats, write_layout
+from factory.views import dataset_views
+from schemas.job import JobSpec, new_job_id
+from schemas.manifest import (DatasetViews, DemoRecord, DemoSettings, Manifest, ManifestBody, data_identity,
+                              identity_sha256, load_manifest, settings_of)
+from workers.errors import WorkerError
 from workers.ray_runtime import ensure_ray
 from workers.shard import load_shard, run_shard, shard_path
 
 SEED_RULE = ("shard k = SeedSequence(seed).spawn(k + 1)[k]; attempt j of shard k has seed "
              "int(child_j.generate_state(1, uint64)[0] >> 1) for child_j = shard.spawn(shard_size)[j]; "
              "replay one with `factory plan --seed <meta/demo_seed[i]>`")
-CURVE_POINTS = 51  # samples of each demo's normalised distance-to-goal curve kept in the manifest
-MAX_CURVES = 500
-EXAMPLES = 4  # demos whose executed and planned paths the manifest keeps (for top-view plots)
-EXAMPLE_POINTS = 300
 
 
-class JobFailed(Exception):
+class JobFailed(WorkerError):
     """The job ended without publishing (cap reached, shard error); the message says why."""
 
 
-class JobCancelled(Exception):
+class JobCancelled(WorkerError):
     """The job was cancelled or interrupted; nothing was published."""
+
+
+class StaleStaging(WorkerError):
+    """A job id's staging holds shards of a different spec or settings."""
 
 
 class CancelToken(threading.Event):
@@ -80,7 +83,7 @@ class Progress:
 @dataclass(frozen=True)
 class JobResult:
     version: str
-    manifest: dict
+    manifest: Manifest
     progress: Progress
 
 
@@ -218,39 +221,9 @@ def _assemble(spec: JobSpec, staging, taken: list[dict]) -> tuple[dict, dict, di
     return data, meta, plan, extra
 
 
-def _downsample(n: int, points: int) -> np.ndarray:
-    return np.unique(np.linspace(0, n - 1, min(points, n)).round().astype(int))
-
-
-def _demo_views(task, data, meta, plan) -> tuple[list[dict], list[dict]]:
-    """What the dashboard draws without touching chunk data: per demo (first MAX_CURVES) the
-    normalised distance to goal against completion with its regrasps, and for the first
-    EXAMPLES demos the executed and planned object paths."""
-    from factory.entropy import demo_events
-
-    curves, examples = [], []
-    pose = data["object_pose"].astype(np.float64)
-    ppose = plan["object_pose"].astype(np.float64)
-    for i, d in enumerate(demo_events(meta["episode_ends"], meta["episode_demo"], meta["episode_contact_end"])):
-        n = d.end - d.start
-        if i < MAX_CURVES:
-            t = _downsample(n, CURVE_POINTS)
-            dist = np.array([task.progress_distance(p) for p in pose[d.start:d.end][t]])
-            d0 = dist[0] if dist[0] > 0 else 1.0
-            curves.append({"completion": [round(float(x / max(n - 1, 1)), 4) for x in t],
-                           "distance": [round(float(x / d0), 4) for x in dist],
-                           "regrasps": [round((r - d.start) / n, 4) for r in d.regrasps]})
-        if i < EXAMPLES:
-            t = _downsample(n, EXAMPLE_POINTS)
-            examples.append({"demo": i,
-                             "executed": np.round(pose[d.start:d.end][t], 4).tolist(),
-                             "planned": np.round(ppose[d.start:d.end][t], 4).tolist(),
-                             "segment_starts": [round((a - d.start) / n, 4) for a, _ in d.segments]})
-    return curves, examples
-
-
-def build_manifest(spec: JobSpec, task, data, meta, plan, extra, taken, attempted, job_id, wall_s) -> dict:
-    """Everything a reader needs to trust and use the version, except `version` and `files`."""
+def build_manifest(spec: JobSpec, task, settings: DemoSettings, data, meta, plan, extra, taken, attempted,
+                   job_id, wall_s) -> ManifestBody:
+    """Everything a reader needs to trust and use the version, except what the store adds."""
     grid = Grid.covering(task.pose_lb, task.pose_ub)
     ent = entropy_report(data["object_pose"], meta["episode_ends"], meta["episode_demo"],
                          meta["episode_contact_end"], task.progress_distance, grid, task.action_horizon)
@@ -259,51 +232,46 @@ def build_manifest(spec: JobSpec, task, data, meta, plan, extra, taken, attempte
     fields.update({f"plan/{k}": field_stats(v) for k, v in plan.items()})
     fields.update({f"meta/{k}": field_stats(v) for k, v in {**meta, **extra}.items()})
     reasons = Counter(_reason_kind(s["reject_reason"]) for s in attempted if not s["accepted"])
-    keep = ("attempt", "demo_seed", "plan_success", "success", "position_error", "orientation_error",
-            "num_segments", "num_regrasps", "num_steps", "num_episodes", "plan_seconds", "rollout_seconds")
-    demos = [{k: s.get(k) for k in keep} for s in taken]
-    curves, examples = _demo_views(task, data, meta, plan)
-    for d, c in zip(demos, curves):
-        d.update(c)
-    return {
-        "task": spec.task,
-        "planner": spec.planner,
-        "execution": spec.execution,
+    keep = DemoRecord.model_fields
+    return ManifestBody(
+        task=spec.task,
+        planner=spec.planner,
+        execution=spec.execution,
         # The settings behind the data (with code_version: a change to them is visible here).
-        "config": demo_config(task, spec.planner, rollout_cfg=RolloutConfig(execution=spec.execution)),
-        "created_at": datetime.now(timezone.utc).isoformat(timespec="seconds"),
-        "code_version": code_version(),
-        "packages": package_versions(),
-        "python": sys.version.split()[0],
-        "platform": platform.platform(),
-        "job": spec.model_dump(),
-        "job_sha256": spec.sha256(),
-        "job_id": job_id,
-        "seed": spec.seed,
-        "seed_rule": SEED_RULE,
-        "num_demos": len(taken),
-        "num_demos_attempted": n_att,
-        "num_episodes": int(len(meta["episode_ends"])),
-        "num_steps": int(len(data["action"])),
-        "dt": task.data_dt,
-        "h_o": task.obs_horizon,
-        "h_a": task.action_horizon,
-        "goal": [float(x) for x in task.goal],
-        "state": "[object_pose (x, y, yaw unwrapped), robot_q]; action = commanded robot_q at the next step",
-        "fields": fields,
-        "entropy": ent,
-        "rates": {
+        config=settings,
+        data_identity_sha256=identity_sha256(data_identity(spec, settings)),
+        created_at=datetime.now(timezone.utc).isoformat(timespec="seconds"),
+        code_version=code_version(),
+        packages=package_versions(),
+        python=sys.version.split()[0],
+        platform=platform.platform(),
+        job=spec,
+        job_sha256=spec.sha256(),
+        job_id=job_id,
+        seed=spec.seed,
+        seed_rule=SEED_RULE,
+        num_demos=len(taken),
+        num_demos_attempted=n_att,
+        num_episodes=int(len(meta["episode_ends"])),
+        num_steps=int(len(data["action"])),
+        dt=task.data_dt,
+        h_o=task.obs_horizon,
+        h_a=task.action_horizon,
+        goal=[float(x) for x in task.goal],
+        state="[object_pose (x, y, yaw unwrapped), robot_q]; action = commanded robot_q at the next step",
+        fields=fields,
+        entropy=ent,
+        rates={
             "plan_success": sum(s["plan_success"] for s in attempted) / n_att,
             "accepted": len(taken) / n_att,
             "execution_success": sum(s["success"] for s in attempted) / n_att,
             "execution_success_published": sum(s["success"] for s in taken) / len(taken),
         },
-        "rejected": dict(reasons.most_common()),
-        "demos": demos,
-        "examples": examples,
-        "generation": {"wall_seconds": round(wall_s, 3), "workers": spec.workers,
-                       "demos_per_minute": round(60 * n_att / wall_s, 3) if wall_s > 0 else None},
-    }
+        rejected=dict(reasons.most_common()),
+        demos=[{k: s.get(k) for k in keep} for s in taken],
+        generation={"wall_seconds": round(wall_s, 3), "workers": spec.workers,
+                    "demos_per_minute": round(60 * n_att / wall_s, 3) if wall_s > 0 else None},
+    )
 
 
 def run_job(spec: JobSpec, home=None, job_id: str | None = None,
@@ -317,18 +285,20 @@ def run_job(spec: JobSpec, home=None, job_id: str | None = None,
     from factory.tasks import get_task
 
     task = get_task(spec.task)
+    settings = settings_of(task, spec.planner, spec.execution)
+    identity = data_identity(spec, settings)
     store = Store(home)
     if clean:
         store.clean_staging(keep={job_id} if job_id else set())  # never the staging this job resumes
-    job_id = job_id or f"job-{datetime.now(timezone.utc):%Y%m%dT%H%M%S}-{uuid.uuid4().hex[:8]}"
+    job_id = job_id or new_job_id()
     staging = store.create_staging(job_id)
     try:
-        spec_file = staging.path / "spec.json"
-        if spec_file.exists():
-            old = JobSpec.model_validate_json(spec_file.read_text())
-            if old.data_identity() != spec.data_identity():
-                raise StoreError(f"staging of job {job_id} belongs to a different job spec")
-        spec_file.write_text(spec.model_dump_json())
+        # Resume only shards made with the same spec and settings (a code change to a default
+        # would otherwise mix two kinds of demos in one version).
+        identity_file = staging.path / "identity.json"
+        if identity_file.exists() and json.loads(identity_file.read_text()) != identity:
+            raise StaleStaging(f"staging of job {job_id} was made with a different job spec or settings")
+        atomic_write_json(identity_file, identity)
         staging.shards.mkdir(exist_ok=True)
         ensure_ray(store.home)
         t0 = time.monotonic()
@@ -337,10 +307,12 @@ def run_job(spec: JobSpec, home=None, job_id: str | None = None,
         taken, attempted = _select(spec, done)
         data, meta, plan, extra = _assemble(spec, staging, taken)
         write_layout(staging.dataset, data, meta, plan, extra)
+        views = DatasetViews.model_validate(dataset_views(task, data, meta, plan, [s["attempt"] for s in taken]))
+        atomic_write_json(staging.dataset / VIEWS, views.model_dump(mode="json"))
         wall = time.monotonic() - t0
-        manifest = build_manifest(spec, task, data, meta, plan, extra, taken, attempted, job_id, wall)
-        version = store.publish(staging, manifest)
-        return JobResult(version, store.manifest(version), progress)
+        body = build_manifest(spec, task, settings, data, meta, plan, extra, taken, attempted, job_id, wall)
+        version = store.publish(staging, body.model_dump(mode="json"))
+        return JobResult(version, load_manifest(store, version), progress)
     except KeyboardInterrupt as e:
         raise JobCancelled("interrupted") from e
     finally:

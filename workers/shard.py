@@ -15,6 +15,7 @@ from pathlib import Path
 
 import numpy as np
 
+from factory.fsio import atomic_open
 from schemas.job import JobSpec
 
 _MODELS: dict[str, tuple] = {}  # task name -> (task, contact model, MuJoCo world), built once per worker
@@ -103,12 +104,8 @@ def run_shard(spec_json: str, shard: int, shards_dir: str, failpoint: str | None
                episode_contact_end=np.array(contact_end, np.int64),
                summaries=np.array(json.dumps(summaries, sort_keys=True)))
     path = shard_path(Path(shards_dir), shard)
-    tmp = path.with_name(f".{path.name}.{os.getpid()}.tmp")
-    with open(tmp, "wb") as f:
+    with atomic_open(path) as f:
         np.savez(f, **out)
-        f.flush()
-        os.fsync(f.fileno())
-    os.replace(tmp, path)
     return {"shard": shard, "summaries": summaries}
 
 

@@ -21,6 +21,7 @@ from scipy.linalg.lapack import dpotrs
 from factory.contact.detection import Contacts, detect
 from factory.contact.geometry import cross
 from factory.contact.solvers import barrier_newton, solve_qp, strictly_feasible_point
+from factory.errors import FactoryError
 from factory.planning_model import PlanningModel, build_planning_model
 from factory.scene import ContactParams, Scene
 
@@ -91,7 +92,7 @@ class SmoothedStepResult(StepResult):
     dz_du: np.ndarray = None  # (rows, n_robot): sensitivity of the barrier impulses z to u
 
 
-class InvalidInput(ValueError):
+class InvalidInput(FactoryError, ValueError):
     """A configuration or command that the model refuses, with the reason in the message."""
 
 

@@ -13,10 +13,12 @@ import numpy as np
 import proxsuite
 from scipy.linalg.lapack import dpotrf, dpotrs
 
+from factory.errors import FactoryError
+
 _BIG = 1e20
 
 
-class SolverError(RuntimeError):
+class SolverError(FactoryError, RuntimeError):
     """A step's optimisation problem could not be solved."""
 
 

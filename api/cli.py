@@ -1,4 +1,4 @@
-"""The `factory` command line."""
+"""The `factory` command line: plan, generate, inspect and serve (it sits on the job service and the core)."""
 
 from __future__ import annotations
 
@@ -101,7 +101,8 @@ def _cmd_generate(args) -> int:
     signal.signal(signal.SIGINT, signal.default_int_handler)
     from tqdm import tqdm
 
-    from factory.report import format_table, manifest_summary
+    from api.report import format_table
+    from schemas.api import DatasetSummary
     from workers.job import JobCancelled, JobFailed, run_job
 
     bar = tqdm(total=spec.num_demos, unit="demo", desc="accepted", file=sys.stderr, dynamic_ncols=True,
@@ -124,12 +125,12 @@ def _cmd_generate(args) -> int:
     bar.n = spec.num_demos
     bar.close()
     man = result.manifest
-    gen = man["generation"]
-    print(f"published {man['version']}: {man['num_demos']} demos ({man['num_demos_attempted']} attempted, "
-          f"rejected: {man['rejected'] or 'none'}), {man['num_steps']} steps, "
-          f"{gen['wall_seconds']:.1f} s, {gen['demos_per_minute']:.1f} demos/min")
-    print(format_table([manifest_summary(man)]))
-    print(man["version"])
+    gen = man.generation
+    print(f"published {man.version}: {man.num_demos} demos ({man.num_demos_attempted} attempted, "
+          f"rejected: {man.rejected or 'none'}), {man.num_steps} steps, "
+          f"{gen.wall_seconds:.1f} s, {gen.demos_per_minute or 0:.1f} demos/min")
+    print(format_table([DatasetSummary.from_manifest(man)]))
+    print(man.version)
     return 0
 
 
@@ -140,33 +141,39 @@ def _store(args):
 
 
 def _cmd_datasets(args) -> int:
-    from factory.report import format_list, format_table, manifest_summary
+    from api.report import format_list, format_table
     from factory.store import StoreError
+    from schemas.api import DatasetSummary
+    from schemas.manifest import load_manifest
 
     store = _store(args)
+
+    def summary(version: str) -> DatasetSummary:
+        return DatasetSummary.from_manifest(load_manifest(store, version))
+
     try:
         if args.action == "list":
-            mans = [store.manifest(v) for v in store.versions()]
+            sums = [summary(v) for v in store.versions()]
             if args.json:
-                print(json.dumps([manifest_summary(m) for m in mans]))
-            elif not mans:
+                print(json.dumps([s.model_dump(mode="json") for s in sums]))
+            elif not sums:
                 print(f"no datasets in {store.datasets}")
             else:
-                print(format_list([manifest_summary(m) for m in mans]))
+                print(format_list(sums))
         elif args.action == "show":
-            man = store.manifest(args.version)
             if args.json:
-                print(json.dumps(man))
+                print(json.dumps(store.manifest(args.version)))
                 return 0
-            print(f"{man['version']}  {store.path(args.version)}")
-            print(format_table([manifest_summary(man)]))
-            print(f"code {man['code_version']['git_commit']} (dirty: {man['code_version']['dirty']}), "
-                  f"job {json.dumps(man['job'])}")
+            man = load_manifest(store, args.version)
+            print(f"{man.version}  {store.path(args.version)}")
+            print(format_table([DatasetSummary.from_manifest(man)]))
+            print(f"code {man.code_version.git_commit} (dirty: {man.code_version.dirty}), "
+                  f"job {man.job.model_dump_json()}")
             print("fields:")
-            for name, st in man["fields"].items():
-                line = f"  {name:26} {str(tuple(st['shape'])):14} {st['dtype']}"
-                if "mean" in st:
-                    line += "  mean " + " ".join(f"{x:+.3f}" for x in st["mean"][:8])
+            for name, st in man.fields.items():
+                line = f"  {name:26} {str(tuple(st.shape)):14} {st.dtype}"
+                if st.mean is not None:
+                    line += "  mean " + " ".join(f"{x:+.3f}" for x in st.mean[:8])
                 print(line)
         elif args.action == "verify":
             problems = store.verify(args.version)
@@ -178,7 +185,7 @@ def _cmd_datasets(args) -> int:
                 return 1
             print(f"{args.version}: OK ({n} files match their sha256)")
         elif args.action == "compare":
-            print(format_table([manifest_summary(store.manifest(v)) for v in args.versions]))
+            print(format_table([summary(v) for v in args.versions]))
     except StoreError as e:
         return _usage_error(f"datasets {args.action}", str(e))
     return 0
@@ -204,23 +211,22 @@ def _cmd_serve(args) -> int:
 
 
 def build_parser() -> argparse.ArgumentParser:
-    from factory.tasks import TASKS
-
-    from factory.demo import PLANNERS
+    from factory.planning.registry import PLANNERS
     from factory.rollout import EXECUTION_MODES
+    from factory.tasks import TASKS
 
     p = Parser(prog="factory", description="contact-factory: planner-made demonstrations")
     sub = p.add_subparsers(dest="command", required=True, parser_class=Parser)
     push = sub.add_parser("push", help="run a scripted push in the planning model and MuJoCo side by side")
-    push.add_argument("--task", choices=TASKS, default="iiwa_bimanual")
+    push.add_argument("--task", choices=TASKS.names(), default="iiwa_bimanual")
     push.add_argument("--seed", type=int, default=0)
     push.add_argument("--steps", type=int, default=15)
     push.add_argument("--json", action="store_true", help="print only the JSON summary")
     push.set_defaults(func=_cmd_push)
 
     plan = sub.add_parser("plan", help="plan one demo and execute it in MuJoCo")
-    plan.add_argument("--task", choices=TASKS, default="iiwa_bimanual")
-    plan.add_argument("--planner", choices=PLANNERS, default="greedy")
+    plan.add_argument("--task", choices=TASKS.names(), default="iiwa_bimanual")
+    plan.add_argument("--planner", choices=PLANNERS.names(), default="greedy")
     plan.add_argument("--seed", type=int, default=0)
     plan.add_argument("--execution", choices=EXECUTION_MODES, default="closed-loop",
                       help="replay the plan's commands, or command each contact step from the executed state")
@@ -232,8 +238,8 @@ def build_parser() -> argparse.ArgumentParser:
 
     home_help = "dataset home folder (default $FACTORY_HOME, else ./factory-data)"
     gen = sub.add_parser("generate", help="generate N accepted demos on Ray workers and publish the next version")
-    gen.add_argument("--task", default="iiwa_bimanual", help=f"one of: {', '.join(TASKS)}")
-    gen.add_argument("--planner", default="greedy", help=f"one of: {', '.join(PLANNERS)}")
+    gen.add_argument("--task", default="iiwa_bimanual", help=f"one of: {', '.join(TASKS.names())}")
+    gen.add_argument("--planner", default="greedy", help=f"one of: {', '.join(PLANNERS.names())}")
     gen.add_argument("--num-demos", type=int, required=True, help="accepted demos to publish")
     gen.add_argument("--seed", type=int, default=0)
     gen.add_argument("--execution", default=None, help=f"one of: {', '.join(EXECUTION_MODES)} (default closed-loop)")

@@ -1,0 +1,47 @@
+"""Planner registry: one call signature for every planner, looked up by name.
+
+A planner is a function (contact model, task, start configuration, random generator, settings)
+-> Plan, with a frozen dataclass of settings whose defaults are what a job uses. The settings
+are recorded in each dataset's manifest and are part of its data identity.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+from typing import Any, Protocol
+
+import numpy as np
+
+from factory.contact import ContactModel
+from factory.planning.greedy import GreedyConfig, greedy_search
+from factory.planning.plan import Plan
+from factory.planning.rrt import RRTConfig, contact_rrt
+from factory.registry import Registry
+from factory.tasks.base import Task
+
+
+class Planner(Protocol):
+    def __call__(self, cm: ContactModel, task: Task, q0: np.ndarray, rng: np.random.Generator,
+                 cfg: Any, /) -> Plan: ...
+
+
+@dataclass(frozen=True)
+class PlannerEntry:
+    plan: Planner
+    config_type: type  # a frozen dataclass; `config_type()` is the default the factory uses
+    summary: str
+
+    def config(self, cfg: Any = None) -> Any:
+        """`cfg`, or the default settings; TypeError when `cfg` belongs to another planner."""
+        if cfg is None:
+            return self.config_type()
+        if not isinstance(cfg, self.config_type):
+            raise TypeError(f"expected {self.config_type.__name__}, got {type(cfg).__name__}")
+        return cfg
+
+
+PLANNERS: Registry[PlannerEntry] = Registry("planner")
+PLANNERS.register("greedy", PlannerEntry(greedy_search, GreedyConfig,
+                                         "Greedy Search: push toward the goal until stuck, then regrasp (low entropy)"))
+PLANNERS.register("rrt", PlannerEntry(contact_rrt, RRTConfig,
+                                      "Contact-RRT: a tree over sampled subgoals (high entropy)"))

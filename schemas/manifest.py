@@ -1,0 +1,252 @@
+"""The dataset manifest: the typed contract between generation, the dashboard, the trainer and
+the policy server, and the dashboard's views document beside it.
+
+`manifest.json` (and the root group's attributes) of every published version validate as
+`Manifest`; `views.json` as `DatasetViews`. The job builds a `ManifestBody`; the store adds
+the version, the format version, the size and the sha256 of every file when it publishes.
+Readers go through `load_manifest` / `load_views`, which refuse a format this code does not
+read (the store's `check_format`) and any field that does not fit.
+"""
+
+from __future__ import annotations
+
+import hashlib
+import json
+from typing import Any
+
+from pydantic import BaseModel, ConfigDict, Field, TypeAdapter, ValidationError, model_validator
+
+from factory.planning.registry import PLANNERS
+from factory.rollout import RolloutConfig
+from factory.scene import ContactParams
+from factory.store import READABLE_FORMATS, VERSION_PATTERN, VIEWS, Store, StoreError
+from schemas.job import ExecutionMode, JobSpec, PlannerName, TaskName
+
+
+class _Frozen(BaseModel):
+    model_config = ConfigDict(extra="forbid", frozen=True)
+
+
+class FieldStats(_Frozen):
+    """Shape, dtype and, for 2-D arrays, per-dimension min, max, mean and std (the normalisation)."""
+
+    shape: list[int]
+    dtype: str
+    min: list[float] | None = None
+    max: list[float] | None = None
+    mean: list[float] | None = None
+    std: list[float] | None = None
+
+
+class GridEntropy(_Frozen):
+    origin: list[float]
+    cell_size: float
+    grid: list[list[float | None]]  # [x cell][y cell], None where no sample fell
+    mean: float | None
+    cells_with_data: int
+
+
+class ProgressEntropy(_Frozen):
+    values: list[float]  # progress of every contact segment, D(start) - D(end)
+    bin_edges: list[float]
+    counts: list[int]
+    entropy: float | None
+    negative_fraction: float | None
+
+
+class RegraspEntropy(_Frozen):
+    p: list[float]
+    entropy: list[float]
+    mean: float
+
+
+class EntropyReport(_Frozen):
+    """The paper's entropy measures of the published data (factory.entropy.entropy_report)."""
+
+    h_a: int
+    velocity_linear: GridEntropy
+    velocity_angular: GridEntropy
+    progress: ProgressEntropy
+    regrasp: RegraspEntropy
+
+
+class Rates(_Frozen):
+    plan_success: float
+    accepted: float
+    execution_success: float
+    execution_success_published: float
+
+
+class DemoRecord(_Frozen):
+    """One published demo's summary, in publication order."""
+
+    attempt: int
+    demo_seed: int
+    plan_success: bool
+    success: bool
+    position_error: float
+    orientation_error: float
+    num_segments: int
+    num_regrasps: int
+    num_steps: int
+    num_episodes: int
+    plan_seconds: float
+    rollout_seconds: float
+
+
+class Generation(_Frozen):
+    wall_seconds: float
+    workers: int
+    demos_per_minute: float | None
+
+
+class CodeVersion(_Frozen):
+    git_commit: str | None
+    dirty: bool | None
+
+
+class DemoSettings(_Frozen):
+    """Every setting besides the seed that shapes a demo (factory.demo.demo_config)."""
+
+    planner: dict[str, Any]  # the planner's settings dataclass (checked against the registry's type)
+    rollout: RolloutConfig
+    contact_model: ContactParams
+    mujoco: dict[str, Any]  # MuJoCo options, table and object parameters
+
+
+class ManifestBody(_Frozen):
+    """What the job knows about the data it publishes."""
+
+    task: TaskName
+    planner: PlannerName
+    execution: ExecutionMode
+    config: DemoSettings
+    data_identity_sha256: str = Field(pattern=r"^[0-9a-f]{64}$",
+                                      description="sha256 of the job's data identity (spec fields and settings)")
+    created_at: str
+    code_version: CodeVersion
+    packages: dict[str, str]
+    python: str
+    platform: str
+    job: JobSpec
+    job_sha256: str
+    job_id: str
+    seed: int
+    seed_rule: str
+    num_demos: int
+    num_demos_attempted: int
+    num_episodes: int
+    num_steps: int
+    dt: float
+    h_o: int
+    h_a: int
+    goal: list[float]
+    state: str
+    fields: dict[str, FieldStats]
+    entropy: EntropyReport
+    rates: Rates
+    rejected: dict[str, int]
+    demos: list[DemoRecord]
+    generation: Generation
+
+    @model_validator(mode="after")
+    def _settings_fit_the_planner(self):
+        entry = PLANNERS.get(self.planner)
+        TypeAdapter(entry.config_type).validate_python(self.config.planner)
+        if self.config.rollout.execution != self.execution:
+            raise ValueError(f"execution {self.execution!r} differs from the rollout settings' "
+                             f"{self.config.rollout.execution!r}")
+        return self
+
+    def planner_config(self) -> Any:
+        """The planner's settings as its registered dataclass."""
+        return TypeAdapter(PLANNERS.get(self.planner).config_type).validate_python(self.config.planner)
+
+
+class Manifest(ManifestBody):
+    """A published version's manifest."""
+
+    format_version: int
+    version: str = Field(pattern=VERSION_PATTERN)
+    size_bytes: int
+    files: dict[str, str]  # path in the version -> sha256
+
+    @model_validator(mode="after")
+    def _readable(self):
+        if self.format_version not in READABLE_FORMATS:
+            raise ValueError(f"format_version {self.format_version} is not readable here "
+                             f"(readable: {', '.join(map(str, READABLE_FORMATS))})")
+        return self
+
+
+class DemoCurve(_Frozen):
+    """A demo's normalised distance to goal against completion, with its regrasps."""
+
+    demo: int
+    attempt: int
+    completion: list[float]
+    distance: list[float]  # D / D(start)
+    regrasps: list[float]  # completion at each regrasp
+
+
+class ExamplePath(_Frozen):
+    """A demo's executed and planned object paths (downsampled), for a top view."""
+
+    demo: int
+    executed: list[list[float]]
+    planned: list[list[float]]
+    segment_starts: list[float]
+
+
+class DatasetViews(_Frozen):
+    """What the dashboard draws without reading chunk data (views.json, hashed like every file)."""
+
+    curves: list[DemoCurve]
+    examples: list[ExamplePath]
+
+
+def settings_of(task, planner: str, execution: str) -> DemoSettings:
+    """The settings a job with this task, planner and execution mode uses (the registry defaults)."""
+    from factory.demo import demo_config
+
+    return DemoSettings.model_validate(demo_config(task, planner, rollout_cfg=RolloutConfig(execution=execution)))
+
+
+def data_identity(spec: JobSpec, settings: DemoSettings) -> dict:
+    """The spec's data fields plus every setting: equal identities give equal bytes."""
+    return {**spec.data_identity(), "settings": settings.model_dump(mode="json")}
+
+
+def identity_sha256(identity: dict) -> str:
+    return hashlib.sha256(json.dumps(identity, sort_keys=True).encode()).hexdigest()
+
+
+class ManifestError(StoreError):
+    """A version's manifest or views document does not fit its schema."""
+
+
+def _invalid(version: str, name: str, e: ValidationError) -> ManifestError:
+    err = e.errors()[0]
+    where = ".".join(str(x) for x in err["loc"]) or "document"
+    return ManifestError(f"dataset {version}: {name} does not fit its schema ({e.error_count()} problems; "
+                         f"first: {where}: {err['msg']})")
+
+
+def load_manifest(store: Store, version: str) -> Manifest:
+    """The typed manifest of a published version; StoreError for a bad name, an unreadable format
+    or a manifest that does not fit the schema."""
+    try:
+        return Manifest.model_validate(store.manifest(version))
+    except ValidationError as e:
+        raise _invalid(version, "manifest.json", e) from None
+
+
+def load_views(store: Store, version: str) -> DatasetViews:
+    try:
+        return DatasetViews.model_validate(store.document(version, VIEWS))
+    except ValidationError as e:
+        raise _invalid(version, VIEWS, e) from None
+
+
+__all__ = ["Manifest", "ManifestBody", "DatasetViews", "DemoSettings", "load_manifest", "load_views",
+           "data_identity", "identity_sha256", "settings_of"]
