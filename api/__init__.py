@@ -1,1 +1,1 @@
-"""api: arrives with its own issue; see README."""
+"""api: the job service (FastAPI), its dashboard and the `factory` command line (docs/job_service.md)."""

@@ -7,11 +7,11 @@ through `api.jobs.JobManager`. Dataset statistics come from manifests only.
 from __future__ import annotations
 
 import asyncio
-import os
 from contextlib import asynccontextmanager
 from typing import Annotated
 
-from fastapi import Depends, FastAPI, Header, HTTPException, Path as PathParam, Query, Request, Response
+from fastapi import Depends, FastAPI, Header, HTTPException, Query, Request, Response
+from fastapi import Path as PathParam
 from fastapi.responses import JSONResponse
 from fastapi.sse import EventSourceResponse, ServerSentEvent
 
@@ -76,9 +76,9 @@ def create_app(home=None, host: str = "127.0.0.1", token: str | None = None, max
         try:
             return load_manifest(store, version)
         except UnreadableFormat as e:
-            raise HTTPException(409, str(e))
+            raise HTTPException(409, str(e)) from None
         except StoreError as e:
-            raise HTTPException(404, str(e))
+            raise HTTPException(404, str(e)) from None
 
     # --- jobs --------------------------------------------------------------------------------
     @app.post("/jobs", status_code=202, response_model=Job, dependencies=[Depends(require_token)],
@@ -90,7 +90,7 @@ def create_app(home=None, host: str = "127.0.0.1", token: str | None = None, max
             row, created = request.app.state.jobs.submit(spec, idempotency_key)
         except KeyConflict:
             raise HTTPException(422, [{"loc": ["header", "Idempotency-Key"], "type": "idempotency_conflict",
-                                       "msg": "this Idempotency-Key was used with a different job spec"}])
+                                       "msg": "this Idempotency-Key was used with a different job spec"}]) from None
         response.headers["Location"] = f"/jobs/{row['id']}"
         if not created:
             response.status_code = 200

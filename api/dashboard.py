@@ -8,7 +8,8 @@ import threading
 from pathlib import Path
 from typing import Annotated
 
-from fastapi import FastAPI, HTTPException, Path as PathParam, Query, Request
+from fastapi import FastAPI, HTTPException, Query, Request
+from fastapi import Path as PathParam
 from fastapi.responses import FileResponse, HTMLResponse, JSONResponse, Response
 from fastapi.templating import Jinja2Templates
 
@@ -97,7 +98,7 @@ def add_dashboard(app: FastAPI, store: Store) -> None:
         try:
             return load_manifest(store, version)
         except StoreError as e:
-            raise HTTPException(409 if isinstance(e, UnreadableFormat) else 404, str(e))
+            raise HTTPException(409 if isinstance(e, UnreadableFormat) else 404, str(e)) from None
 
     def page(request: Request, versions: list[str]) -> HTMLResponse:
         mans = [manifest(v) for v in versions]

@@ -23,9 +23,10 @@ os.environ.setdefault("MUJOCO_GL", "egl")
 
 def evaluate_run(run: Path, episodes: int, seed: int, time_limit: float) -> list[dict]:
     """One record per step checkpoint of `run`, oldest first (cached in run/curve.json)."""
+    from factory.evaluation import EvalConfig
     from factory.fsio import atomic_write_json
     from factory.store import sha256_file
-    from trainer.evaluate import RolloutConfig, evaluate
+    from trainer.evaluate import evaluate
     from trainer.policy import load_policy
 
     cache_path = run / "curve.json"
@@ -35,7 +36,7 @@ def evaluate_run(run: Path, episodes: int, seed: int, time_limit: float) -> list
         key = f"{sha256_file(ck)}:{episodes}:{seed}:{time_limit}"
         if key not in cache:
             policy = load_policy(ck)
-            m = evaluate(policy, episodes, seed, RolloutConfig(time_limit)).metrics()
+            m = evaluate(policy, episodes, seed, EvalConfig(time_limit)).metrics()
             cache[key] = {"checkpoint": ck.name, "step": int(ck.stem.split("-")[1]),
                           "samples": int(ck.stem.split("-")[1]) * policy.cfg.batch_size,
                           "planner": policy.meta.get("planner"), "dataset_version": policy.meta.get("dataset_version"),

@@ -26,8 +26,8 @@ os.environ.setdefault("OMP_NUM_THREADS", "1")
 def _one(args):
     planner, seed, rrt_nodes, execution = args
     from factory.demo import make_demo
-    from factory.planning.rrt import RRTConfig
     from factory.planning.plan import CONTACT
+    from factory.planning.rrt import RRTConfig
     from factory.rollout import RolloutConfig
     from factory.tasks import get_task
 

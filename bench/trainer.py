@@ -27,7 +27,6 @@ sys.path.insert(0, str(Path(__file__).resolve().parent.parent))
 
 import numpy as np  # noqa: E402
 import torch  # noqa: E402
-
 from torch import nn  # noqa: E402
 
 from trainer.config import preset  # noqa: E402

@@ -1,1 +1,1 @@
-"""deploy: arrives with its own issue; see README."""
+"""deploy: the policy server (REST and msgpack WebSocket) and its client (docs/policy_server.md)."""

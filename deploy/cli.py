@@ -6,8 +6,7 @@ import json
 import sys
 from pathlib import Path
 
-from factory.cliargs import Parser
-from trainer.cli import add_device_arg, add_rollout_args, check_rollout_args, device_or_exit
+from factory.cliargs import Parser, add_eval_args, check_eval_args
 
 
 def server_main(argv=None) -> int:
@@ -17,6 +16,8 @@ def server_main(argv=None) -> int:
     p.add_argument("--port", type=int, default=8100)
     p.add_argument("--threads", type=int, default=None, help="torch CPU threads for inference")
     p.add_argument("--log-level", default="warning")
+    from trainer.device import add_device_arg, device_or_exit  # torch: the server's side only
+
     add_device_arg(p)
     args = p.parse_args(argv)
     if not 0 < args.port < 65536:
@@ -49,18 +50,18 @@ def client_main(argv=None) -> int:
     p.add_argument("--server", default="ws://127.0.0.1:8100", help="ws://host:port or http://host:port")
     p.add_argument("--transport", choices=("ws", "rest"), default="ws")
     p.add_argument("--token", default=None, help="bearer token (default $POLICY_SERVER_TOKEN)")
-    add_rollout_args(p)
+    add_eval_args(p)
     args = p.parse_args(argv)
-    check_rollout_args(p, args)
+    check_eval_args(p, args)
 
     import os
 
     from deploy.client import PolicyServerError, connect
+    from factory.evaluation import format_metrics, rollout
     from factory.tasks import TASKS
-    from trainer.evaluate import format_metrics, rollout
 
     if args.sim not in TASKS:
-        p.error(f"--sim: unknown task {args.sim!r}; known tasks: {', '.join(TASKS)}")
+        p.error(f"--sim: unknown task {args.sim!r}; known tasks: {', '.join(TASKS.names())}")
     try:
         client = connect(args.server, args.token or os.environ.get("POLICY_SERVER_TOKEN"), args.transport)
     except PolicyServerError as e:
@@ -71,7 +72,7 @@ def client_main(argv=None) -> int:
         md = client.metadata
         if md["task"] != args.sim:
             p.error(f"--sim {args.sim}: the server's policy is for {md['task']}")
-        rc = check_rollout_args(p, args, md["action_horizon"], md["execute_horizon"])
+        rc = check_eval_args(p, args, md["action_horizon"], md["execute_horizon"])
 
         def act(obs, goal, seed, init):
             return client.act(obs, goal, seed, init)[0]

@@ -9,7 +9,6 @@ a worker thread under a lock, so the event loop keeps answering health checks du
 from __future__ import annotations
 
 import asyncio
-import os
 import secrets
 import threading
 import time
@@ -19,12 +18,12 @@ from typing import Annotated
 
 import numpy as np
 import torch
-from fastapi import Body, Depends, FastAPI, Header, HTTPException, WebSocket, WebSocketDisconnect
+from fastapi import Body, Depends, FastAPI, WebSocket, WebSocketDisconnect
 from fastapi.exceptions import RequestValidationError
 
+from api.security import TokenGuard
 from deploy.codec import CodecError, packb, unpackb
 from deploy.validation import MAX_BATCH, ActInput, InputError, Spaces, check_request
-from api.security import TokenGuard
 from factory.store import sha256_file
 from schemas.policy import ActRequest, ActResponse, Health, Metadata, Space
 

@@ -10,3 +10,36 @@ class Parser(argparse.ArgumentParser):
 
     def error(self, message):
         self.exit(2, f"{self.prog}: error: {message}\n")
+
+
+def add_eval_args(p: Parser) -> None:
+    """The closed-loop evaluation options `trainer eval` and `policy-client` share."""
+    p.add_argument("--episodes", type=int, default=100)
+    p.add_argument("--seed", type=int, default=0)
+    p.add_argument("--time-limit", type=float, default=None, help="seconds per episode (default 300)")
+    p.add_argument("--execute", type=int, default=None,
+                   help="actions executed per chunk before replanning (default: the policy's execute horizon)")
+    p.add_argument("--warm-start", action="store_true", help="denoise each chunk from the rest of the previous one")
+    p.add_argument("--json", action="store_true", help="last line: one JSON object of the metrics")
+
+
+def check_eval_args(p: Parser, args, h_a: int | None = None, execute_default: int | None = None):
+    """Exit 2 on bad evaluation options; with the policy's h_a known, return its EvalConfig."""
+    if args.episodes < 1:
+        p.error("--episodes must be at least 1")
+    if args.seed < 0:
+        p.error("--seed must be non-negative")
+    if args.time_limit is not None and not 0 < args.time_limit <= 3600:
+        p.error("--time-limit must be in (0, 3600] seconds")
+    if h_a is None:
+        return None
+    from factory.evaluation import TIME_LIMIT, BadEvalConfig, EvalConfig, check_rollout
+
+    if args.execute is not None and not 1 <= args.execute <= h_a:
+        p.error(f"--execute must be in [1, {h_a}] (the policy's h_a)")
+    rc = EvalConfig(args.time_limit or TIME_LIMIT, args.execute, args.warm_start)
+    try:
+        check_rollout(rc, h_a, execute_default or h_a)
+    except BadEvalConfig as e:
+        p.error(f"--warm-start: {e}" if args.warm_start else str(e))
+    return rc

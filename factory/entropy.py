@@ -42,7 +42,7 @@ class Grid:
     shape: tuple[int, int]  # (cells along x, cells along y)
 
     @staticmethod
-    def covering(lb, ub, cell_size: float = 0.05) -> "Grid":
+    def covering(lb, ub, cell_size: float = 0.05) -> Grid:
         """The cell-aligned grid that covers the box [lb, ub] (xy)."""
         lo = np.floor(np.asarray(lb[:2], float) / cell_size + 1e-9) * cell_size
         hi = np.ceil(np.asarray(ub[:2], float) / cell_size - 1e-9) * cell_size

@@ -20,8 +20,7 @@ from factory.mujoco_model import MujocoWorld, object_tilt
 from factory.planning.plan import CONTACT, TRANSIT, Plan, Segment
 from factory.planning.plan_contact import PlanContactConfig, plan_contact
 from factory.tasks import Task
-from factory.tasks.base import wrap_angle
-
+from factory.tasks.base import unwrap_near
 
 EXECUTION_MODES = ("open-loop", "closed-loop")
 
@@ -37,7 +36,7 @@ class RolloutConfig:
     min_step: float = 0.1  # s, shortest duration of one planner step
     max_tilt: float = 0.3  # rad; a cylinder tipped further is a failed execution
     # "open-loop": replay the planned commands (the paper's protocol). "closed-loop" (the default:
-    # more executions meet the goal, README "Consistent demonstrations"): at every
+    # more executions meet the goal, docs/datasets_and_entropy.md, "Consistent demonstrations"): at every
     # planner step of a contact segment, PlanContact from the executed MuJoCo state toward the
     # plan's next object pose, around the planned command, and after the plan's last push up to
     # `finish_steps` more toward its final pose; transits replay as planned.
@@ -219,7 +218,7 @@ def _executed_q(world: MujocoWorld, cm: ContactModel, q_plan: np.ndarray) -> np.
     """The executed state as a planner configuration: yaw on the plan's unwrapped branch, joints
     clipped into their limits (contact can push a joint a hair past one)."""
     q = world.plan_state()
-    q[2] = q_plan[2] + wrap_angle(q[2] - q_plan[2])
+    q[2] = unwrap_near(q[2], q_plan[2])
     n_o = world.n_obj_q
     q[n_o:] = np.clip(q[n_o:], cm.lower, cm.upper)
     return q

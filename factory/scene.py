@@ -14,6 +14,8 @@ from typing import Literal
 
 import numpy as np
 
+from factory.errors import BadConfig, require_positive
+
 
 def rpy_to_matrix(rpy) -> np.ndarray:
     """Rotation matrix of extrinsic roll-pitch-yaw angles (R = Rz Ry Rx)."""
@@ -179,6 +181,11 @@ class ContactParams:
     n_d: int = 2  # friction-pyramid rays per contact
     mass_scale: float = 5.0  # object-mass regulariser scale (see contact.model.object_mass_matrix)
     gravity: tuple[float, float, float] = (0.0, 0.0, -9.8)
+
+    def __post_init__(self):
+        require_positive(self, "h", "kappa", "detection_tolerance", "n_d", "mass_scale")
+        if len(self.gravity) != 3:
+            raise BadConfig(f"ContactParams.gravity must have 3 components, got {self.gravity}")
 
 
 @dataclass(frozen=True)

@@ -1,1 +1,1 @@
-"""schemas: arrives with its own issue; see README."""
+"""schemas: the typed contracts between layers: job specs and states, the dataset manifest, HTTP and policy I/O."""

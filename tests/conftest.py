@@ -6,8 +6,8 @@ import torch
 # processes and a tiny model's step slows from ~60 ms to ~1.5 s (measured).
 torch.set_num_threads(1)
 
-from factory.contact import ContactModel
-from factory.tasks import get_task
+from factory.contact import ContactModel  # noqa: E402 (after the thread setting)
+from factory.tasks import get_task  # noqa: E402
 
 
 @pytest.fixture(scope="session")

@@ -5,9 +5,9 @@ import pytest
 import schemathesis
 from fastapi.testclient import TestClient
 from hypothesis import HealthCheck, given, settings
+from schemathesis.specs.openapi.checks import positive_data_acceptance
 
 from api.app import create_app
-from schemathesis.specs.openapi.checks import positive_data_acceptance
 
 pytestmark = pytest.mark.usefixtures("ray_info")
 

@@ -3,8 +3,15 @@
 import numpy as np
 import pytest
 
-from factory.entropy import (Grid, entropy_report, progress_histogram, regrasp_entropy, regrasp_events,
-                             shannon, velocity_counts)
+from factory.entropy import (
+    Grid,
+    entropy_report,
+    progress_histogram,
+    regrasp_entropy,
+    regrasp_events,
+    shannon,
+    velocity_counts,
+)
 
 GRID = Grid.covering([0.0, 0.0], [0.5, 0.5], 0.05)
 

@@ -183,7 +183,7 @@ def test_closed_loop_finishes_a_push_that_fell_short_open_loop(task, cm):
     meets the goal when that push is commanded from the executed state and finished."""
     from factory.rollout import RolloutConfig
 
-    seed = 8791420103021876647  # from a 100-demo dataset of job seed 7 (README "Consistent demonstrations")
+    seed = 8791420103021876647  # from a 100-demo dataset of job seed 7 (docs/datasets_and_entropy.md, "Consistent demonstrations")
     world = build_mujoco_world(task.scene)
     open_ = make_demo(task, "greedy", seed, cm=cm, world=world, rollout_cfg=RolloutConfig(execution="open-loop"))
     closed = make_demo(task, "greedy", seed, cm=cm, world=world, rollout_cfg=RolloutConfig(execution="closed-loop"))

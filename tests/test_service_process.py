@@ -48,7 +48,7 @@ class Service:
                 return
             except OSError:
                 if self.proc.poll() is not None:
-                    raise AssertionError(self.proc.stdout.read().decode())
+                    raise AssertionError(self.proc.stdout.read().decode()) from None
                 time.sleep(0.3)
         raise AssertionError("service did not start")
 

@@ -12,7 +12,7 @@ import torch
 
 from trainer.config import preset
 from trainer.data import Episodes, Normalizer, RunTolerance, WindowSampler, load_version, split_demos
-from trainer.train import Trainer, make_batch, diffusion_loss
+from trainer.train import Trainer, diffusion_loss, make_batch
 
 
 @pytest.fixture(scope="module")
@@ -180,19 +180,19 @@ def test_train_then_eval_from_the_command_line(tiny_dataset, tmp_path):
 
 
 def test_warm_start_continues_the_chunk_and_needs_an_unexecuted_rest():
-    from trainer.evaluate import RolloutConfig, check_rollout, warm_start_init
+    from factory.evaluation import EvalConfig, check_rollout, warm_start_init
 
     chunk = np.stack([np.arange(8, dtype=np.float32) * 0.1, np.full(8, 2.0, np.float32)], axis=1)  # (h_a=8, A=2)
     init = warm_start_init(chunk, 3)
     assert init.shape == chunk.shape
     assert np.allclose(init[:5], chunk[3:]) and np.allclose(init[5:, 0], [0.8, 0.9, 1.0])  # keeps moving, no hold
-    assert check_rollout(RolloutConfig(execute=4, warm_start=True), 8, 8) == 4
+    assert check_rollout(EvalConfig(execute=4, warm_start=True), 8, 8) == 4
     with pytest.raises(ValueError, match="unexecuted rest"):
-        check_rollout(RolloutConfig(warm_start=True), 8, 8)
+        check_rollout(EvalConfig(warm_start=True), 8, 8)
 
 
 def test_timeouts_that_turned_the_object_are_counted():
-    from trainer.evaluate import EvalResult
+    from factory.evaluation import EvalResult
 
     traj = [np.zeros((31, 9)), np.zeros((31, 9)), np.zeros((11, 9))]  # two ran the 3 s limit, one stopped early
     r = EvalResult(np.array([False, False, True]), np.array([0.2, 0.2, 0.01]), np.array([1.0, 3.0, 0.1]), traj, 1.0,

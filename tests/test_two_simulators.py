@@ -32,7 +32,7 @@ def test_shared_parameters_reach_both_models(task, cm, world):
     m = world.model
     assert m.opt.cone == mujoco.mjtCone.mjCONE_ELLIPTIC
     assert m.opt.impratio == task.scene.sim.impratio and m.opt.timestep == task.scene.sim.timestep
-    # The object's damping: translation and rotation, as the scene says (README "IiwaBimanual").
+    # The object's damping: translation and rotation, as the scene says (docs/contact_model.md, "The IiwaBimanual scene").
     d = m.dof_damping[world.obj_dof:world.obj_dof + 6]
     np.testing.assert_allclose(d, [task.scene.obj.damping] * 3 + [task.scene.obj.rotational_damping] * 3)
     np.testing.assert_allclose(m.actuator_gainprm[world.actuators, 0], task.scene.kp())  # kp = K_a

@@ -1,1 +1,1 @@
-"""trainer: arrives with its own issue; see README."""
+"""trainer: the goal-conditioned diffusion policy, its training loop and local evaluation (docs/trainer.md)."""

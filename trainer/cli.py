@@ -7,7 +7,8 @@ import os
 import sys
 from pathlib import Path
 
-from factory.cliargs import Parser
+from factory.cliargs import Parser, add_eval_args, check_eval_args
+from trainer.device import add_device_arg, device_or_exit
 
 os.environ.setdefault("MUJOCO_GL", "egl")
 
@@ -41,10 +42,10 @@ def _train(argv) -> int:
     import torch
     from tqdm import tqdm
 
+    from factory.provenance import code_version
     from factory.store import Store, StoreError
     from trainer.config import preset
     from trainer.train import Trainer
-    from factory.provenance import code_version
 
     try:
         cfg = preset(args.preset, epochs=args.epochs, seed=args.seed)
@@ -95,62 +96,15 @@ def _train(argv) -> int:
     return 0
 
 
-def add_device_arg(p: Parser) -> None:
-    p.add_argument("--device", default="auto", help="auto (CUDA when present), cpu or cuda")
-
-
-def device_or_exit(p: Parser, name: str):
-    """The torch device, or exit 2 with one line when it is unknown or absent."""
-    from trainer.device import DeviceUnavailable, resolve_device
-
-    try:
-        return resolve_device(name)
-    except DeviceUnavailable as e:
-        p.error(str(e))
-
-
-def add_rollout_args(p: Parser) -> None:
-    """The closed-loop options `trainer eval` and `policy-client` share."""
-    p.add_argument("--episodes", type=int, default=100)
-    p.add_argument("--seed", type=int, default=0)
-    p.add_argument("--time-limit", type=float, default=None, help="seconds per episode (default 300)")
-    p.add_argument("--execute", type=int, default=None,
-                   help="actions executed per chunk before replanning (default: the policy's execute horizon)")
-    p.add_argument("--warm-start", action="store_true", help="denoise each chunk from the rest of the previous one")
-    p.add_argument("--json", action="store_true", help="last line: one JSON object of the metrics")
-
-
-def check_rollout_args(p: Parser, args, h_a: int | None = None, execute_default: int | None = None):
-    """Exit 2 on bad rollout options; with the policy's h_a known, return its RolloutConfig."""
-    if args.episodes < 1:
-        p.error("--episodes must be at least 1")
-    if args.seed < 0:
-        p.error("--seed must be non-negative")
-    if args.time_limit is not None and not 0 < args.time_limit <= 3600:
-        p.error("--time-limit must be in (0, 3600] seconds")
-    if h_a is None:
-        return None
-    from trainer.evaluate import TIME_LIMIT, RolloutConfig, check_rollout
-
-    if args.execute is not None and not 1 <= args.execute <= h_a:
-        p.error(f"--execute must be in [1, {h_a}] (the policy's h_a)")
-    rc = RolloutConfig(args.time_limit or TIME_LIMIT, args.execute, args.warm_start)
-    try:
-        check_rollout(rc, h_a, execute_default or h_a)
-    except ValueError as e:
-        p.error(f"--warm-start: {e}" if args.warm_start else str(e))
-    return rc
-
-
 def _eval(argv) -> int:
     p = Parser(prog="trainer eval", description="closed-loop evaluation of a checkpoint in MuJoCo")
     p.add_argument("--checkpoint", required=True)
-    add_rollout_args(p)
+    add_eval_args(p)
     p.add_argument("--video", default=None, help="MP4 of the first episode")
     p.add_argument("--threads", type=int, default=None, help="torch CPU threads (1 on a loaded machine)")
     add_device_arg(p)
     args = p.parse_args(argv)
-    check_rollout_args(p, args)
+    check_eval_args(p, args)
     if args.threads is not None and args.threads < 1:
         p.error("--threads must be at least 1")
     if not Path(args.checkpoint).is_file():
@@ -159,7 +113,8 @@ def _eval(argv) -> int:
 
     import torch
 
-    from trainer.evaluate import evaluate, format_metrics
+    from factory.evaluation import format_metrics
+    from trainer.evaluate import evaluate
     from trainer.policy import load_policy
 
     if args.threads:
@@ -168,7 +123,7 @@ def _eval(argv) -> int:
         policy = load_policy(args.checkpoint, device)
     except ValueError as e:
         p.error(str(e))
-    rc = check_rollout_args(p, args, policy.cfg.action_horizon, policy.cfg.execute)
+    rc = check_eval_args(p, args, policy.cfg.action_horizon, policy.cfg.execute)
     res = evaluate(policy, args.episodes, args.seed, rc)
     m = {**res.metrics(), "checkpoint": str(args.checkpoint), "seed": args.seed, "device": device.type,
          "time_limit": rc.time_limit, "execute": args.execute or policy.cfg.execute,

@@ -18,6 +18,19 @@ class ModelConfig:
     cond_dim: int = 256  # width of the observation/goal tokens and the fused condition
     attn_heads: int = 4
 
+    def __post_init__(self):
+        if not self.down_dims or min(self.down_dims) < 1:
+            raise ValueError(f"ModelConfig.down_dims must be positive widths, got {self.down_dims}")
+        if self.kernel_size < 1 or self.kernel_size % 2 == 0:
+            raise ValueError(f"ModelConfig.kernel_size must be odd and positive, got {self.kernel_size}")
+        for name in ("n_groups", "step_embed_dim", "cond_dim", "attn_heads"):
+            if getattr(self, name) < 1:
+                raise ValueError(f"ModelConfig.{name} must be at least 1, got {getattr(self, name)}")
+        if any(d % self.n_groups for d in self.down_dims):
+            raise ValueError(f"ModelConfig.down_dims {self.down_dims} must be multiples of n_groups {self.n_groups}")
+        if self.cond_dim % self.attn_heads:
+            raise ValueError(f"ModelConfig.cond_dim {self.cond_dim} must be a multiple of attn_heads {self.attn_heads}")
+
 
 @dataclass(frozen=True)
 class TrainConfig:
@@ -71,7 +84,7 @@ class TrainConfig:
         return asdict(self)
 
     @staticmethod
-    def from_dict(d: dict) -> "TrainConfig":
+    def from_dict(d: dict) -> TrainConfig:
         d = dict(d)
         d["model"] = ModelConfig(**{**d["model"], "down_dims": tuple(d["model"]["down_dims"])})
         d["run_tolerance"] = RunTolerance(**d["run_tolerance"])
@@ -86,7 +99,7 @@ PRESETS = {
     # (64/128/256) managed 1 step/s and its closed loop failed after 1,000 steps (issue-6 note).
     # h_a = 32 executed 16 at a time (1.6 s between replans) instead of the paper's 60 in one go:
     # half the cost per sample, so twice the samples in the budget, and a policy that sees the
-    # pushed object twice as often (README "Reproduction").
+    # pushed object twice as often (docs/trainer.md, "Reproduction").
     "cpu": TrainConfig(preset="cpu", model=ModelConfig(down_dims=(32, 64, 128), step_embed_dim=64, cond_dim=64),
                        action_horizon=32, execute_horizon=16,
                        batch_size=64, epochs=60, lr=3e-4, warmup_steps=500, windows_per_epoch=25_600),

@@ -59,11 +59,11 @@ class Episodes:
     def num_episodes(self) -> int:
         return len(self.ends)
 
-    def subset(self, episodes: np.ndarray) -> "Episodes":
+    def subset(self, episodes: np.ndarray) -> Episodes:
         """The given episodes only (arrays shared, index ranges kept)."""
         return Episodes(self.states, self.actions, self.starts[episodes], self.ends[episodes], self.demo[episodes])
 
-    def demo_subset(self, demos: np.ndarray) -> "Episodes":
+    def demo_subset(self, demos: np.ndarray) -> Episodes:
         """The episodes of the given demo indices."""
         return self.subset(np.flatnonzero(np.isin(self.demo, demos)))
 
@@ -110,7 +110,7 @@ class Normalizer:
     hi: dict[str, np.ndarray]
 
     @staticmethod
-    def from_manifest(man: Manifest, delta: tuple[np.ndarray, np.ndarray] | None = None) -> "Normalizer":
+    def from_manifest(man: Manifest, delta: tuple[np.ndarray, np.ndarray] | None = None) -> Normalizer:
         """State, goal and action ranges from the manifest; `delta` adds the range of action offsets."""
         f = man.fields
         pose, q, act = f["data/object_pose"], f["data/robot_q"], f["data/action"]
@@ -139,7 +139,7 @@ class Normalizer:
         return {"lo": {k: v.tolist() for k, v in self.lo.items()}, "hi": {k: v.tolist() for k, v in self.hi.items()}}
 
     @staticmethod
-    def from_dict(d: dict) -> "Normalizer":
+    def from_dict(d: dict) -> Normalizer:
         return Normalizer({k: np.array(v, np.float32) for k, v in d["lo"].items()},
                           {k: np.array(v, np.float32) for k, v in d["hi"].items()})
 

@@ -35,3 +35,16 @@ def autocast(device: torch.device):
     if device.type == "cuda":
         return torch.autocast("cuda", dtype=torch.bfloat16)
     return contextlib.nullcontext()
+
+
+def add_device_arg(p) -> None:
+    p.add_argument("--device", default="auto", help="auto (CUDA when present), cpu or cuda")
+
+
+def device_or_exit(p, name: str) -> torch.device:
+    """The torch device, or exit 2 with one line (the parser's error) when it is unknown or absent."""
+    try:
+        return resolve_device(name)
+    except DeviceUnavailable as e:
+        p.error(str(e))
+        raise  # p.error exits; this keeps the type checker informed

@@ -87,7 +87,7 @@ class GoalConditionedUnet(nn.Module):
         mid = dims[-1]
         self.mid = nn.ModuleList([FiLMResBlock(mid, mid, cond, k, g), FiLMResBlock(mid, mid, cond, k, g)])
         self.up = nn.ModuleList()
-        for i, (a, b) in enumerate(zip(reversed(dims[2:]), reversed(dims[1:-1]))):
+        for a, b in zip(reversed(dims[2:]), reversed(dims[1:-1])):
             self.up.append(nn.ModuleList([FiLMResBlock(a * 2, b, cond, k, g), FiLMResBlock(b, b, cond, k, g),
                                           nn.ConvTranspose1d(b, b, 4, 2, 1)]))
         self.out = nn.Sequential(ConvBlock(dims[1], dims[1], k, g), nn.Conv1d(dims[1], action_dim, 1))

@@ -108,7 +108,7 @@ class Trainer:
         self.model = build_model(cfg, episodes.states.shape[1], episodes.actions.shape[1]).to(self.device)
         self.ema = EMA(self.model, cfg.ema_power, cfg.ema_max_decay)
         # torch.compile fuses the U-Net's small GroupNorm/Mish/FiLM kernels (about 1.4x the training
-        # rate on one CPU core, README "Speed") for a compile of a few minutes; it shares the
+        # rate on one CPU core, docs/trainer.md, "Speed") for a compile of a few minutes; it shares the
         # parameters, so checkpoints, the EMA and evaluation use the plain module.
         self.train_model = torch.compile(self.model) if compile else self.model
         self.opt = torch.optim.AdamW(self.model.parameters(), lr=cfg.lr, betas=(0.95, 0.999), weight_decay=cfg.weight_decay)

@@ -1,1 +1,1 @@
-"""workers: arrives with its own issue; see README."""
+"""workers: generation jobs cut into deterministic shards and run on Ray (docs/datasets_and_entropy.md)."""

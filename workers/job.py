@@ -16,9 +16,9 @@ import sys
 import threading
 import time
 from collections import Counter
+from collections.abc import Callable
 from dataclasses import dataclass, field
-from datetime import datetime, timezone
-from typing import Callable
+from datetime import UTC, datetime
 
 import numpy as np
 
@@ -28,8 +28,17 @@ from factory.provenance import code_version, package_versions
 from factory.store import FAILPOINT_ENV, VIEWS, Store, field_stats, write_layout
 from factory.views import dataset_views
 from schemas.job import JobSpec, new_job_id
-from schemas.manifest import (DatasetViews, DemoRecord, DemoSettings, Manifest, ManifestBody, data_identity,
-                              identity_sha256, load_manifest, settings_of)
+from schemas.manifest import (
+    DatasetViews,
+    DemoRecord,
+    DemoSettings,
+    Manifest,
+    ManifestBody,
+    data_identity,
+    identity_sha256,
+    load_manifest,
+    settings_of,
+)
 from workers.errors import WorkerError
 from workers.ray_runtime import ensure_ray
 from workers.shard import load_shard, run_shard, shard_path
@@ -240,7 +249,7 @@ def build_manifest(spec: JobSpec, task, settings: DemoSettings, data, meta, plan
         # The settings behind the data (with code_version: a change to them is visible here).
         config=settings,
         data_identity_sha256=identity_sha256(data_identity(spec, settings)),
-        created_at=datetime.now(timezone.utc).isoformat(timespec="seconds"),
+        created_at=datetime.now(UTC).isoformat(timespec="seconds"),
         code_version=code_version(),
         packages=package_versions(),
         python=sys.version.split()[0],

@@ -45,7 +45,7 @@ def ensure_ray(home: Path, num_cpus: int | None = None) -> dict:
     a parent-death signal and die with the thread that started them.
     """
     # Must be set before Ray is imported: without it the node registers on the machine's
-    # external address instead of 127.0.0.1 (notes/feasibility.md §6).
+    # external address instead of 127.0.0.1, and the embedded cluster must stay on loopback.
     os.environ.setdefault("RAY_ENABLE_WINDOWS_OR_OSX_CLUSTER", "0")
     import ray
 

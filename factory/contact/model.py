@@ -110,7 +110,7 @@ class ContactModel:
         self._mass_diag = object_mass_diag(scene, self.params)
         self._names = scene.joint_names()
 
-    def with_params(self, **changes) -> "ContactModel":
+    def with_params(self, **changes) -> ContactModel:
         """A model of the same scene with some contact parameters changed (shares nothing mutable)."""
         return ContactModel(self.scene, replace(self.params, **changes))
 

@@ -13,6 +13,7 @@ from dataclasses import dataclass
 import numpy as np
 
 from factory.contact import ContactModel
+from factory.errors import BadConfig, require_positive
 from factory.planning.collision import min_clearance, object_clearance
 from factory.tasks import Task
 
@@ -29,6 +30,12 @@ class GraspConfig:
     pair_tries: int = 20
     max_gap: float = 0.05  # m; a grasp must come this close to the object
     min_gap: float = 0.002  # m; and stay this far away, so the transit ends free
+
+    def __post_init__(self):
+        require_positive(self, "tries_per_arm", "sweep_samples", "sweep_tolerance", "envelop_tolerance",
+                         "envelop_step", "pair_tries", "max_gap")
+        if not 0 <= self.min_gap < self.max_gap:
+            raise BadConfig(f"GraspConfig needs 0 <= min_gap < max_gap, got {self.min_gap}, {self.max_gap}")
 
 
 def robot_slices(cm: ContactModel) -> list[slice]:

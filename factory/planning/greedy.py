@@ -14,6 +14,7 @@ from dataclasses import dataclass, field
 import numpy as np
 
 from factory.contact import ContactModel
+from factory.errors import BadConfig, require_positive
 from factory.planning.grasp import GraspConfig, sample_grasp
 from factory.planning.plan import CONTACT, TRANSIT, Plan, Segment
 from factory.planning.plan_contact import PlanContactConfig, object_error, padded_limits, plan_contact
@@ -39,6 +40,13 @@ class GreedyConfig:
     contact: PlanContactConfig = field(default_factory=PlanContactConfig)
     grasp: GraspConfig = field(default_factory=GraspConfig)
     transit: TransitConfig = field(default_factory=TransitConfig)
+
+    def __post_init__(self):
+        require_positive(self, "max_grasps", "grasp_candidates", "max_segments", "max_segment_steps",
+                         "stall_window", "goal_fraction", "max_approach_steps")
+        if self.limit_tolerance < 0 or self.stall_progress < 0 or self.backtrack_after < 1 or self.max_backtracks < 0:
+            raise BadConfig("GreedyConfig: limit_tolerance, stall_progress and max_backtracks must be "
+                            "non-negative, backtrack_after at least 1")
 
 
 def reached(task: Task, q_obj: np.ndarray, fraction: float) -> bool:

@@ -30,7 +30,6 @@ from factory.planning.collision import min_clearance, object_clearance
 from factory.planning.grasp import robot_slices
 from factory.tasks import Task
 
-
 ROUND_DECIMALS = 11
 
 
@@ -201,7 +200,7 @@ def _approach_step(cm: ContactModel, task: Task, q, u_bar, err0: float, cfg: Pla
         j = sl.start
         direction = np.sign(task.grasp_sweeps[j, 1] - task.grasp_sweeps[j, 0])
 
-        def clear(d):
+        def clear(d, j=j, direction=direction, robot=robot):  # called only in this iteration
             x = u.copy()
             x[j] = np.clip(u_bar[j] + direction * d, lo[j], hi[j])
             return min_clearance(cm, np.concatenate([q[:n_o], x]), robot) > 0.5 * cfg.approach_gap

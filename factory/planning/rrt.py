@@ -13,6 +13,7 @@ from dataclasses import dataclass, field
 import numpy as np
 
 from factory.contact import ContactModel, SolverError
+from factory.errors import BadConfig, require_fraction, require_positive
 from factory.planning.grasp import GraspConfig, sample_grasp
 from factory.planning.greedy import reached, transit_segment
 from factory.planning.plan import CONTACT, Plan, Segment
@@ -23,7 +24,7 @@ from factory.tasks import Task
 
 @dataclass(frozen=True)
 class RRTConfig:
-    """The reference's IiwaBimanual parameters (notes/contact_planning.md section 4)."""
+    """Contact-RRT's budgets and sampling probabilities (the reference implementation's IiwaBimanual values)."""
 
     max_nodes: int = 6000  # the reference uses 3000: 74 % of 50 seeds reach the goal there, 94 % at 6000
     p_grasp: float = 0.3
@@ -41,6 +42,14 @@ class RRTConfig:
                                                   selection="first"))
     grasp: GraspConfig = field(default_factory=GraspConfig)
     transit: TransitConfig = field(default_factory=TransitConfig)
+
+    def __post_init__(self):
+        require_positive(self, "max_nodes", "goal_fraction", "refine_fraction")
+        require_fraction(self, "p_grasp", "p_goal")
+        if self.p_grasp + self.p_goal > 1:
+            raise BadConfig(f"RRTConfig needs p_grasp + p_goal <= 1, got {self.p_grasp} + {self.p_goal}")
+        if self.regularization < 0 or self.refine_steps < 0:
+            raise BadConfig("RRTConfig.regularization and refine_steps must be non-negative")
 
 
 class Tree:

@@ -21,6 +21,7 @@ from dataclasses import dataclass
 import numpy as np
 
 from factory.contact import ContactModel
+from factory.errors import BadConfig, require_positive
 from factory.planning.collision import min_clearance
 from factory.planning.grasp import Grasp, robot_slices
 from factory.planning.plan_contact import padded_limits
@@ -40,6 +41,13 @@ class TransitConfig:
     rrt_iterations: int = 300
     rrt_step: float = 0.2  # rad
     limit_padding: float = 0.05
+
+    def __post_init__(self):
+        require_positive(self, "retreat_step", "retreat_steps", "resolution", "rrt_iterations", "rrt_step")
+        if self.margin < 0 or self.approach_radius < 0 or self.limit_padding < 0:
+            raise BadConfig("TransitConfig.margin, approach_radius and limit_padding must be non-negative")
+        if not all(0 < r <= 1 for r in self.retreats):
+            raise BadConfig(f"TransitConfig.retreats must be fractions in (0, 1], got {self.retreats}")
 
 
 class _Checker:

@@ -10,8 +10,13 @@ from factory.scene import Scene
 
 
 def wrap_angle(a):
-    """Angle(s) wrapped to [-pi, pi)."""
+    """Angle(s) wrapped to [-pi, pi) (the one yaw wrap of the code base)."""
     return (np.asarray(a) + np.pi) % (2 * np.pi) - np.pi
+
+
+def unwrap_near(a, ref):
+    """The angle equal to `a` modulo 2 pi that lies within pi of `ref` (continues an unwrapped yaw)."""
+    return ref + wrap_angle(np.asarray(a) - ref)
 
 
 @dataclass(frozen=True)

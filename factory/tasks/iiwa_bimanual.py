@@ -3,7 +3,7 @@
 Arm geometry follows the planar iiwa7 sphere model of the public quasi-dynamic simulator: links in
 the horizontal plane z = 0.3405 m, joints 1, 4 and 6 actuated (axes +z, -z, +z), the others held,
 14 collision spheres per arm. The object is the paper's cylinder (0.6 m diameter, 0.3 m tall,
-1 kg), not the reference model's smaller one; see README "IiwaBimanual" for the base placement.
+1 kg), not the reference model's smaller one; see docs/contact_model.md, "The IiwaBimanual scene", for the base placement.
 """
 
 from __future__ import annotations
@@ -94,7 +94,7 @@ def make_scene() -> Scene:
         # The planar planning model has no support (as in the reference, which validated its plans
         # with the cylinder on planar joints); the MuJoCo table carries the weight without friction
         # and the object's translational damping stands in for the momentum the planner does not
-        # have. Measured with bench/fidelity.py (README "Execution fidelity"): table friction 0.1
+        # have. Measured with bench/fidelity.py (docs/planning_and_execution.md, "Execution fidelity"): table friction 0.1
         # left the executed yaw at 0.79 of the planned one; this setting, 1.01.
         table=Table(top_height=PLANE_HEIGHT - height / 2, friction=0.0),
         sim=SimParams(impratio=10.0),
