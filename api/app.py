@@ -54,16 +54,26 @@ def create_app(home=None, host: str = "127.0.0.1", token: str | None = None, max
             await asyncio.to_thread(app.state.jobs.shutdown)
             db.close()
 
-    app = FastAPI(title="contact-factory", version="0.1.0", lifespan=lifespan,
-                  description="Generation jobs for planner-made demonstrations, versioned datasets, dashboard.")
+    app = FastAPI(
+        title="contact-factory",
+        version="0.1.0",
+        lifespan=lifespan,
+        description="Generation jobs for planner-made demonstrations, versioned datasets, dashboard.",
+    )
     app.state.store = store
 
     @app.middleware("http")
     async def limit_body(request: Request, call_next):
         length = request.headers.get("content-length")
         if length is not None and (not length.isdigit() or int(length) > MAX_BODY):
-            return JSONResponse({"detail": [{"loc": ["body"], "msg": f"request body larger than {MAX_BODY} bytes",
-                                             "type": "too_large"}]}, status_code=413)
+            return JSONResponse(
+                {
+                    "detail": [
+                        {"loc": ["body"], "msg": f"request body larger than {MAX_BODY} bytes", "type": "too_large"}
+                    ]
+                },
+                status_code=413,
+            )
         return await call_next(request)
 
     def get_job(request: Request, job_id: str) -> dict:
@@ -81,25 +91,44 @@ def create_app(home=None, host: str = "127.0.0.1", token: str | None = None, max
             raise HTTPException(404, str(e)) from None
 
     # --- jobs --------------------------------------------------------------------------------
-    @app.post("/jobs", status_code=202, response_model=Job, dependencies=[Depends(require_token)],
-              responses={200: {"model": Job, "description": "replay of an earlier submission with this Idempotency-Key"},
-                         401: {"description": "bearer token required"}, 413: {"description": "body too large"}})
+    @app.post(
+        "/jobs",
+        status_code=202,
+        response_model=Job,
+        dependencies=[Depends(require_token)],
+        responses={
+            200: {"model": Job, "description": "replay of an earlier submission with this Idempotency-Key"},
+            401: {"description": "bearer token required"},
+            413: {"description": "body too large"},
+        },
+    )
     def submit_job(spec: JobSpec, request: Request, response: Response, idempotency_key: KeyHeader = None) -> Job:
         """Queue a generation job; the same Idempotency-Key returns the same job."""
         try:
             row, created = request.app.state.jobs.submit(spec, idempotency_key)
         except KeyConflict:
-            raise HTTPException(422, [{"loc": ["header", "Idempotency-Key"], "type": "idempotency_conflict",
-                                       "msg": "this Idempotency-Key was used with a different job spec"}]) from None
+            raise HTTPException(
+                422,
+                [
+                    {
+                        "loc": ["header", "Idempotency-Key"],
+                        "type": "idempotency_conflict",
+                        "msg": "this Idempotency-Key was used with a different job spec",
+                    }
+                ],
+            ) from None
         response.headers["Location"] = f"/jobs/{row['id']}"
         if not created:
             response.status_code = 200
         return _job_out(row)
 
     @app.get("/jobs", response_model=JobList)
-    def list_jobs(request: Request, state: Annotated[JobState | None, Query()] = None,
-                  limit: Annotated[int, Query(ge=1, le=1000)] = 100,
-                  offset: Annotated[int, Query(ge=0, le=10**9)] = 0) -> JobList:
+    def list_jobs(
+        request: Request,
+        state: Annotated[JobState | None, Query()] = None,
+        limit: Annotated[int, Query(ge=1, le=1000)] = 100,
+        offset: Annotated[int, Query(ge=0, le=10**9)] = 0,
+    ) -> JobList:
         """Jobs, newest first."""
         return JobList(jobs=[_job_out(r) for r in request.app.state.db.list(limit, offset, state)])
 
@@ -107,8 +136,13 @@ def create_app(home=None, host: str = "127.0.0.1", token: str | None = None, max
     def read_job(job_id: JobIdParam, request: Request) -> Job:
         return _job_out(get_job(request, job_id))
 
-    @app.post("/jobs/{job_id}/cancel", status_code=202, response_model=Job, dependencies=[Depends(require_token)],
-              responses={404: {"description": "unknown job"}, 401: {"description": "bearer token required"}})
+    @app.post(
+        "/jobs/{job_id}/cancel",
+        status_code=202,
+        response_model=Job,
+        dependencies=[Depends(require_token)],
+        responses={404: {"description": "unknown job"}, 401: {"description": "bearer token required"}},
+    )
     def cancel_job(job_id: JobIdParam, request: Request) -> Job:
         """Stop a queued or running job; nothing is published. A finished job is returned unchanged."""
         get_job(request, job_id)
@@ -118,10 +152,14 @@ def create_app(home=None, host: str = "127.0.0.1", token: str | None = None, max
         get_job(request, job_id)  # a 404 must happen before the event stream starts
         return job_id
 
-    @app.get("/jobs/{job_id}/events", response_class=EventSourceResponse,
-             responses={404: {"description": "unknown job"}})
-    async def job_events(request: Request, job_id: str = Depends(existing_job),
-                         last_event_id: Annotated[str, Header(alias="Last-Event-ID", pattern=r"^[0-9]{0,18}$")] = ""):
+    @app.get(
+        "/jobs/{job_id}/events", response_class=EventSourceResponse, responses={404: {"description": "unknown job"}}
+    )
+    async def job_events(
+        request: Request,
+        job_id: str = Depends(existing_job),
+        last_event_id: Annotated[str, Header(alias="Last-Event-ID", pattern=r"^[0-9]{0,18}$")] = "",
+    ):
         """Server-sent events of the job's state and progress; resume with Last-Event-ID. Ends when the job does."""
         db = request.app.state.db
         after = int(last_event_id or 0)
@@ -144,21 +182,30 @@ def create_app(home=None, host: str = "127.0.0.1", token: str | None = None, max
         """Published versions, oldest first, with their headline figures."""
         return DatasetList(datasets=[DatasetSummary.from_manifest(get_manifest(v)) for v in store.versions()])
 
-    @app.get("/datasets/{version}", response_model=Manifest,
-             responses={404: {"description": "unknown version"}, 409: {"description": "manifest format not readable"}})
+    @app.get(
+        "/datasets/{version}",
+        response_model=Manifest,
+        responses={404: {"description": "unknown version"}, 409: {"description": "manifest format not readable"}},
+    )
     def read_dataset(version: VersionParam) -> Manifest:
         """The version's whole manifest."""
         return get_manifest(version)
 
-    @app.get("/datasets/{version}/views", response_model=DatasetViews,
-             responses={404: {"description": "unknown version"}, 409: {"description": "manifest format not readable"}})
+    @app.get(
+        "/datasets/{version}/views",
+        response_model=DatasetViews,
+        responses={404: {"description": "unknown version"}, 409: {"description": "manifest format not readable"}},
+    )
     def read_views(version: VersionParam) -> DatasetViews:
         """What the dashboard draws of the version: distance curves and example object paths."""
         get_manifest(version)
         return load_views(store, version)
 
-    @app.get("/datasets/{version}/demos/{demo}", response_model=DemoTrajectories,
-             responses={404: {"description": "unknown version or demo"}})
+    @app.get(
+        "/datasets/{version}/demos/{demo}",
+        response_model=DemoTrajectories,
+        responses={404: {"description": "unknown version or demo"}},
+    )
     def read_demo(version: VersionParam, demo: Annotated[int, PathParam(ge=0, le=10**7)]) -> DemoTrajectories:
         """One demo's executed and planned trajectories."""
         from api.demo_data import demo_trajectories

@@ -26,11 +26,15 @@ def _cmd_push(args) -> int:
         x, y, yaw = r.start_pose
         print(f"IiwaBimanual push, seed {r.seed}: cylinder starts at x={x:.3f} m, y={y:.3f} m, yaw={yaw:.3f} rad;")
         print(f"the right arm's first joint sweeps {r.steps} steps of the planner (h = 0.05 s) into it.")
-        for name, d, wall in (("planning model (quasi-dynamic, exact QP)", r.plan_displacement, r.plan_wall_s),
-                              ("MuJoCo (second-order, unsmoothed)", r.mujoco_displacement, r.mujoco_wall_s)):
+        for name, d, wall in (
+            ("planning model (quasi-dynamic, exact QP)", r.plan_displacement, r.plan_wall_s),
+            ("MuJoCo (second-order, unsmoothed)", r.mujoco_displacement, r.mujoco_wall_s),
+        ):
             print(f"  {name:42s} dx={d[0]:+.4f} m  dy={d[1]:+.4f} m  dyaw={d[2]:+.4f} rad   ({wall * 1e3:.0f} ms)")
-        print(f"  agreement: direction cosine {r.direction_cosine:.3f}, MuJoCo/plan distance ratio {r.distance_ratio:.2f}, "
-              f"max MuJoCo penetration {r.mujoco_max_penetration * 1e3:.2f} mm")
+        print(
+            f"  agreement: direction cosine {r.direction_cosine:.3f}, MuJoCo/plan distance ratio {r.distance_ratio:.2f}, "
+            f"max MuJoCo penetration {r.mujoco_max_penetration * 1e3:.2f} mm"
+        )
     print(json.dumps(r.to_dict()))
     return 0
 
@@ -47,14 +51,20 @@ def _cmd_plan(args) -> int:
     s = demo.summary(task)
     if not args.json:
         print(f"{task.name}, planner {s['planner']}, seed {s['seed']}")
-        print(f"  plan:     reached goal {s['plan_success']}, position error {s['plan_position_error']:.3f} m, "
-              f"orientation error {s['plan_orientation_error']:.3f} rad")
-        print(f"  executed: success {s['success']}, position error {s['position_error']:.3f} m, "
-              f"orientation error {s['orientation_error']:.3f} rad"
-              + ("" if s["accepted"] else f"  REJECTED: {s['reject_reason']}"))
-        print(f"  {s['num_segments']} contact segments, {s['num_regrasps']} regrasps, {s['num_steps']} recorded "
-              f"steps in {s['num_episodes']} chunks; planning {s['plan_seconds']:.2f} s, rollout "
-              f"{s['rollout_seconds']:.2f} s")
+        print(
+            f"  plan:     reached goal {s['plan_success']}, position error {s['plan_position_error']:.3f} m, "
+            f"orientation error {s['plan_orientation_error']:.3f} rad"
+        )
+        print(
+            f"  executed: success {s['success']}, position error {s['position_error']:.3f} m, "
+            f"orientation error {s['orientation_error']:.3f} rad"
+            + ("" if s["accepted"] else f"  REJECTED: {s['reject_reason']}")
+        )
+        print(
+            f"  {s['num_segments']} contact segments, {s['num_regrasps']} regrasps, {s['num_steps']} recorded "
+            f"steps in {s['num_episodes']} chunks; planning {s['plan_seconds']:.2f} s, rollout "
+            f"{s['rollout_seconds']:.2f} s"
+        )
     if args.video:
         n = write_video(task, demo.rollout, args.video)
         print(f"  video: {args.video} ({n} frames)", file=sys.stderr if args.json else sys.stdout)
@@ -79,9 +89,17 @@ def _job_spec(args):
 
     from schemas.job import JobSpec
 
-    values = {"task": args.task, "planner": args.planner, "num_demos": args.num_demos, "seed": args.seed,
-              "workers": args.workers, "shard_size": args.shard_size,
-              "max_attempts_factor": args.max_attempts_factor, "name": args.name, "execution": args.execution}
+    values = {
+        "task": args.task,
+        "planner": args.planner,
+        "num_demos": args.num_demos,
+        "seed": args.seed,
+        "workers": args.workers,
+        "shard_size": args.shard_size,
+        "max_attempts_factor": args.max_attempts_factor,
+        "name": args.name,
+        "execution": args.execution,
+    }
     try:
         return JobSpec(**{k: v for k, v in values.items() if v is not None}), None
     except ValidationError as e:
@@ -105,8 +123,9 @@ def _cmd_generate(args) -> int:
     from schemas.api import DatasetSummary
     from workers.job import JobCancelled, JobFailed, run_job
 
-    bar = tqdm(total=spec.num_demos, unit="demo", desc="accepted", file=sys.stderr, dynamic_ncols=True,
-               disable=args.quiet)
+    bar = tqdm(
+        total=spec.num_demos, unit="demo", desc="accepted", file=sys.stderr, dynamic_ncols=True, disable=args.quiet
+    )
 
     def on_progress(p):
         bar.n = min(p.accepted, spec.num_demos)
@@ -126,9 +145,11 @@ def _cmd_generate(args) -> int:
     bar.close()
     man = result.manifest
     gen = man.generation
-    print(f"published {man.version}: {man.num_demos} demos ({man.num_demos_attempted} attempted, "
-          f"rejected: {man.rejected or 'none'}), {man.num_steps} steps, "
-          f"{gen.wall_seconds:.1f} s, {gen.demos_per_minute or 0:.1f} demos/min")
+    print(
+        f"published {man.version}: {man.num_demos} demos ({man.num_demos_attempted} attempted, "
+        f"rejected: {man.rejected or 'none'}), {man.num_steps} steps, "
+        f"{gen.wall_seconds:.1f} s, {gen.demos_per_minute or 0:.1f} demos/min"
+    )
     print(format_table([DatasetSummary.from_manifest(man)]))
     print(man.version)
     return 0
@@ -167,8 +188,9 @@ def _cmd_datasets(args) -> int:
             man = load_manifest(store, args.version)
             print(f"{man.version}  {store.path(args.version)}")
             print(format_table([DatasetSummary.from_manifest(man)]))
-            print(f"code {man.code_version.git_commit} (dirty: {man.code_version.dirty}), "
-                  f"job {man.job.model_dump_json()}")
+            print(
+                f"code {man.code_version.git_commit} (dirty: {man.code_version.dirty}), job {man.job.model_dump_json()}"
+            )
             print("fields:")
             for name, st in man.fields.items():
                 line = f"  {name:26} {str(tuple(st.shape)):14} {st.dtype}"
@@ -201,8 +223,11 @@ def _cmd_serve(args) -> int:
         app = create_app(args.home, host=args.host, max_running=args.max_jobs)
     except RuntimeError as e:
         return _usage_error("serve", str(e))
-    print(f"contact-factory service on http://{args.host}:{args.port}/ (API docs at /docs), home {app.state.store.home}",
-          file=sys.stderr, flush=True)
+    print(
+        f"contact-factory service on http://{args.host}:{args.port}/ (API docs at /docs), home {app.state.store.home}",
+        file=sys.stderr,
+        flush=True,
+    )
     try:
         uvicorn.run(app, host=args.host, port=args.port, log_level=args.log_level, timeout_graceful_shutdown=10)
     finally:
@@ -228,8 +253,12 @@ def build_parser() -> argparse.ArgumentParser:
     plan.add_argument("--task", choices=TASKS.names(), default="iiwa_bimanual")
     plan.add_argument("--planner", choices=PLANNERS.names(), default="greedy")
     plan.add_argument("--seed", type=int, default=0)
-    plan.add_argument("--execution", choices=EXECUTION_MODES, default="closed-loop",
-                      help="replay the plan's commands, or command each contact step from the executed state")
+    plan.add_argument(
+        "--execution",
+        choices=EXECUTION_MODES,
+        default="closed-loop",
+        help="replay the plan's commands, or command each contact step from the executed state",
+    )
     plan.add_argument("--json", action="store_true", help="print only the JSON summary")
     plan.add_argument("--video", metavar="PATH.mp4", help="render the executed demo offscreen to an MP4")
     plan.add_argument("--frames", metavar="DIR", help="render the executed demo as PNG frames")
@@ -245,14 +274,20 @@ def build_parser() -> argparse.ArgumentParser:
     gen.add_argument("--execution", default=None, help=f"one of: {', '.join(EXECUTION_MODES)} (default closed-loop)")
     gen.add_argument("--workers", type=int, default=None, help="shards run at once (default 2)")
     gen.add_argument("--shard-size", type=int, default=None, help="demo attempts per shard (default 2)")
-    gen.add_argument("--max-attempts-factor", type=float, default=None,
-                     help="give up after num-demos x this many attempts (default 3)")
+    gen.add_argument(
+        "--max-attempts-factor",
+        type=float,
+        default=None,
+        help="give up after num-demos x this many attempts (default 3)",
+    )
     gen.add_argument("--name", default=None, help="an optional label recorded in the manifest")
     gen.add_argument("--home", default=None, help=home_help)
     gen.add_argument("--quiet", action="store_true", help="no progress bar")
     gen.set_defaults(func=_cmd_generate)
 
-    srv = sub.add_parser("serve", help="the job service and dashboard (FastAPI on uvicorn, embedded Ray or $RAY_ADDRESS)")
+    srv = sub.add_parser(
+        "serve", help="the job service and dashboard (FastAPI on uvicorn, embedded Ray or $RAY_ADDRESS)"
+    )
     srv.add_argument("--host", default="127.0.0.1", help="bind address; anything but loopback needs $FACTORY_API_TOKEN")
     srv.add_argument("--port", type=int, default=8000)
     srv.add_argument("--home", default=None, help=home_help)
@@ -262,10 +297,12 @@ def build_parser() -> argparse.ArgumentParser:
 
     ds = sub.add_parser("datasets", help="list, show, verify and compare published dataset versions")
     ds_sub = ds.add_subparsers(dest="action", required=True, parser_class=Parser)
-    for name, helptext in (("list", "every published version, one line each"),
-                           ("show", "one version's manifest, statistics and entropy summary"),
-                           ("verify", "check every file of a version against its sha256"),
-                           ("compare", "two or more versions side by side")):
+    for name, helptext in (
+        ("list", "every published version, one line each"),
+        ("show", "one version's manifest, statistics and entropy summary"),
+        ("verify", "check every file of a version against its sha256"),
+        ("compare", "two or more versions side by side"),
+    ):
         a = ds_sub.add_parser(name, help=helptext)
         if name in ("show", "verify"):
             a.add_argument("version", help="v1, v2, ...")

@@ -23,11 +23,13 @@ from schemas.manifest import Manifest, load_manifest, load_views
 TEMPLATES = Jinja2Templates(directory=str(Path(__file__).parent / "templates"))
 VersionParam = Annotated[str, PathParam(pattern=VERSION_PATTERN)]
 VersionQuery = Annotated[str, Query(pattern=VERSION_PATTERN)]
-PLOTS = (("velocity_linear", "Linear velocity-direction entropy per 5 cm cell (white: no data)"),
-         ("velocity_angular", "Angular velocity-direction entropy per 5 cm cell"),
-         ("distance", "Normalised distance to goal against completion; dots are regrasps, bars the regrasp entropy"),
-         ("progress", "Progress per contact segment"),
-         ("examples", "Example demos, top view"))
+PLOTS = (
+    ("velocity_linear", "Linear velocity-direction entropy per 5 cm cell (white: no data)"),
+    ("velocity_angular", "Angular velocity-direction entropy per 5 cm cell"),
+    ("distance", "Normalised distance to goal against completion; dots are regrasps, bars the regrasp entropy"),
+    ("progress", "Progress per contact segment"),
+    ("examples", "Example demos, top view"),
+)
 
 
 @functools.lru_cache(maxsize=1)
@@ -106,17 +108,23 @@ def add_dashboard(app: FastAPI, store: Store) -> None:
         rows = []
         for key, label, spec in ROWS:
             cells = [getattr(s, key) for s in sums]
-            rows.append((label, [(_fmt(v, spec) if spec and v is not None else ("–" if v is None else v)) for v in cells]))
+            rows.append(
+                (label, [(_fmt(v, spec) if spec and v is not None else ("–" if v is None else v)) for v in cells])
+            )
         rows.append(("size", [_size(s.size_bytes) for s in sums]))
         figs = {m.version: dataset_figures(m, load_views(store, m.version)) for m in mans}
-        return TEMPLATES.TemplateResponse(request, "dataset.html", {
-            "versions": versions, "rows": rows, "plots": PLOTS, "figures_json": json.dumps(figs)})
+        return TEMPLATES.TemplateResponse(
+            request,
+            "dataset.html",
+            {"versions": versions, "rows": rows, "plots": PLOTS, "figures_json": json.dumps(figs)},
+        )
 
     @app.get("/", response_class=HTMLResponse, include_in_schema=False)
     def index(request: Request):
         sums = [DatasetSummary.from_manifest(manifest(v)) for v in store.versions()]
-        return TEMPLATES.TemplateResponse(request, "index.html", {
-            "datasets": sums, "fmt": _fmt, "pct": lambda v: _fmt(v, ".0%"), "size": _size})
+        return TEMPLATES.TemplateResponse(
+            request, "index.html", {"datasets": sums, "fmt": _fmt, "pct": lambda v: _fmt(v, ".0%"), "size": _size}
+        )
 
     @app.get("/ui/datasets/{version}", response_class=HTMLResponse, include_in_schema=False)
     def dataset_page(request: Request, version: VersionParam):
@@ -131,11 +139,13 @@ def add_dashboard(app: FastAPI, store: Store) -> None:
         manifest(version)
         p = previews.request(version)
         if p is None:
-            return JSONResponse({"detail": "rendering; try again in a few seconds"}, status_code=202,
-                                headers={"Retry-After": "5"})
+            return JSONResponse(
+                {"detail": "rendering; try again in a few seconds"}, status_code=202, headers={"Retry-After": "5"}
+            )
         return FileResponse(p, media_type="video/mp4")
 
     @app.get("/static/plotly.min.js", include_in_schema=False)
     def plotly():
-        return Response(plotly_js(), media_type="application/javascript",
-                        headers={"Cache-Control": "public, max-age=86400"})
+        return Response(
+            plotly_js(), media_type="application/javascript", headers={"Cache-Control": "public, max-age=86400"}
+        )

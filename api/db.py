@@ -6,6 +6,7 @@ a single writer can never see "database is locked".
 
 from __future__ import annotations
 
+import builtins
 import json
 import sqlite3
 import threading
@@ -42,8 +43,22 @@ CREATE TABLE IF NOT EXISTS events (
 CREATE INDEX IF NOT EXISTS events_job ON events(job_id, id);
 """
 
-COLUMNS = ("id", "spec", "spec_sha256", "state", "created_at", "started_at", "finished_at", "attempted",
-           "accepted", "rejected", "demos_per_minute", "error", "version", "idempotency_key")
+COLUMNS = (
+    "id",
+    "spec",
+    "spec_sha256",
+    "state",
+    "created_at",
+    "started_at",
+    "finished_at",
+    "attempted",
+    "accepted",
+    "rejected",
+    "demos_per_minute",
+    "error",
+    "version",
+    "idempotency_key",
+)
 
 
 class KeyConflict(ApiError):
@@ -63,9 +78,7 @@ class JobDB:
         with self._lock:
             self._con.close()
 
-    def _row(self, row) -> dict | None:
-        if row is None:
-            return None
+    def _row(self, row) -> dict:
         d = dict(zip(COLUMNS, row))
         d["spec"] = json.loads(d["spec"])
         return d
@@ -74,7 +87,9 @@ class JobDB:
         """Create a queued job, or return the existing one for the same Idempotency-Key (created=False)."""
         with self._lock:
             if key is not None:
-                row = self._con.execute(f"SELECT {','.join(COLUMNS)} FROM jobs WHERE idempotency_key=?", (key,)).fetchone()
+                row = self._con.execute(
+                    f"SELECT {','.join(COLUMNS)} FROM jobs WHERE idempotency_key=?", (key,)
+                ).fetchone()
                 if row is not None:
                     job = self._row(row)
                     if job["spec_sha256"] != spec_sha256:
@@ -83,22 +98,33 @@ class JobDB:
             now = time.time()
             self._con.execute("BEGIN IMMEDIATE")
             try:
-                self._con.execute("INSERT INTO jobs (id, spec, spec_sha256, state, created_at, idempotency_key) "
-                                  "VALUES (?,?,?,?,?,?)", (job_id, json.dumps(spec), spec_sha256, JobState.QUEUED.value, now, key))
-                self._con.execute("INSERT INTO events (job_id, created_at, type, data) VALUES (?,?,?,?)",
-                                  (job_id, now, "state", json.dumps({"state": JobState.QUEUED.value})))
+                self._con.execute(
+                    "INSERT INTO jobs (id, spec, spec_sha256, state, created_at, idempotency_key) VALUES (?,?,?,?,?,?)",
+                    (job_id, json.dumps(spec), spec_sha256, JobState.QUEUED.value, now, key),
+                )
+                self._con.execute(
+                    "INSERT INTO events (job_id, created_at, type, data) VALUES (?,?,?,?)",
+                    (job_id, now, "state", json.dumps({"state": JobState.QUEUED.value})),
+                )
                 self._con.execute("COMMIT")
             except BaseException:
                 self._con.execute("ROLLBACK")
                 raise
-        return self.get(job_id), True
+        return self.existing(job_id), True
 
     def get(self, job_id: str) -> dict | None:
         with self._lock:
             row = self._con.execute(f"SELECT {','.join(COLUMNS)} FROM jobs WHERE id=?", (job_id,)).fetchone()
-        return self._row(row)
+        return None if row is None else self._row(row)
 
-    def list(self, limit: int = 100, offset: int = 0, state: str | None = None) -> list[dict]:
+    def existing(self, job_id: str) -> dict:
+        """The row of a job known to exist (jobs are never deleted)."""
+        job = self.get(job_id)
+        if job is None:
+            raise KeyError(job_id)
+        return job
+
+    def list(self, limit: int = 100, offset: int = 0, state: str | None = None) -> builtins.list[dict]:
         q = f"SELECT {','.join(COLUMNS)} FROM jobs"
         args: tuple = ()
         if state:
@@ -109,10 +135,13 @@ class JobDB:
             rows = self._con.execute(q, args + (limit, offset)).fetchall()
         return [self._row(r) for r in rows]
 
-    def in_states(self, states: tuple[str, ...]) -> list[dict]:
+    def in_states(self, states: tuple[str, ...]) -> builtins.list[dict]:
         with self._lock:
-            rows = self._con.execute(f"SELECT {','.join(COLUMNS)} FROM jobs WHERE state IN ({','.join('?' * len(states))}) "
-                                     "ORDER BY created_at, id", states).fetchall()
+            rows = self._con.execute(
+                f"SELECT {','.join(COLUMNS)} FROM jobs WHERE state IN ({','.join('?' * len(states))}) "
+                "ORDER BY created_at, id",
+                states,
+            ).fetchall()
         return [self._row(r) for r in rows]
 
     def update(self, job_id: str, event: str | None = None, expect: tuple[str, ...] | None = None, **fields) -> bool:
@@ -128,8 +157,10 @@ class JobDB:
             try:
                 changed = self._con.execute(q, args).rowcount > 0
                 if changed and event:
-                    self._con.execute("INSERT INTO events (job_id, created_at, type, data) VALUES (?,?,?,?)",
-                                      (job_id, time.time(), event, json.dumps(fields)))
+                    self._con.execute(
+                        "INSERT INTO events (job_id, created_at, type, data) VALUES (?,?,?,?)",
+                        (job_id, time.time(), event, json.dumps(fields)),
+                    )
                 self._con.execute("COMMIT")
             except BaseException:
                 self._con.execute("ROLLBACK")
@@ -138,11 +169,15 @@ class JobDB:
 
     def add_event(self, job_id: str, type_: str, data: dict) -> None:
         with self._lock:
-            self._con.execute("INSERT INTO events (job_id, created_at, type, data) VALUES (?,?,?,?)",
-                              (job_id, time.time(), type_, json.dumps(data)))
+            self._con.execute(
+                "INSERT INTO events (job_id, created_at, type, data) VALUES (?,?,?,?)",
+                (job_id, time.time(), type_, json.dumps(data)),
+            )
 
-    def events(self, job_id: str, after: int = 0, limit: int = 1000) -> list[dict]:
+    def events(self, job_id: str, after: int = 0, limit: int = 1000) -> builtins.list[dict]:
         with self._lock:
-            rows = self._con.execute("SELECT id, created_at, type, data FROM events WHERE job_id=? AND id>? "
-                                     "ORDER BY id LIMIT ?", (job_id, after, limit)).fetchall()
+            rows = self._con.execute(
+                "SELECT id, created_at, type, data FROM events WHERE job_id=? AND id>? ORDER BY id LIMIT ?",
+                (job_id, after, limit),
+            ).fetchall()
         return [{"id": r[0], "created_at": r[1], "type": r[2], "data": json.loads(r[3])} for r in rows]

@@ -38,8 +38,12 @@ def start_service(home: Path, port: int) -> str:
         return url
     home.mkdir(parents=True, exist_ok=True)
     log = open(home / "service.log", "ab")
-    proc = subprocess.Popen([sys.executable, "-m", "api.cli", "serve", "--port", str(port), "--home", str(home)],
-                            stdout=log, stderr=log, start_new_session=True)
+    proc = subprocess.Popen(
+        [sys.executable, "-m", "api.cli", "serve", "--port", str(port), "--home", str(home)],
+        stdout=log,
+        stderr=log,
+        start_new_session=True,
+    )
     (home / "service.pid").write_text(str(proc.pid))
     deadline = time.monotonic() + 120
     while time.monotonic() < deadline:
@@ -80,10 +84,17 @@ def main() -> int:
         stop_service(home)
         return 0
     url = start_service(home, args.port)
-    spec = {"task": "iiwa_bimanual", "planner": args.planner, "num_demos": args.num_demos, "seed": args.seed,
-            "workers": 2, "name": "make-demo"}
-    req = urllib.request.Request(url + "/jobs", data=json.dumps(spec).encode(), method="POST",
-                                 headers={"content-type": "application/json"})
+    spec = {
+        "task": "iiwa_bimanual",
+        "planner": args.planner,
+        "num_demos": args.num_demos,
+        "seed": args.seed,
+        "workers": 2,
+        "name": "make-demo",
+    }
+    req = urllib.request.Request(
+        url + "/jobs", data=json.dumps(spec).encode(), method="POST", headers={"content-type": "application/json"}
+    )
     try:
         with urllib.request.urlopen(req, timeout=30) as r:
             job = json.loads(r.read())
@@ -100,8 +111,11 @@ def main() -> int:
             ev = json.loads(line[6:])
             d = ev["data"]
             if ev["type"] == "progress":
-                print(f"  {d['accepted']}/{args.num_demos} accepted, {d['attempted']} done, {d['rejected']} rejected, "
-                      f"{d['demos_per_minute']:.1f} demos/min", flush=True)
+                print(
+                    f"  {d['accepted']}/{args.num_demos} accepted, {d['attempted']} done, {d['rejected']} rejected, "
+                    f"{d['demos_per_minute']:.1f} demos/min",
+                    flush=True,
+                )
             elif "state" in d:
                 print(f"  state {d['state']}", flush=True)
     job = _get(url + location)

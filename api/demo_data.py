@@ -24,9 +24,20 @@ def demo_trajectories(store: Store, version: str, demo: int, manifest: Manifest)
     cend = (g["meta/episode_contact_end"][:][idx] - a).tolist()
 
     def traj(group: str) -> Trajectory:
-        return Trajectory(**{k: np.round(g[f"{group}/{k}"][a:b].astype(float), 6).tolist()
-                             for k in ("object_pose", "robot_q", "action")},
-                          episode_ends=ends, episode_contact_end=cend)
+        return Trajectory(
+            **{
+                k: np.round(g[f"{group}/{k}"][a:b].astype(float), 6).tolist()
+                for k in ("object_pose", "robot_q", "action")
+            },
+            episode_ends=ends,
+            episode_contact_end=cend,
+        )
 
-    return DemoTrajectories(version=version, demo=demo, seed=int(g["meta/demo_seed"][demo]),
-                            dt=manifest.dt, executed=traj("data"), planned=traj("plan"))
+    return DemoTrajectories(
+        version=version,
+        demo=demo,
+        seed=int(g["meta/demo_seed"][demo]),
+        dt=manifest.dt,
+        executed=traj("data"),
+        planned=traj("plan"),
+    )

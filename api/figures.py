@@ -10,8 +10,12 @@ MAX_CURVE_DEMOS = 60  # distance curves drawn per dataset (views.json keeps up t
 
 
 def _layout(title: str, **kw) -> dict:
-    return {"title": {"text": title, "font": {"size": 14}}, "margin": {"l": 50, "r": 20, "t": 40, "b": 45},
-            "height": 340, **kw}
+    return {
+        "title": {"text": title, "font": {"size": 14}},
+        "margin": {"l": 50, "r": 20, "t": 40, "b": 45},
+        "height": 340,
+        **kw,
+    }
 
 
 def entropy_heatmap(report: GridEntropy, title: str) -> dict:
@@ -22,12 +26,24 @@ def entropy_heatmap(report: GridEntropy, title: str) -> dict:
     c = report.cell_size
     z = [[grid[i][j] for i in range(nx)] for j in range(ny)]  # rows = y, as Plotly draws them
     return {
-        "data": [{"type": "heatmap", "z": z, "x": [round(ox + (i + 0.5) * c, 4) for i in range(nx)],
-                  "y": [round(oy + (j + 0.5) * c, 4) for j in range(ny)], "zmin": 0, "zmax": 1,
-                  "colorscale": "Viridis", "colorbar": {"title": {"text": "H"}}, "hoverongaps": False}],
-        "layout": _layout(f"{title} (mean {report.mean:.3f})" if report.mean is not None else title,
-                          xaxis={"title": {"text": "x (m)"}, "constrain": "domain"},
-                          yaxis={"title": {"text": "y (m)"}, "scaleanchor": "x"}),
+        "data": [
+            {
+                "type": "heatmap",
+                "z": z,
+                "x": [round(ox + (i + 0.5) * c, 4) for i in range(nx)],
+                "y": [round(oy + (j + 0.5) * c, 4) for j in range(ny)],
+                "zmin": 0,
+                "zmax": 1,
+                "colorscale": "Viridis",
+                "colorbar": {"title": {"text": "H"}},
+                "hoverongaps": False,
+            }
+        ],
+        "layout": _layout(
+            f"{title} (mean {report.mean:.3f})" if report.mean is not None else title,
+            xaxis={"title": {"text": "x (m)"}, "constrain": "domain"},
+            yaxis={"title": {"text": "y (m)"}, "scaleanchor": "x"},
+        ),
     }
 
 
@@ -36,22 +52,53 @@ def distance_curves(manifest: Manifest, views: DatasetViews) -> dict:
     data = []
     reg = manifest.entropy.regrasp
     n = len(reg.entropy)
-    data.append({"type": "bar", "x": [(i + 0.5) / n for i in range(n)], "y": reg.entropy, "width": 1.0 / n,
-                 "marker": {"color": "rgba(128,128,128,0.35)"}, "name": "regrasp entropy", "yaxis": "y2",
-                 "hovertemplate": "interval %{x:.2f}: H=%{y:.2f}<extra></extra>"})
+    data.append(
+        {
+            "type": "bar",
+            "x": [(i + 0.5) / n for i in range(n)],
+            "y": reg.entropy,
+            "width": 1.0 / n,
+            "marker": {"color": "rgba(128,128,128,0.35)"},
+            "name": "regrasp entropy",
+            "yaxis": "y2",
+            "hovertemplate": "interval %{x:.2f}: H=%{y:.2f}<extra></extra>",
+        }
+    )
     for d in views.curves[:MAX_CURVE_DEMOS]:
-        data.append({"type": "scatter", "mode": "lines", "x": d.completion, "y": d.distance, "line": {"width": 1},
-                     "name": f"demo {d.attempt}", "showlegend": False, "opacity": 0.7})
+        data.append(
+            {
+                "type": "scatter",
+                "mode": "lines",
+                "x": d.completion,
+                "y": d.distance,
+                "line": {"width": 1},
+                "name": f"demo {d.attempt}",
+                "showlegend": False,
+                "opacity": 0.7,
+            }
+        )
         if d.regrasps:
-            data.append({"type": "scatter", "mode": "markers", "x": d.regrasps,
-                         "y": list(np.interp(d.regrasps, d.completion, d.distance)), "marker": {"size": 4},
-                         "showlegend": False, "hoverinfo": "skip"})
-    return {"data": data, "layout": _layout(
-        f"distance to goal (regrasp entropy mean {reg.mean:.3f})",
-        xaxis={"title": {"text": "completion"}, "range": [0, 1]},
-        yaxis={"title": {"text": "D / D(start)"}, "rangemode": "tozero"},
-        yaxis2={"overlaying": "y", "side": "right", "range": [0, 1], "title": {"text": "regrasp H"}},
-        showlegend=False)}
+            data.append(
+                {
+                    "type": "scatter",
+                    "mode": "markers",
+                    "x": d.regrasps,
+                    "y": list(np.interp(d.regrasps, d.completion, d.distance)),
+                    "marker": {"size": 4},
+                    "showlegend": False,
+                    "hoverinfo": "skip",
+                }
+            )
+    return {
+        "data": data,
+        "layout": _layout(
+            f"distance to goal (regrasp entropy mean {reg.mean:.3f})",
+            xaxis={"title": {"text": "completion"}, "range": [0, 1]},
+            yaxis={"title": {"text": "D / D(start)"}, "rangemode": "tozero"},
+            yaxis2={"overlaying": "y", "side": "right", "range": [0, 1], "title": {"text": "regrasp H"}},
+            showlegend=False,
+        ),
+    }
 
 
 def progress_histogram(manifest: Manifest) -> dict:
@@ -62,10 +109,12 @@ def progress_histogram(manifest: Manifest) -> dict:
     title = "progress per contact segment"
     if p.entropy is not None and p.negative_fraction is not None:
         title += f" (H {p.entropy:.3f}, {p.negative_fraction:.1%} negative)"
-    return {"data": [{"type": "bar", "x": centers, "y": p.counts, "width": e[1] - e[0],
-                      "marker": {"color": colors}}],
-            "layout": _layout(title, xaxis={"title": {"text": "D(start) − D(end)"}},
-                              yaxis={"title": {"text": "segments"}}, bargap=0)}
+    return {
+        "data": [{"type": "bar", "x": centers, "y": p.counts, "width": e[1] - e[0], "marker": {"color": colors}}],
+        "layout": _layout(
+            title, xaxis={"title": {"text": "D(start) − D(end)"}}, yaxis={"title": {"text": "segments"}}, bargap=0
+        ),
+    }
 
 
 def example_paths(manifest: Manifest, views: DatasetViews) -> dict:
@@ -76,17 +125,47 @@ def example_paths(manifest: Manifest, views: DatasetViews) -> dict:
         col = palette[k % len(palette)]
         for key, path, dash in (("executed", ex.executed, "solid"), ("planned", ex.planned, "dash")):
             pts = np.asarray(path)
-            data.append({"type": "scatter", "mode": "lines", "x": pts[:, 0].tolist(), "y": pts[:, 1].tolist(),
-                         "line": {"color": col, "dash": dash, "width": 1.5}, "name": f"demo {ex.demo} {key}"})
-        data.append({"type": "scatter", "mode": "markers", "x": [ex.executed[0][0]], "y": [ex.executed[0][1]],
-                     "marker": {"color": col, "size": 8, "symbol": "circle-open"}, "showlegend": False})
+            data.append(
+                {
+                    "type": "scatter",
+                    "mode": "lines",
+                    "x": pts[:, 0].tolist(),
+                    "y": pts[:, 1].tolist(),
+                    "line": {"color": col, "dash": dash, "width": 1.5},
+                    "name": f"demo {ex.demo} {key}",
+                }
+            )
+        data.append(
+            {
+                "type": "scatter",
+                "mode": "markers",
+                "x": [ex.executed[0][0]],
+                "y": [ex.executed[0][1]],
+                "marker": {"color": col, "size": 8, "symbol": "circle-open"},
+                "showlegend": False,
+            }
+        )
     g = manifest.goal
     if g:
-        data.append({"type": "scatter", "mode": "markers", "x": [g[0]], "y": [g[1]], "name": "goal",
-                     "marker": {"symbol": "star", "size": 14, "color": "black"}})
-    return {"data": data, "layout": _layout("example demos, top view (solid executed, dashed planned)",
-                                            xaxis={"title": {"text": "x (m)"}},
-                                            yaxis={"title": {"text": "y (m)"}, "scaleanchor": "x"}, height=380)}
+        data.append(
+            {
+                "type": "scatter",
+                "mode": "markers",
+                "x": [g[0]],
+                "y": [g[1]],
+                "name": "goal",
+                "marker": {"symbol": "star", "size": 14, "color": "black"},
+            }
+        )
+    return {
+        "data": data,
+        "layout": _layout(
+            "example demos, top view (solid executed, dashed planned)",
+            xaxis={"title": {"text": "x (m)"}},
+            yaxis={"title": {"text": "y (m)"}, "scaleanchor": "x"},
+            height=380,
+        ),
+    }
 
 
 def dataset_figures(manifest: Manifest, views: DatasetViews) -> dict[str, dict]:

@@ -66,14 +66,16 @@ class JobManager:
         if token is not None:
             token.set()
         # A queued job is cancelled at once; a running one when its thread sees the token.
-        self.db.update(job_id, event="state", expect=(JobState.QUEUED,), state=JobState.CANCELLED, finished_at=time.time())
-        return self.db.get(job_id)
+        self.db.update(
+            job_id, event="state", expect=(JobState.QUEUED,), state=JobState.CANCELLED, finished_at=time.time()
+        )
+        return self.db.existing(job_id)
 
     def wait(self, job_id: str, timeout: float) -> dict:
         th = self._threads.get(job_id)
         if th is not None:
             th.join(timeout)
-        return self.db.get(job_id)
+        return self.db.existing(job_id)
 
     # --- the job thread ----------------------------------------------------------------------
     def _start(self, job_id: str, spec: JobSpec) -> None:
@@ -93,13 +95,24 @@ class JobManager:
                     return
             if token.is_set() or self._stopping:
                 return
-            if not self.db.update(job_id, event="state", expect=(JobState.QUEUED, JobState.RUNNING), state=JobState.RUNNING,
-                                  started_at=time.time()):
+            if not self.db.update(
+                job_id,
+                event="state",
+                expect=(JobState.QUEUED, JobState.RUNNING),
+                state=JobState.RUNNING,
+                started_at=time.time(),
+            ):
                 return  # cancelled while queued
 
             def progress(p):
-                self.db.update(job_id, event="progress", attempted=p.attempted, accepted=p.accepted,
-                               rejected=p.rejected, demos_per_minute=round(p.demos_per_minute, 3))
+                self.db.update(
+                    job_id,
+                    event="progress",
+                    attempted=p.attempted,
+                    accepted=p.accepted,
+                    rejected=p.rejected,
+                    demos_per_minute=round(p.demos_per_minute, 3),
+                )
 
             try:
                 res = run_job(spec, self.store.home, job_id=job_id, on_progress=progress, cancel=token, clean=False)
@@ -110,14 +123,26 @@ class JobManager:
                 self.db.update(job_id, event="state", state=JobState.FAILED, error=str(e), finished_at=time.time())
             except Exception as e:  # anything else: the job fails with the reason, the service stays up
                 log.exception("job %s failed", job_id)
-                self.db.update(job_id, event="state", state=JobState.FAILED, error=f"{type(e).__name__}: {e}",
-                               finished_at=time.time())
+                self.db.update(
+                    job_id,
+                    event="state",
+                    state=JobState.FAILED,
+                    error=f"{type(e).__name__}: {e}",
+                    finished_at=time.time(),
+                )
             else:
                 p = res.progress
-                self.db.update(job_id, event="state", state=JobState.SUCCEEDED, version=res.version,
-                               attempted=p.attempted, accepted=p.accepted,
-                               rejected=p.rejected, demos_per_minute=res.manifest.generation.demos_per_minute or 0.0,
-                               finished_at=time.time())
+                self.db.update(
+                    job_id,
+                    event="state",
+                    state=JobState.SUCCEEDED,
+                    version=res.version,
+                    attempted=p.attempted,
+                    accepted=p.accepted,
+                    rejected=p.rejected,
+                    demos_per_minute=res.manifest.generation.demos_per_minute or 0.0,
+                    finished_at=time.time(),
+                )
         finally:
             if acquired:
                 self._slots.release()

@@ -14,10 +14,16 @@ def _fmt(v, spec=".3f") -> str:
 
 
 ROWS = (  # (key, label, format)
-    ("task", "task", None), ("planner", "planner", None), ("execution", "execution", None), ("seed", "seed", None),
-    ("demos", "demos published", None), ("attempted", "demos attempted", None),
-    ("episodes", "episodes (chunks)", None), ("steps", "steps", None),
-    ("plan_success", "plans reaching the goal", ".1%"), ("accepted", "demos accepted", ".1%"),
+    ("task", "task", None),
+    ("planner", "planner", None),
+    ("execution", "execution", None),
+    ("seed", "seed", None),
+    ("demos", "demos published", None),
+    ("attempted", "demos attempted", None),
+    ("episodes", "episodes (chunks)", None),
+    ("steps", "steps", None),
+    ("plan_success", "plans reaching the goal", ".1%"),
+    ("accepted", "demos accepted", ".1%"),
     ("execution_success", "executions meeting the goal", ".1%"),
     ("velocity_linear_entropy", "velocity entropy, linear (mean over cells)", ".3f"),
     ("velocity_angular_entropy", "velocity entropy, angular (mean over cells)", ".3f"),
@@ -43,8 +49,10 @@ def format_table(summaries: list[DatasetSummary]) -> str:
 
 def format_list(summaries: list[DatasetSummary]) -> str:
     """One line per version."""
-    head = (f"{'version':8} {'task':14} {'planner':7} {'demos':>6} {'steps':>8} {'plan':>6} {'exec':>6} "
-            f"{'H_lin':>6} {'H_ang':>6} {'H_prog':>6} {'neg':>6} {'H_regr':>6}  created")
+    head = (
+        f"{'version':8} {'task':14} {'planner':7} {'demos':>6} {'steps':>8} {'plan':>6} {'exec':>6} "
+        f"{'H_lin':>6} {'H_ang':>6} {'H_prog':>6} {'neg':>6} {'H_regr':>6}  created"
+    )
     lines = [head]
     for s in summaries:
         lines.append(
@@ -52,5 +60,6 @@ def format_list(summaries: list[DatasetSummary]) -> str:
             f"{_fmt(s.plan_success, '.0%'):>6} {_fmt(s.execution_success, '.0%'):>6} "
             f"{_fmt(s.velocity_linear_entropy):>6} {_fmt(s.velocity_angular_entropy):>6} "
             f"{_fmt(s.progress_entropy):>6} {_fmt(s.progress_negative_fraction, '.0%'):>6} "
-            f"{_fmt(s.regrasp_entropy):>6}  {s.created_at}")
+            f"{_fmt(s.regrasp_entropy):>6}  {s.created_at}"
+        )
     return "\n".join(lines)

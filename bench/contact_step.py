@@ -96,10 +96,14 @@ def main() -> dict:
     }
     print(f"IiwaBimanual in contact: {len(states)} states, median {figures['contacts_median']} pairs within tolerance")
     print(f"  exact step (ProxSuite QP)          {figures['exact_step_ms']:.3f} ms median")
-    print(f"  smoothed step with B and c         {figures['smoothed_step_ms']:.3f} ms median "
-          f"({figures['newton_iterations_median']} Newton iterations)")
+    print(
+        f"  smoothed step with B and c         {figures['smoothed_step_ms']:.3f} ms median "
+        f"({figures['newton_iterations_median']} Newton iterations)"
+    )
     print(f"  contact detection + Jacobians      {figures['detect_ms']:.3f} ms median")
-    print(f"  MuJoCo pushing, Python loop        {figures['mujoco_steps_per_s']} steps/s at dt = {world.model.opt.timestep} s")
+    print(
+        f"  MuJoCo pushing, Python loop        {figures['mujoco_steps_per_s']} steps/s at dt = {world.model.opt.timestep} s"
+    )
     print(json.dumps(figures))
     return figures
 

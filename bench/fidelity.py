@@ -97,7 +97,10 @@ def main(argv=None) -> int:
     p.add_argument("--rotational-damping", type=float, default=None, help="override the object's rotational damping")
     p.add_argument("--execution", choices=("open-loop", "closed-loop"), default="open-loop")
     a = p.parse_args(argv)
-    jobs = [(s, a.table_friction, a.v_contact, a.execution, a.object_damping, a.impratio, a.solref, a.rotational_damping) for s in range(a.first_seed, a.first_seed + a.seeds)]
+    jobs = [
+        (s, a.table_friction, a.v_contact, a.execution, a.object_damping, a.impratio, a.solref, a.rotational_damping)
+        for s in range(a.first_seed, a.first_seed + a.seeds)
+    ]
     with ProcessPoolExecutor(a.workers) as ex:
         rows = [r for rs in ex.map(_one, jobs) for r in rs]
 
@@ -105,9 +108,19 @@ def main(argv=None) -> int:
         vals = [r[key] for r in rows if key in r and r[key] is not None and (not long_only or r["steps"] >= 15)]
         return float(np.median(vals)) if vals else None
 
-    out = {"seeds": a.seeds, "first_seed": a.first_seed, "execution": a.execution,
-           "table_friction": a.table_friction, "v_contact": a.v_contact, "object_damping": a.object_damping, "impratio": a.impratio, "solref": a.solref, "rotational_damping": a.rotational_damping,
-           "segments": len(rows), "median_segment_steps": med("steps")}
+    out = {
+        "seeds": a.seeds,
+        "first_seed": a.first_seed,
+        "execution": a.execution,
+        "table_friction": a.table_friction,
+        "v_contact": a.v_contact,
+        "object_damping": a.object_damping,
+        "impratio": a.impratio,
+        "solref": a.solref,
+        "rotational_damping": a.rotational_damping,
+        "segments": len(rows),
+        "median_segment_steps": med("steps"),
+    }
     for key in ["step1", "step15", "segment"]:
         out[f"{key}_pos_err_median"] = med(f"{key}_pos_err")
         out[f"{key}_yaw_err_median"] = med(f"{key}_yaw_err")

@@ -21,11 +21,12 @@ sys.path.insert(0, str(Path(__file__).resolve().parent.parent))
 
 from factory.store import Store  # noqa: E402
 from schemas.job import JobSpec  # noqa: E402
+from schemas.manifest import Manifest  # noqa: E402
 from workers.job import run_job  # noqa: E402
 from workers.ray_runtime import ensure_ray  # noqa: E402
 
 
-def timed_job(spec: JobSpec, home: Path) -> tuple[float, dict, Store]:
+def timed_job(spec: JobSpec, home: Path) -> tuple[float, Manifest, Store]:
     store = Store(home)
     t = time.perf_counter()
     res = run_job(spec, home)
@@ -53,8 +54,11 @@ def main() -> int:
         files[workers] = man.files
         out[f"demos_per_minute_{workers}_worker" + ("s" if workers > 1 else "")] = round(dpm, 2)
         out[f"wall_s_{workers}"] = round(wall, 1)
-        print(f"{workers} worker(s): {man.num_demos} demos ({man.num_demos_attempted} attempted) in "
-              f"{wall:.1f} s = {dpm:.1f} demos/min", flush=True)
+        print(
+            f"{workers} worker(s): {man.num_demos} demos ({man.num_demos_attempted} attempted) in "
+            f"{wall:.1f} s = {dpm:.1f} demos/min",
+            flush=True,
+        )
     out["speedup"] = round(out["demos_per_minute_2_workers"] / out["demos_per_minute_1_worker"], 3)
     out["identical"] = files[1] == files[2]
     print(f"speed-up 2 workers over 1: {out['speedup']:.2f}x; published data identical: {out['identical']}")
@@ -64,8 +68,10 @@ def main() -> int:
         out["full_demos"] = args.full_demos
         out["full_wall_s"] = round(wall, 1)
         out["full_attempted"] = man.num_demos_attempted
-        print(f"{args.full_demos} {args.planner} demos with 2 workers: {wall:.1f} s "
-              f"({wall / 60:.1f} min, {man.num_demos_attempted} attempted), published as {man.version}")
+        print(
+            f"{args.full_demos} {args.planner} demos with 2 workers: {wall:.1f} s "
+            f"({wall / 60:.1f} min, {man.num_demos_attempted} attempted), published as {man.version}"
+        )
     print(f"(data left in {root})")
     print(json.dumps(out))
     return 0

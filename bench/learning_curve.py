@@ -37,11 +37,24 @@ def evaluate_run(run: Path, episodes: int, seed: int, time_limit: float) -> list
         if key not in cache:
             policy = load_policy(ck)
             m = evaluate(policy, episodes, seed, EvalConfig(time_limit)).metrics()
-            cache[key] = {"checkpoint": ck.name, "step": int(ck.stem.split("-")[1]),
-                          "samples": int(ck.stem.split("-")[1]) * policy.cfg.batch_size,
-                          "planner": policy.meta.get("planner"), "dataset_version": policy.meta.get("dataset_version"),
-                          **{k: m[k] for k in ("episodes", "success_rate", "orientation_error_mean",
-                                               "position_error_mean", "timeouts", "yaw_sign_changes_mean")}}
+            cache[key] = {
+                "checkpoint": ck.name,
+                "step": int(ck.stem.split("-")[1]),
+                "samples": int(ck.stem.split("-")[1]) * policy.cfg.batch_size,
+                "planner": policy.meta.get("planner"),
+                "dataset_version": policy.meta.get("dataset_version"),
+                **{
+                    k: m[k]
+                    for k in (
+                        "episodes",
+                        "success_rate",
+                        "orientation_error_mean",
+                        "position_error_mean",
+                        "timeouts",
+                        "yaw_sign_changes_mean",
+                    )
+                },
+            }
             atomic_write_json(cache_path, cache, sort_keys=False)
         out.append(cache[key])
     return sorted(out, key=lambda r: r["step"])

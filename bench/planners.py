@@ -33,15 +33,27 @@ def _one(args):
 
     task = get_task("iiwa_bimanual")
     t0 = time.perf_counter()
-    d = make_demo(task, planner, seed, planner_cfg=RRTConfig(max_nodes=rrt_nodes) if planner == "rrt" else None,
-                  rollout_cfg=RolloutConfig(execution=execution))
+    d = make_demo(
+        task,
+        planner,
+        seed,
+        planner_cfg=RRTConfig(max_nodes=rrt_nodes) if planner == "rrt" else None,
+        rollout_cfg=RolloutConfig(execution=execution),
+    )
     wall = time.perf_counter() - t0
     s = d.summary(task)
     # Progress per contact segment with the paper's weighted distance D (planned states).
-    prog = [task.progress_distance(seg.q[0][:3]) - task.progress_distance(seg.q[-1][:3])
-            for seg in d.plan.segments if seg.kind == CONTACT]
-    s.update(wall_seconds=wall, segment_progress=prog, segment_ends=d.plan.info.get("segment_ends", []),
-             demo_seconds=sum(len(e) for e in d.rollout.episodes) * task.data_dt)
+    prog = [
+        task.progress_distance(seg.q[0][:3]) - task.progress_distance(seg.q[-1][:3])
+        for seg in d.plan.segments
+        if seg.kind == CONTACT
+    ]
+    s.update(
+        wall_seconds=wall,
+        segment_progress=prog,
+        segment_ends=d.plan.info.get("segment_ends", []),
+        demo_seconds=sum(len(e) for e in d.rollout.episodes) * task.data_dt,
+    )
     return s
 
 
@@ -60,9 +72,12 @@ def main(argv=None) -> int:
         with ProcessPoolExecutor(a.workers) as ex:
             rows = list(ex.map(_one, jobs))
         for r in rows:
-            print(f"{planner} seed {r['seed']:3d}: plan {r['plan_success']!s:5} exec success {r['success']!s:5} "
-                  f"accepted {r['accepted']!s:5} pos {r['position_error']:.3f} m ori {r['orientation_error']:.3f} rad "
-                  f"segments {r['num_segments']:2d} wall {r['wall_seconds']:.1f} s {r['reject_reason']}", flush=True)
+            print(
+                f"{planner} seed {r['seed']:3d}: plan {r['plan_success']!s:5} exec success {r['success']!s:5} "
+                f"accepted {r['accepted']!s:5} pos {r['position_error']:.3f} m ori {r['orientation_error']:.3f} rad "
+                f"segments {r['num_segments']:2d} wall {r['wall_seconds']:.1f} s {r['reject_reason']}",
+                flush=True,
+            )
         prog = np.concatenate([r["segment_progress"] for r in rows if r["segment_progress"]] or [np.zeros(0)])
         ends = Counter(e for r in rows for e in r["segment_ends"])
         out[planner] = {

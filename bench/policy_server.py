@@ -38,13 +38,33 @@ def synthetic_checkpoint(path: Path) -> Path:
     torch.manual_seed(0)
     model = build_model(cfg, 9, 6)
     lo = np.r_[0.2, -0.6, -1.0, [-2.0] * 6].astype(np.float32)
-    norm = Normalizer({"state": lo, "action": lo[3:], "goal": lo[:3], "delta": np.full((60, 6), -1.0, np.float32)},
-                      {"state": -lo + 1.3 * (np.arange(9) < 1), "action": -lo[3:], "goal": -lo[:3] + np.r_[1.3, 0, 0],
-                       "delta": np.full((60, 6), 1.0, np.float32)})
-    torch.save({"format": CHECKPOINT_FORMAT, "config": cfg.to_dict(), "normalizer": norm.to_dict(),
-                "meta": {"task": "iiwa_bimanual", "planner": "none", "dt": 0.1, "dataset_version": "synthetic",
-                         "manifest_sha256": "-", "seed": 0, "code_version": {"git_commit": "bench"}},
-                "ema": model.state_dict()}, path)
+    norm = Normalizer(
+        {"state": lo, "action": lo[3:], "goal": lo[:3], "delta": np.full((60, 6), -1.0, np.float32)},
+        {
+            "state": -lo + 1.3 * (np.arange(9) < 1),
+            "action": -lo[3:],
+            "goal": -lo[:3] + np.r_[1.3, 0, 0],
+            "delta": np.full((60, 6), 1.0, np.float32),
+        },
+    )
+    torch.save(
+        {
+            "format": CHECKPOINT_FORMAT,
+            "config": cfg.to_dict(),
+            "normalizer": norm.to_dict(),
+            "meta": {
+                "task": "iiwa_bimanual",
+                "planner": "none",
+                "dt": 0.1,
+                "dataset_version": "synthetic",
+                "manifest_sha256": "-",
+                "seed": 0,
+                "code_version": {"git_commit": "bench"},
+            },
+            "ema": model.state_dict(),
+        },
+        path,
+    )
     return path
 
 
@@ -66,8 +86,20 @@ def main() -> int:
     with socket.socket() as s:
         s.bind(("127.0.0.1", 0))
         port = s.getsockname()[1]
-    proc = subprocess.Popen([sys.executable, "-m", "deploy.cli", "--checkpoint", str(ck), "--port", str(port),
-                             "--threads", str(args.threads)], env={**os.environ, "OMP_NUM_THREADS": str(args.threads)})
+    proc = subprocess.Popen(
+        [
+            sys.executable,
+            "-m",
+            "deploy.cli",
+            "--checkpoint",
+            str(ck),
+            "--port",
+            str(port),
+            "--threads",
+            str(args.threads),
+        ],
+        env={**os.environ, "OMP_NUM_THREADS": str(args.threads)},
+    )
     url = f"http://127.0.0.1:{port}"
     try:
         for _ in range(240):
@@ -98,7 +130,8 @@ def main() -> int:
         ws_rt, ws_inf = loop("ws")
         inference = float(np.median(ws_inf))  # what the server spent in the model for the WebSocket requests
 
-        counts, errors, lat = [0] * args.clients, [0] * args.clients, [[] for _ in range(args.clients)]
+        counts, errors = [0] * args.clients, [0] * args.clients
+        lat: list[list[float]] = [[] for _ in range(args.clients)]
         stop = time.perf_counter() + args.duration
 
         def client(k):
@@ -124,25 +157,37 @@ def main() -> int:
             th.join()
         wall = time.perf_counter() - t0
         all_lat = [x for xs in lat for x in xs]
-        out = {"checkpoint": str(args.checkpoint or "synthetic cpu preset"), "server_threads": args.threads,
-               "inference_ms": round(inference, 2),
-               "rest_p50_ms": round(pct(rest_rt, 50), 2), "rest_p99_ms": round(pct(rest_rt, 99), 2),
-               "ws_p50_ms": round(pct(ws_rt, 50), 2), "ws_p99_ms": round(pct(ws_rt, 99), 2),
-               "ws_overhead_p50_ms": round(pct(ws_rt, 50) - inference, 2),
-               "rest_overhead_p50_ms": round(pct(rest_rt, 50) - float(np.median(rest_inf)), 2),
-               "concurrent_clients": args.clients, "concurrent_chunks_per_s": round(sum(counts) / wall, 2),
-               "concurrent_p50_ms": round(pct(all_lat, 50), 1), "concurrent_p99_ms": round(pct(all_lat, 99), 1),
-               "requests": sum(counts) + 2 * args.requests, "errors": int(sum(errors))}
+        out = {
+            "checkpoint": str(args.checkpoint or "synthetic cpu preset"),
+            "server_threads": args.threads,
+            "inference_ms": round(inference, 2),
+            "rest_p50_ms": round(pct(rest_rt, 50), 2),
+            "rest_p99_ms": round(pct(rest_rt, 99), 2),
+            "ws_p50_ms": round(pct(ws_rt, 50), 2),
+            "ws_p99_ms": round(pct(ws_rt, 99), 2),
+            "ws_overhead_p50_ms": round(pct(ws_rt, 50) - inference, 2),
+            "rest_overhead_p50_ms": round(pct(rest_rt, 50) - float(np.median(rest_inf)), 2),
+            "concurrent_clients": args.clients,
+            "concurrent_chunks_per_s": round(sum(counts) / wall, 2),
+            "concurrent_p50_ms": round(pct(all_lat, 50), 1),
+            "concurrent_p99_ms": round(pct(all_lat, 99), 1),
+            "requests": sum(counts) + 2 * args.requests,
+            "errors": int(sum(errors)),
+        }
     finally:
         proc.terminate()
         proc.wait(30)
         tmp.cleanup()
     print(f"bare inference (server-side, batch 1): {out['inference_ms']} ms")
     print(f"REST round trip: p50 {out['rest_p50_ms']} ms, p99 {out['rest_p99_ms']} ms")
-    print(f"WebSocket round trip: p50 {out['ws_p50_ms']} ms, p99 {out['ws_p99_ms']} ms "
-          f"({out['ws_overhead_p50_ms']} ms over inference; target <= 10)")
-    print(f"{args.clients} clients for {args.duration:.0f} s: {out['concurrent_chunks_per_s']} chunks/s, "
-          f"p50 {out['concurrent_p50_ms']} ms, {out['errors']} errors")
+    print(
+        f"WebSocket round trip: p50 {out['ws_p50_ms']} ms, p99 {out['ws_p99_ms']} ms "
+        f"({out['ws_overhead_p50_ms']} ms over inference; target <= 10)"
+    )
+    print(
+        f"{args.clients} clients for {args.duration:.0f} s: {out['concurrent_chunks_per_s']} chunks/s, "
+        f"p50 {out['concurrent_p50_ms']} ms, {out['errors']} errors"
+    )
     print(json.dumps(out))
     return 0
 

@@ -56,8 +56,11 @@ def wait_job(url: str, job_id: str, states: tuple[str, ...], timeout: float = 60
 
 def latency_stats(lat: list[float]) -> dict:
     ms = np.array(lat) * 1e3
-    return {"p50_ms": round(float(np.percentile(ms, 50)), 2), "p95_ms": round(float(np.percentile(ms, 95)), 2),
-            "max_ms": round(float(ms.max()), 2)}
+    return {
+        "p50_ms": round(float(np.percentile(ms, 50)), 2),
+        "p95_ms": round(float(np.percentile(ms, 95)), 2),
+        "max_ms": round(float(ms.max()), 2),
+    }
 
 
 def main() -> int:
@@ -72,8 +75,12 @@ def main() -> int:
         s.bind(("127.0.0.1", 0))
         port = s.getsockname()[1]
     url = f"http://127.0.0.1:{port}"
-    proc = subprocess.Popen([sys.executable, "-m", "api.cli", "serve", "--port", str(port), "--home", str(home)],
-                            stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL, start_new_session=True)
+    proc = subprocess.Popen(
+        [sys.executable, "-m", "api.cli", "serve", "--port", str(port), "--home", str(home)],
+        stdout=subprocess.DEVNULL,
+        stderr=subprocess.DEVNULL,
+        start_new_session=True,
+    )
     out: dict = {}
     try:
         deadline = time.monotonic() + 120
@@ -95,11 +102,18 @@ def main() -> int:
             wall = time.perf_counter() - t
         errors = sum(code != 200 for code, _, _ in reads)
         state = json.loads(request("GET", f"{url}/jobs/{running['id']}")[2])["state"]
-        out["reads"] = {"n": args.reads, "errors": errors, "job_state_during": state,
-                        "per_s": round(args.reads / wall, 1), **latency_stats([lt for _, lt, _ in reads])}
+        out["reads"] = {
+            "n": args.reads,
+            "errors": errors,
+            "job_state_during": state,
+            "per_s": round(args.reads / wall, 1),
+            **latency_stats([lt for _, lt, _ in reads]),
+        }
         per_path = {p: latency_stats([lt for (c, lt, _), q in zip(reads, paths) if q == p]) for p in READ_PATHS}
-        print(f"{args.reads} reads at concurrency {args.concurrency} while a job runs: {errors} errors, "
-              f"p50 {out['reads']['p50_ms']} ms, p95 {out['reads']['p95_ms']} ms, max {out['reads']['max_ms']} ms")
+        print(
+            f"{args.reads} reads at concurrency {args.concurrency} while a job runs: {errors} errors, "
+            f"p50 {out['reads']['p50_ms']} ms, p95 {out['reads']['p95_ms']} ms, max {out['reads']['max_ms']} ms"
+        )
         for p, st in per_path.items():
             print(f"  {p:26} p50 {st['p50_ms']:8.2f} ms  p95 {st['p95_ms']:8.2f} ms")
 
@@ -113,8 +127,10 @@ def main() -> int:
             subs = list(pool.map(submit, range(args.submissions)))
         errors = sum(code != 202 for code, _ in subs)
         out["submissions"] = {"n": args.submissions, "errors": errors, **latency_stats([lt for _, lt in subs])}
-        print(f"{args.submissions} submissions at concurrency {args.concurrency}: {errors} errors, "
-              f"p50 {out['submissions']['p50_ms']} ms, p95 {out['submissions']['p95_ms']} ms")
+        print(
+            f"{args.submissions} submissions at concurrency {args.concurrency}: {errors} errors, "
+            f"p50 {out['submissions']['p50_ms']} ms, p95 {out['submissions']['p95_ms']} ms"
+        )
         request("POST", f"{url}/jobs/{running['id']}/cancel")
     finally:
         proc.send_signal(signal.SIGTERM)  # the service stops its own Ray on the way out

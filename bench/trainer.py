@@ -69,15 +69,33 @@ class ReferenceUnet(nn.Module):
         self.step = nn.Sequential(nn.Linear(step_dim, 4 * step_dim), nn.Mish(), nn.Linear(4 * step_dim, step_dim))
         cond = step_dim + global_dim
         io = [action_dim, *dims]
-        self.down = nn.ModuleList([nn.ModuleList([RefBlock(a, b, cond, k, g), RefBlock(b, b, cond, k, g),
-                                                  nn.Conv1d(b, b, 3, 2, 1) if i < len(dims) - 1 else nn.Identity()])
-                                   for i, (a, b) in enumerate(zip(io[:-1], io[1:]))])
+        self.down = nn.ModuleList(
+            [
+                nn.ModuleList(
+                    [
+                        RefBlock(a, b, cond, k, g),
+                        RefBlock(b, b, cond, k, g),
+                        nn.Conv1d(b, b, 3, 2, 1) if i < len(dims) - 1 else nn.Identity(),
+                    ]
+                )
+                for i, (a, b) in enumerate(zip(io[:-1], io[1:]))
+            ]
+        )
         self.mid = nn.ModuleList([RefBlock(dims[-1], dims[-1], cond, k, g) for _ in range(2)])
-        self.up = nn.ModuleList([nn.ModuleList([RefBlock(2 * b, a, cond, k, g), RefBlock(a, a, cond, k, g),
-                                                nn.ConvTranspose1d(a, a, 4, 2, 1)])
-                                 for a, b in zip(reversed(dims[:-1]), reversed(dims[1:]))])
-        self.out = nn.Sequential(nn.Conv1d(dims[0], dims[0], k, padding=k // 2), nn.GroupNorm(g, dims[0]), nn.Mish(),
-                                 nn.Conv1d(dims[0], action_dim, 1))
+        self.up = nn.ModuleList(
+            [
+                nn.ModuleList(
+                    [RefBlock(2 * b, a, cond, k, g), RefBlock(a, a, cond, k, g), nn.ConvTranspose1d(a, a, 4, 2, 1)]
+                )
+                for a, b in zip(reversed(dims[:-1]), reversed(dims[1:]))
+            ]
+        )
+        self.out = nn.Sequential(
+            nn.Conv1d(dims[0], dims[0], k, padding=k // 2),
+            nn.GroupNorm(g, dims[0]),
+            nn.Mish(),
+            nn.Conv1d(dims[0], action_dim, 1),
+        )
 
     def forward(self, x, k, obs, goal):
         half = self.step_dim // 2
@@ -130,8 +148,10 @@ def main() -> int:
     ep = synthetic()
     lo, hi = ep.states.min(0), ep.states.max(0)
     dlo, dhi = delta_range(ep, cfg.action_horizon)
-    norm = Normalizer({"state": lo, "action": lo[3:], "goal": lo[:3], "delta": dlo},
-                      {"state": hi, "action": hi[3:], "goal": hi[:3], "delta": dhi})
+    norm = Normalizer(
+        {"state": lo, "action": lo[3:], "goal": lo[:3], "delta": dlo},
+        {"state": hi, "action": hi[3:], "goal": hi[:3], "delta": dhi},
+    )
     sampler = WindowSampler(ep, cfg.obs_horizon, cfg.action_horizon)
     rng = np.random.default_rng(0)
 
@@ -151,8 +171,9 @@ def main() -> int:
     b = 256
     train_per_s = train_rate(model, sampler, norm, ddpm, b, args.steps)
     ref_per_s = train_rate(ref, sampler, norm, ddpm, b, args.steps)
-    compiled_per_s = train_rate(torch.compile(build_model(cfg, 9, 6)), sampler, norm, ddpm, b, args.steps) \
-        if args.compile else None
+    compiled_per_s = (
+        train_rate(torch.compile(build_model(cfg, 9, 6)), sampler, norm, ddpm, b, args.steps) if args.compile else None
+    )
 
     model.eval()
     policy = Policy(model, norm, cfg, {})
@@ -169,27 +190,47 @@ def main() -> int:
     ref.eval()
     with torch.no_grad():
         o, _, g, _ = sampler.sample(rng, 1)
-        ot, gt = torch.from_numpy(norm.normalize("state", o)).float(), torch.from_numpy(norm.normalize("goal", g)).float()
+        ot, gt = (
+            torch.from_numpy(norm.normalize("state", o)).float(),
+            torch.from_numpy(norm.normalize("goal", g)).float(),
+        )
         times = []
         for _ in range(6):
             t = time.perf_counter()
             ddpm.sample(ref, (1, cfg.action_horizon, 6), ot, gt, cfg.inference_steps, torch.Generator().manual_seed(0))
             times.append((time.perf_counter() - t) * 1e3)
         ref_lat = float(np.median(times[1:]))
-    out = {"preset": cfg.preset, "params": params, "reference_params": ref_params, "threads": torch.get_num_threads(),
-           "train_samples_per_s": round(train_per_s, 1), "reference_train_samples_per_s": round(ref_per_s, 1),
-           "ratio_vs_reference": round(train_per_s / ref_per_s, 3),
-           **({"compiled_train_samples_per_s": round(compiled_per_s, 1),
-               "compiled_ratio_vs_reference": round(compiled_per_s / ref_per_s, 3)} if compiled_per_s else {}),
-           "reference_chunk_ms_batch1": round(ref_lat, 2),
-           "sampler_windows_per_s": round(windows_per_s, 1),
-           "sampler_over_train": round(windows_per_s / train_per_s, 1),
-           "chunk_ms_batch1": round(lat[1], 2), "chunk_ms_batch100": round(lat[100], 2)}
+    out = {
+        "preset": cfg.preset,
+        "params": params,
+        "reference_params": ref_params,
+        "threads": torch.get_num_threads(),
+        "train_samples_per_s": round(train_per_s, 1),
+        "reference_train_samples_per_s": round(ref_per_s, 1),
+        "ratio_vs_reference": round(train_per_s / ref_per_s, 3),
+        **(
+            {
+                "compiled_train_samples_per_s": round(compiled_per_s, 1),
+                "compiled_ratio_vs_reference": round(compiled_per_s / ref_per_s, 3),
+            }
+            if compiled_per_s
+            else {}
+        ),
+        "reference_chunk_ms_batch1": round(ref_lat, 2),
+        "sampler_windows_per_s": round(windows_per_s, 1),
+        "sampler_over_train": round(windows_per_s / train_per_s, 1),
+        "chunk_ms_batch1": round(lat[1], 2),
+        "chunk_ms_batch100": round(lat[100], 2),
+    }
     print(f"preset {cfg.preset}: {params / 1e6:.2f} M parameters, {out['threads']} threads")
-    print(f"  reference U-Net: {ref_params / 1e6:.2f} M parameters, {ref_per_s:.0f} samples/s, "
-          f"{ref_lat:.1f} ms per batch-1 chunk; ours/reference {out['ratio_vs_reference']}x")
-    print(f"  training: {train_per_s:.0f} samples/s at batch 256; sampler: {windows_per_s:.0f} windows/s "
-          f"({out['sampler_over_train']}x)")
+    print(
+        f"  reference U-Net: {ref_params / 1e6:.2f} M parameters, {ref_per_s:.0f} samples/s, "
+        f"{ref_lat:.1f} ms per batch-1 chunk; ours/reference {out['ratio_vs_reference']}x"
+    )
+    print(
+        f"  training: {train_per_s:.0f} samples/s at batch 256; sampler: {windows_per_s:.0f} windows/s "
+        f"({out['sampler_over_train']}x)"
+    )
     print(f"  one {cfg.inference_steps}-step chunk: {lat[1]:.1f} ms at batch 1, {lat[100]:.1f} ms at batch 100")
     print(json.dumps(out))
     return 0

@@ -45,7 +45,9 @@ def server_main(argv=None) -> int:
 
 
 def client_main(argv=None) -> int:
-    p = Parser(prog="policy-client", description="drive the MuJoCo execution model in closed loop through a policy server")
+    p = Parser(
+        prog="policy-client", description="drive the MuJoCo execution model in closed loop through a policy server"
+    )
     p.add_argument("--sim", required=True, help="task to simulate (must match the served policy)")
     p.add_argument("--server", default="ws://127.0.0.1:8100", help="ws://host:port or http://host:port")
     p.add_argument("--transport", choices=("ws", "rest"), default="ws")
@@ -77,11 +79,28 @@ def client_main(argv=None) -> int:
         def act(obs, goal, seed, init):
             return client.act(obs, goal, seed, init)[0]
 
-        res = rollout(act, args.sim, md["step_seconds"], md["obs_horizon"], md["action_horizon"],
-                      args.episodes, args.seed, rc, execute_default=md["execute_horizon"])
-    m = {**res.metrics(), "server": args.server, "transport": args.transport, "seed": args.seed,
-         "time_limit": rc.time_limit, "execute": args.execute or md["execute_horizon"], "warm_start": args.warm_start,
-         "dataset_version": md["dataset_version"], "checkpoint_sha256": md["checkpoint_sha256"]}
+        res = rollout(
+            act,
+            args.sim,
+            md["step_seconds"],
+            md["obs_horizon"],
+            md["action_horizon"],
+            args.episodes,
+            args.seed,
+            rc,
+            execute_default=md["execute_horizon"],
+        )
+    m = {
+        **res.metrics(),
+        "server": args.server,
+        "transport": args.transport,
+        "seed": args.seed,
+        "time_limit": rc.time_limit,
+        "execute": args.execute or md["execute_horizon"],
+        "warm_start": args.warm_start,
+        "dataset_version": md["dataset_version"],
+        "checkpoint_sha256": md["checkpoint_sha256"],
+    }
     if not args.json:
         print(format_metrics(m))
     print(json.dumps(m))

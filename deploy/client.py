@@ -1,11 +1,13 @@
 """Client library for the policy server: WebSocket (msgpack) for robot loops, REST (JSON) for anything else.
 
-    with PolicyClient("ws://127.0.0.1:8100", token=None) as c:
-        print(c.metadata["action_horizon"])
-        actions, info = c.act(obs, goal, seed=0)   # obs (h_o, S) or (B, h_o, S)
+with PolicyClient("ws://127.0.0.1:8100", token=None) as c:
+    print(c.metadata["action_horizon"])
+    actions, info = c.act(obs, goal, seed=0)   # obs (h_o, S) or (B, h_o, S)
 """
 
 from __future__ import annotations
+
+from typing import Any
 
 import numpy as np
 
@@ -34,20 +36,27 @@ class PolicyClient:
         url = url.rstrip("/")
         url = ("ws" + url[4:] if url.startswith("http") else url) + ("" if url.endswith("/ws") else "/ws")
         # Frames are raw float buffers: compression would only cost time.
-        self._ws = connect(url, additional_headers=_headers(token), max_size=None, open_timeout=timeout,
-                           compression=None).__enter__()  # the connection object; closed in close()
+        self._ws = connect(
+            url, additional_headers=_headers(token), max_size=None, open_timeout=timeout, compression=None
+        ).__enter__()  # the connection object; closed in close()
         self._timeout = timeout
-        self.metadata = unpackb(self._ws.recv(timeout=timeout))["metadata"]
+        self.metadata = unpackb(self._recv(timeout))["metadata"]
+
+    def _recv(self, timeout: float) -> bytes:
+        frame = self._ws.recv(timeout=timeout)
+        if not isinstance(frame, bytes):
+            raise PolicyServerError("frame", "the server sent a text frame; this client speaks msgpack")
+        return frame
 
     def act(self, obs, goal, seed: int | None = None, init=None) -> tuple[np.ndarray, dict]:
         """Action chunk (h_a, A) or (B, h_a, A) and the reply's timing and seed."""
-        req = {"obs": np.asarray(obs, np.float32), "goal": np.asarray(goal, np.float32)}
+        req: dict[str, Any] = {"obs": np.asarray(obs, np.float32), "goal": np.asarray(goal, np.float32)}
         if seed is not None:
             req["seed"] = int(seed)
         if init is not None:
             req["init"] = np.asarray(init, np.float32)
         self._ws.send(packb(req))
-        reply = unpackb(self._ws.recv(timeout=self._timeout))
+        reply = unpackb(self._recv(self._timeout))
         if "error" in reply:
             raise PolicyServerError(reply["error"]["field"], reply["error"]["message"])
         return reply.pop("actions"), reply
@@ -69,8 +78,9 @@ class RestPolicyClient:
         import httpx
 
         url = url.rstrip("/")
-        self._http = httpx.Client(base_url="http" + url[2:] if url.startswith("ws") else url, headers=_headers(token),
-                                  timeout=timeout)
+        self._http = httpx.Client(
+            base_url="http" + url[2:] if url.startswith("ws") else url, headers=_headers(token), timeout=timeout
+        )
         self.metadata = self._get("/metadata")
 
     def _get(self, path: str) -> dict:

@@ -40,7 +40,9 @@ def _decode(d: dict) -> Any:
     except (KeyError, TypeError, ValueError) as e:
         raise CodecError(f"malformed array: {e}") from None
     if dtype.kind not in _KINDS or not isinstance(data, bytes):
-        raise CodecError(f"array dtype {dtype} is not accepted" if dtype.kind not in _KINDS else "array data is not bytes")
+        raise CodecError(
+            f"array dtype {dtype} is not accepted" if dtype.kind not in _KINDS else "array data is not bytes"
+        )
     if any(n < 0 for n in shape) or int(np.prod(shape)) * dtype.itemsize != len(data):
         raise CodecError(f"array of shape {list(shape)} and dtype {dtype.str} does not match {len(data)} bytes")
     return np.frombuffer(data, dtype=dtype).reshape(shape)

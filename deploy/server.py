@@ -26,6 +26,7 @@ from deploy.codec import CodecError, packb, unpackb
 from deploy.validation import MAX_BATCH, ActInput, InputError, Spaces, check_request
 from factory.store import sha256_file
 from schemas.policy import ActRequest, ActResponse, Health, Metadata, Space
+from trainer.policy import Policy
 
 TOKEN_ENV = "POLICY_SERVER_TOKEN"
 MAX_FRAME = 4 * 1024 * 1024  # bytes; a batch of 256 observations is about 50 kB
@@ -35,7 +36,7 @@ MAX_FRAME = 4 * 1024 * 1024  # bytes; a batch of 256 observations is about 50 kB
 class Served:
     """A loaded policy and what the server says about it."""
 
-    policy: object  # trainer.policy.Policy
+    policy: Policy
     spaces: Spaces
     metadata: Metadata
     lock: threading.Lock
@@ -58,30 +59,43 @@ def load_served(checkpoint: str | Path, device: str | torch.device = "cpu") -> S
     policy = load_policy(path, device)
     cfg, meta = policy.cfg, policy.meta
     scene = get_task(meta["task"]).scene
-    joints = list(scene.joint_names())[:policy.action_dim]
+    joints = list(scene.joint_names())[: policy.action_dim]
     spaces = Spaces(cfg.obs_horizon, policy.state_dim, cfg.action_horizon, policy.action_dim)
     md = Metadata(
-        task=meta["task"], planner=meta.get("planner", ""),
-        observation=Space(shape=[spaces.h_o, spaces.state_dim], names=["x", "y", "yaw", *joints],
-                          unit="m, m, rad (yaw unwrapped), rad"),
+        task=meta["task"],
+        planner=meta.get("planner", ""),
+        observation=Space(
+            shape=[spaces.h_o, spaces.state_dim],
+            names=["x", "y", "yaw", *joints],
+            unit="m, m, rad (yaw unwrapped), rad",
+        ),
         goal=Space(shape=[3], names=["x", "y", "yaw"], unit="m, m, rad"),
         action=Space(shape=[spaces.h_a, spaces.action_dim], names=joints, unit="rad (position commands)"),
-        obs_horizon=spaces.h_o, action_horizon=spaces.h_a, execute_horizon=cfg.execute, step_seconds=float(meta["dt"]),
-        inference_steps=cfg.inference_steps, max_batch=MAX_BATCH,
-        dataset_version=meta["dataset_version"], manifest_sha256=meta["manifest_sha256"],
-        checkpoint_sha256=sha256_file(path), code_version=meta.get("code_version", {}),
-        training_seed=int(meta["seed"]), preset=cfg.preset, device=policy.device.type)
+        obs_horizon=spaces.h_o,
+        action_horizon=spaces.h_a,
+        execute_horizon=cfg.execute,
+        step_seconds=float(meta["dt"]),
+        inference_steps=cfg.inference_steps,
+        max_batch=MAX_BATCH,
+        dataset_version=meta["dataset_version"],
+        manifest_sha256=meta["manifest_sha256"],
+        checkpoint_sha256=sha256_file(path),
+        code_version=meta.get("code_version", {}),
+        training_seed=int(meta["seed"]),
+        preset=cfg.preset,
+        device=policy.device.type,
+    )
     return Served(policy, spaces, md, threading.Lock())
 
 
-def create_app(checkpoint: str | Path, host: str = "127.0.0.1", token: str | None = None,
-               device: str | torch.device = "cpu") -> FastAPI:
+def create_app(
+    checkpoint: str | Path, host: str = "127.0.0.1", token: str | None = None, device: str | torch.device = "cpu"
+) -> FastAPI:
     """The app for one checkpoint; refuses to build without a token when it will listen beyond loopback."""
     require_token = TokenGuard(host, token, TOKEN_ENV)
     served = load_served(checkpoint, device)
     app = FastAPI(title="contact-factory policy server", version="1")
     app.state.served = served
-
 
     @app.get("/healthz", response_model=Health)
     def healthz():
@@ -91,18 +105,24 @@ def create_app(checkpoint: str | Path, host: str = "127.0.0.1", token: str | Non
     def metadata():
         return served.metadata
 
-    @app.post("/act", response_model=ActResponse, dependencies=[Depends(require_token)],
-              responses={401: {"description": "bearer token required"}})
+    @app.post(
+        "/act",
+        response_model=ActResponse,
+        dependencies=[Depends(require_token)],
+        responses={401: {"description": "bearer token required"}},
+    )
     async def act(req: Annotated[ActRequest, Body()]):
         try:
             x = check_request(req.model_dump(exclude_none=True), served.spaces)
         except InputError as e:
-            raise RequestValidationError([{"loc": ("body", e.field), "msg": e.message, "type": "value_error",
-                                           "input": None}]) from None
+            raise RequestValidationError(
+                [{"loc": ("body", e.field), "msg": e.message, "type": "value_error", "input": None}]
+            ) from None
         actions, seed, ms = await asyncio.to_thread(served.infer, x)
         out = actions if x.batched else actions[0]
-        return ActResponse(actions=out.tolist(), seed=seed, inference_ms=round(ms, 3),
-                           step_seconds=served.metadata.step_seconds)
+        return ActResponse(
+            actions=out.tolist(), seed=seed, inference_ms=round(ms, 3), step_seconds=served.metadata.step_seconds
+        )
 
     @app.websocket("/ws")
     async def ws(websocket: WebSocket):
@@ -118,10 +138,14 @@ def create_app(checkpoint: str | Path, host: str = "127.0.0.1", token: str | Non
                     return
                 data = msg.get("bytes")
                 if data is None:
-                    await websocket.send_bytes(packb({"error": {"field": "frame", "message": "send binary msgpack frames"}}))
+                    await websocket.send_bytes(
+                        packb({"error": {"field": "frame", "message": "send binary msgpack frames"}})
+                    )
                     continue
                 if len(data) > MAX_FRAME:
-                    await websocket.send_bytes(packb({"error": {"field": "frame", "message": f"frame over {MAX_FRAME} bytes"}}))
+                    await websocket.send_bytes(
+                        packb({"error": {"field": "frame", "message": f"frame over {MAX_FRAME} bytes"}})
+                    )
                     continue
                 try:
                     x = check_request(unpackb(data), served.spaces)
@@ -133,9 +157,17 @@ def create_app(checkpoint: str | Path, host: str = "127.0.0.1", token: str | Non
                     continue
                 t0 = time.perf_counter()
                 actions, seed, ms = await asyncio.to_thread(served.infer, x)
-                await websocket.send_bytes(packb({
-                    "actions": actions if x.batched else actions[0], "seed": seed, "inference_ms": ms,
-                    "server_ms": (time.perf_counter() - t0) * 1e3, "step_seconds": served.metadata.step_seconds}))
+                await websocket.send_bytes(
+                    packb(
+                        {
+                            "actions": actions if x.batched else actions[0],
+                            "seed": seed,
+                            "inference_ms": ms,
+                            "server_ms": (time.perf_counter() - t0) * 1e3,
+                            "step_seconds": served.metadata.step_seconds,
+                        }
+                    )
+                )
         except WebSocketDisconnect:
             return
 

@@ -88,14 +88,18 @@ def check_request(req: dict, spaces: Spaces) -> ActInput:
     obs, batched = as_array("obs", req["obs"], (spaces.h_o, spaces.state_dim))
     goal, g_batched = as_array("goal", req["goal"], (spaces.goal_dim,))
     if g_batched != batched or len(goal) != len(obs):
-        raise InputError("goal", f"batch of {len(goal) if g_batched else 'none'} does not match obs "
-                                 f"({len(obs) if batched else 'none'})")
+        raise InputError(
+            "goal",
+            f"batch of {len(goal) if g_batched else 'none'} does not match obs ({len(obs) if batched else 'none'})",
+        )
     init = None
     if req.get("init") is not None:
         init, i_batched = as_array("init", req["init"], (spaces.h_a, spaces.action_dim))
         if i_batched != batched or len(init) != len(obs):
             raise InputError("init", "batch does not match obs")
     seed = req.get("seed")
-    if seed is not None and (isinstance(seed, bool) or not isinstance(seed, (int, np.integer)) or not 0 <= seed < 2**53):
+    if seed is not None and (
+        isinstance(seed, bool) or not isinstance(seed, (int, np.integer)) or not 0 <= seed < 2**53
+    ):
         raise InputError("seed", "must be an integer in [0, 2^53)")  # exact in JSON
     return ActInput(obs, goal, init, None if seed is None else int(seed), batched)

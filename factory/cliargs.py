@@ -17,8 +17,12 @@ def add_eval_args(p: Parser) -> None:
     p.add_argument("--episodes", type=int, default=100)
     p.add_argument("--seed", type=int, default=0)
     p.add_argument("--time-limit", type=float, default=None, help="seconds per episode (default 300)")
-    p.add_argument("--execute", type=int, default=None,
-                   help="actions executed per chunk before replanning (default: the policy's execute horizon)")
+    p.add_argument(
+        "--execute",
+        type=int,
+        default=None,
+        help="actions executed per chunk before replanning (default: the policy's execute horizon)",
+    )
     p.add_argument("--warm-start", action="store_true", help="denoise each chunk from the rest of the previous one")
     p.add_argument("--json", action="store_true", help="last line: one JSON object of the metrics")
 

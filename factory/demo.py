@@ -19,8 +19,7 @@ from factory.tasks import Task
 START_SPREAD = 0.5  # rad: start joints are drawn within this of the park pose
 
 
-def start_state(cm: ContactModel, task: Task, rng: np.random.Generator, margin: float = 0.02,
-                box=None) -> np.ndarray:
+def start_state(cm: ContactModel, task: Task, rng: np.random.Generator, margin: float = 0.02, box=None) -> np.ndarray:
     """Seeded start: object pose from the task's initial box (or a box of side lengths `box` around
     its centre), arms collision-free near the park pose.
 
@@ -28,6 +27,7 @@ def start_state(cm: ContactModel, task: Task, rng: np.random.Generator, margin: 
     joint ranges), as a robot does at the start of a task; fully random arms are often folded
     across each other, which costs transit search without changing the contact data.
     """
+    assert task.park is not None, f"task {task.name} has no park pose"
     q_obj = task.sample_object_pose(rng, box)
     for _ in range(10000):
         r = np.clip(task.park + rng.uniform(-START_SPREAD, START_SPREAD, cm.n_robot), cm.lower, cm.upper)
@@ -85,16 +85,27 @@ def demo_config(task: Task, planner: str, planner_cfg=None, rollout_cfg: Rollout
         "planner": asdict(PLANNERS.get(planner).config(planner_cfg)),
         "rollout": asdict(rollout_cfg),
         "contact_model": asdict(scene.contact),
-        "mujoco": {**asdict(scene.sim), "table": None if scene.table is None else asdict(scene.table),
-                   "object_damping": scene.obj.damping,
-                   "object_rotational_damping": scene.obj.rotational_damping, "object_mass": scene.obj.mass,
-                   "object_friction": scene.obj.friction},
+        "mujoco": {
+            **asdict(scene.sim),
+            "table": None if scene.table is None else asdict(scene.table),
+            "object_damping": scene.obj.damping,
+            "object_rotational_damping": scene.obj.rotational_damping,
+            "object_mass": scene.obj.mass,
+            "object_friction": scene.obj.friction,
+        },
     }
 
 
-def make_demo(task: Task, planner: str, seed: int, cm: ContactModel | None = None,
-              world: MujocoWorld | None = None, planner_cfg=None, rollout_cfg: RolloutConfig = RolloutConfig(),
-              q0: np.ndarray | None = None) -> DemoResult:
+def make_demo(
+    task: Task,
+    planner: str,
+    seed: int,
+    cm: ContactModel | None = None,
+    world: MujocoWorld | None = None,
+    planner_cfg=None,
+    rollout_cfg: RolloutConfig = RolloutConfig(),
+    q0: np.ndarray | None = None,
+) -> DemoResult:
     """Plan and execute one demo with `planner`'s settings `planner_cfg` (its defaults when None);
     everything random is drawn from `seed`."""
     entry = PLANNERS.get(planner)

@@ -163,15 +163,21 @@ def demo_events(episode_ends, episode_demo, episode_contact_end) -> list[DemoEve
         idx = np.flatnonzero(demo == d)
         has_contact = cend[idx] > starts[idx]
         segs = tuple((int(starts[e]), int(min(cend[e], ends[e] - 1))) for e in idx[has_contact])
-        later = np.cumsum(has_contact[::-1])[::-1] - has_contact  # contact chunks after each chunk
-        regr = tuple(int(cend[e]) for k, e in enumerate(idx)
-                     if has_contact[k] and cend[e] < ends[e] and later[k] > 0)
+        later: np.ndarray = np.cumsum(has_contact[::-1])[::-1] - has_contact  # contact chunks after each chunk
+        regr = tuple(int(cend[e]) for k, e in enumerate(idx) if has_contact[k] and cend[e] < ends[e] and later[k] > 0)
         out.append(DemoEvents(int(starts[idx[0]]), int(ends[idx[-1]]), segs, regr))
     return out
 
 
-def entropy_report(object_pose: np.ndarray, episode_ends: np.ndarray, episode_demo: np.ndarray,
-                   episode_contact_end: np.ndarray, distance, grid: Grid, h_a: int) -> dict:
+def entropy_report(
+    object_pose: np.ndarray,
+    episode_ends: np.ndarray,
+    episode_demo: np.ndarray,
+    episode_contact_end: np.ndarray,
+    distance,
+    grid: Grid,
+    h_a: int,
+) -> dict:
     """The three measures over every demo of a dataset in the published layout.
 
     A demo's trajectory is its chunks concatenated in order; segments and regrasps as in `demo_events`.
@@ -183,7 +189,7 @@ def entropy_report(object_pose: np.ndarray, episode_ends: np.ndarray, episode_de
     events = np.zeros(REGRASP_INTERVALS, dtype=np.int64)
     demos = demo_events(episode_ends, episode_demo, episode_contact_end)
     for d in demos:
-        l_, a_ = velocity_counts(pose[d.start:d.end], h_a, grid)
+        l_, a_ = velocity_counts(pose[d.start : d.end], h_a, grid)
         lin += l_
         ang += a_
         progress += segment_progress(pose, d.segments, distance)

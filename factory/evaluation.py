@@ -32,7 +32,9 @@ TEST_BOX = (0.3, 0.6)  # m, side lengths of the evaluation start region (x, y)
 # s per episode: the greedy demos of the seed-31 dataset take 68 s (median) and 106 s (longest),
 # from a start region wider than the test region: the limit leaves them more than 2.5 times that.
 TIME_LIMIT = 300.0
-PARTLY_TURNED = 0.75  # a timeout "partly turned" the object if it ended within this fraction of its initial orientation error
+PARTLY_TURNED = (
+    0.75  # a timeout "partly turned" the object if it ended within this fraction of its initial orientation error
+)
 
 
 @dataclass(frozen=True)
@@ -59,34 +61,46 @@ class EvalResult:
         timeout = ~ok & (durations >= self.time_limit - 1e-6)
         o0 = self.orientation_error if self.initial_orientation_error is None else self.initial_orientation_error
         partly = timeout & (self.orientation_error <= PARTLY_TURNED * o0)
-        return {"episodes": int(len(ok)), "success_rate": float(np.mean(ok)) if len(ok) else 0.0,
-                "failures": int(np.count_nonzero(~ok)), "timeouts": int(np.count_nonzero(timeout)),
-                "timeouts_partly_turned": int(np.count_nonzero(partly)),
-                "position_error_mean": pm, "position_error_std": ps,
-                "orientation_error_mean": om, "orientation_error_std": os_,
-                "success_position_error_mean": spm, "success_position_error_std": sps,
-                "success_orientation_error_mean": som, "success_orientation_error_std": sos,
-                "yaw_sign_changes_mean": float(np.mean([yaw_sign_changes(s, self.dt) for s in self.trajectories])),
-                "duration_s_mean": float(np.mean(durations)),
-                "success_duration_s_mean": float(np.mean(durations[ok])) if ok.any() else None,
-                "chunk_ms": round(self.chunk_ms, 2)}
+        return {
+            "episodes": int(len(ok)),
+            "success_rate": float(np.mean(ok)) if len(ok) else 0.0,
+            "failures": int(np.count_nonzero(~ok)),
+            "timeouts": int(np.count_nonzero(timeout)),
+            "timeouts_partly_turned": int(np.count_nonzero(partly)),
+            "position_error_mean": pm,
+            "position_error_std": ps,
+            "orientation_error_mean": om,
+            "orientation_error_std": os_,
+            "success_position_error_mean": spm,
+            "success_position_error_std": sps,
+            "success_orientation_error_mean": som,
+            "success_orientation_error_std": sos,
+            "yaw_sign_changes_mean": float(np.mean([yaw_sign_changes(s, self.dt) for s in self.trajectories])),
+            "duration_s_mean": float(np.mean(durations)),
+            "success_duration_s_mean": float(np.mean(durations[ok])) if ok.any() else None,
+            "chunk_ms": round(self.chunk_ms, 2),
+        }
 
 
 def format_metrics(m: dict) -> str:
     """The paper's table row in words: success rate, errors over all and over successful episodes."""
+
     def f(a, b):
         return "-" if a is None else f"{a:.3f} ± {b:.3f}"
 
-    return "\n".join([
-        f"{m['episodes']} episodes, success rate {m['success_rate']:.1%}",
-        f"  all:        position error {f(m['position_error_mean'], m['position_error_std'])} m, "
-        f"orientation error {f(m['orientation_error_mean'], m['orientation_error_std'])} rad",
-        f"  successful: position error {f(m['success_position_error_mean'], m['success_position_error_std'])} m, "
-        f"orientation error {f(m['success_orientation_error_mean'], m['success_orientation_error_std'])} rad",
-        f"  failures {m['failures']}: {m['timeouts']} ran to the time limit, {m['timeouts_partly_turned']} of them with "
-        f"the object at least a quarter turned",
-        f"  mean duration {m['duration_s_mean']:.1f} s, yaw-velocity sign changes per episode "
-        f"{m['yaw_sign_changes_mean']:.1f}, {m['chunk_ms']:.0f} ms per batched chunk"])
+    return "\n".join(
+        [
+            f"{m['episodes']} episodes, success rate {m['success_rate']:.1%}",
+            f"  all:        position error {f(m['position_error_mean'], m['position_error_std'])} m, "
+            f"orientation error {f(m['orientation_error_mean'], m['orientation_error_std'])} rad",
+            f"  successful: position error {f(m['success_position_error_mean'], m['success_position_error_std'])} m, "
+            f"orientation error {f(m['success_orientation_error_mean'], m['success_orientation_error_std'])} rad",
+            f"  failures {m['failures']}: {m['timeouts']} ran to the time limit, {m['timeouts_partly_turned']} of them with "
+            f"the object at least a quarter turned",
+            f"  mean duration {m['duration_s_mean']:.1f} s, yaw-velocity sign changes per episode "
+            f"{m['yaw_sign_changes_mean']:.1f}, {m['chunk_ms']:.0f} ms per batched chunk",
+        ]
+    )
 
 
 def yaw_sign_changes(states: np.ndarray, dt: float, dead_band: float = 0.05) -> int:
@@ -137,7 +151,9 @@ def check_rollout(cfg: EvalConfig, h_a: int, execute_default: int) -> int:
     if not 1 <= execute <= h_a:
         raise BadEvalConfig(f"execute must be in [1, {h_a}] (the policy's h_a), got {execute}")
     if cfg.warm_start and execute == h_a:
-        raise BadEvalConfig(f"warm start needs an unexecuted rest of the chunk: execute ({execute}) must be below h_a ({h_a})")
+        raise BadEvalConfig(
+            f"warm start needs an unexecuted rest of the chunk: execute ({execute}) must be below h_a ({h_a})"
+        )
     return execute
 
 
@@ -149,8 +165,18 @@ def warm_start_init(chunk: np.ndarray, execute: int) -> np.ndarray:
     return np.concatenate([rest, rest[-1] + v * np.arange(1, execute + 1)[:, None]]).astype(np.float32)
 
 
-def rollout(act: ActFn, task_name: str, dt: float, h_o: int, h_a: int, episodes: int, seed: int,
-            cfg: EvalConfig = EvalConfig(), starts=None, execute_default: int | None = None) -> EvalResult:
+def rollout(
+    act: ActFn,
+    task_name: str,
+    dt: float,
+    h_o: int,
+    h_a: int,
+    episodes: int,
+    seed: int,
+    cfg: EvalConfig = EvalConfig(),
+    starts=None,
+    execute_default: int | None = None,
+) -> EvalResult:
     """Run `episodes` closed-loop episodes; `act` is called once per chunk for every episode still running.
 
     An episode stops when the object meets the task's success thresholds (the robot is done) or at
@@ -170,9 +196,10 @@ def rollout(act: ActFn, task_name: str, dt: float, h_o: int, h_a: int, episodes:
     execute = check_rollout(cfg, h_a, execute_default or h_a)
     initial_error = np.array([task.pose_errors(s[0][:3])[1] for s in states])
     last_chunk: dict[int, np.ndarray] = {}
-    chunk_times, t, chunk = [], 0, 0
+    chunk_times: list[float] = []
+    t, chunk = 0, 0
     while t < steps and running.any():
-        live = np.flatnonzero(running)
+        live = np.flatnonzero(running).tolist()
         obs = np.array([[states[i][max(0, len(states[i]) - h_o + j)] for j in range(h_o)] for i in live], np.float32)
         init = None
         if cfg.warm_start and last_chunk:
@@ -195,8 +222,16 @@ def rollout(act: ActFn, task_name: str, dt: float, h_o: int, h_a: int, episodes:
     final = np.array([s[-1][:3] for s in states])
     errs = np.array([task.pose_errors(p) for p in final])
     success = np.array([task.is_success(p) for p in final])
-    return EvalResult(success, errs[:, 0], errs[:, 1], [np.array(s) for s in states],
-                      float(np.mean(chunk_times)) if chunk_times else 0.0, dt, initial_error, cfg.time_limit)
+    return EvalResult(
+        success,
+        errs[:, 0],
+        errs[:, 1],
+        [np.array(s) for s in states],
+        float(np.mean(chunk_times)) if chunk_times else 0.0,
+        dt,
+        initial_error,
+        cfg.time_limit,
+    )
 
 
 def _observe(world, prev_yaw: float) -> np.ndarray:

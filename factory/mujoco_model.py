@@ -150,8 +150,8 @@ class MujocoWorld:
         d = self.data
         d.qvel[:] = 0.0
         d.act[:] = 0.0
-        d.qpos[self.obj_qpos:self.obj_qpos + 7] = self.object_qpos(q)
-        rq = q[self.n_obj_q:]
+        d.qpos[self.obj_qpos : self.obj_qpos + 7] = self.object_qpos(q)
+        rq = q[self.n_obj_q :]
         d.qpos[self.robot_qpos] = rq
         d.ctrl[self.actuators] = rq
         d.time = 0.0
@@ -172,8 +172,8 @@ class MujocoWorld:
     def plan_state(self) -> np.ndarray:
         """The planner configuration of the current state (planar: the object's x, y, yaw)."""
         d = self.data
-        pos = d.qpos[self.obj_qpos:self.obj_qpos + 3]
-        w, x, y, z = d.qpos[self.obj_qpos + 3:self.obj_qpos + 7]
+        pos = d.qpos[self.obj_qpos : self.obj_qpos + 3]
+        w, x, y, z = d.qpos[self.obj_qpos + 3 : self.obj_qpos + 7]
         if self.scene.obj.motion == "planar":
             yaw = np.arctan2(2 * (w * z + x * y), 1 - 2 * (y * y + z * z))
             obj = np.array([pos[0], pos[1], yaw])
@@ -209,8 +209,8 @@ def build_mujoco_world(scene: Scene) -> MujocoWorld:
     oj = mujoco.mj_name2id(model, mujoco.mjtObj.mjOBJ_JOINT, f"{scene.obj.name}_free")
     # A joint's damping is one number for all its dofs; the object's goes on translation only
     # (see ObjectSpec.damping), so it is set per dof on the compiled model.
-    model.dof_damping[model.jnt_dofadr[oj]:model.jnt_dofadr[oj] + 3] = scene.obj.damping
-    model.dof_damping[model.jnt_dofadr[oj] + 3:model.jnt_dofadr[oj] + 6] = scene.obj.rotational_damping
+    model.dof_damping[model.jnt_dofadr[oj] : model.jnt_dofadr[oj] + 3] = scene.obj.damping
+    model.dof_damping[model.jnt_dofadr[oj] + 3 : model.jnt_dofadr[oj] + 6] = scene.obj.rotational_damping
     return MujocoWorld(
         scene=scene,
         model=model,
@@ -226,6 +226,6 @@ def build_mujoco_world(scene: Scene) -> MujocoWorld:
 
 def object_tilt(world: MujocoWorld) -> float:
     """Angle (rad) between the object's axis and the world vertical: 0 while it stands upright."""
-    w, x, y, z = world.data.qpos[world.obj_qpos + 3:world.obj_qpos + 7]
+    w, x, y, z = world.data.qpos[world.obj_qpos + 3 : world.obj_qpos + 7]
     zz = 1.0 - 2.0 * (x * x + y * y)  # world z-component of the body z-axis
     return float(np.arccos(np.clip(zz, -1.0, 1.0)))

@@ -125,8 +125,9 @@ def build_planning_model(scene: Scene) -> PlanningModel:
         for link in robot.links:
             jid, T_j_link = carrier[link.name]
             X = pin.SE3(T_j_link[:3, :3], T_j_link[:3, 3])
-            model.appendBodyToJoint(jid, X.act(_inertia(link.inertial.mass, link.inertial.com,
-                                                          link.inertial.diag)), pin.SE3.Identity())
+            model.appendBodyToJoint(
+                jid, X.act(_inertia(link.inertial.mass, link.inertial.com, link.inertial.diag)), pin.SE3.Identity()
+            )
             for k, sph in enumerate(link.spheres):
                 sph_joint.append(jid)
                 sph_local.append(T_j_link[:3, :3] @ np.asarray(sph.center, float) + T_j_link[:3, 3])
@@ -160,7 +161,7 @@ def build_planning_model(scene: Scene) -> PlanningModel:
         for a in model.supports[j]:
             if a > 0:
                 iv, nv_a = model.joints[a].idx_v, model.joints[a].nv
-                mask[k, iv:iv + nv_a] = 1.0
+                mask[k, iv : iv + nv_a] = 1.0
     return PlanningModel(
         scene=scene,
         model=model,

@@ -55,7 +55,7 @@ def run_push(task: Task, seed: int = 0, steps: int = 15, sweep: float = 0.012) -
     world = build_mujoco_world(task.scene)
     q0 = push_start(task, seed)
     joint = task.scene.joint_names().index("iiwa_right/joint_1")
-    commands = [q0[cm.pm.n_obj_q:].copy()]
+    commands = [q0[cm.pm.n_obj_q :].copy()]
     for _ in range(steps):
         u = commands[-1].copy()
         u[joint] += sweep
@@ -85,8 +85,8 @@ def run_push(task: Task, seed: int = 0, steps: int = 15, sweep: float = 0.012) -
         start_pose=q0[:3].round(6).tolist(),
         plan_displacement=d_plan.round(6).tolist(),
         mujoco_displacement=d_mj.round(6).tolist(),
-        direction_cosine=float(d_plan[:2] @ d_mj[:2] / max(n_p * n_m, 1e-12)),
-        distance_ratio=float(n_m / max(n_p, 1e-12)),
+        direction_cosine=float(d_plan[:2] @ d_mj[:2] / max(float(n_p * n_m), 1e-12)),
+        distance_ratio=float(n_m / max(float(n_p), 1e-12)),
         mujoco_max_penetration=world.max_penetration(),
         plan_wall_s=plan_s,
         mujoco_wall_s=mj_s,

@@ -14,13 +14,15 @@ from factory.tasks import Task
 class Recorded:
     """Recorded states shaped like a Rollout for the renderer: one episode of poses and joints."""
 
+    episodes: tuple
+
     def __init__(self, object_pose, robot_q):
         ep = type("Episode", (), {})()
         ep.object_pose, ep.robot_q = object_pose, robot_q
         self.episodes = (ep,)
 
 
-def _frames(task: Task, ro: Rollout, width: int, height: int, stride: int = 1):
+def _frames(task: Task, ro: Rollout | Recorded, width: int, height: int, stride: int = 1):
     """Render every `stride`-th recorded sample from the recorded state (the planar pose and joints)."""
     os.environ.setdefault("MUJOCO_GL", "egl")  # headless: EGL, no display needed
     import mujoco
@@ -39,8 +41,9 @@ def _frames(task: Task, ro: Rollout, width: int, height: int, stride: int = 1):
                 yield r.render()
 
 
-def write_video(task: Task, ro: Rollout, path: str | Path, width: int = 640, height: int = 480,
-                stride: int = 1) -> int:
+def write_video(
+    task: Task, ro: Rollout | Recorded, path: str | Path, width: int = 640, height: int = 480, stride: int = 1
+) -> int:
     """An MP4 of the executed demo at its recording rate (`stride` times real time); returns the frame count."""
     import imageio.v2 as imageio
 
@@ -48,12 +51,12 @@ def write_video(task: Task, ro: Rollout, path: str | Path, width: int = 640, hei
     n = 0
     with imageio.get_writer(str(path), fps=fps, codec="libx264", macro_block_size=1) as w:
         for frame in _frames(task, ro, width, height, stride):
-            w.append_data(frame)
+            w.append_data(frame)  # type: ignore[attr-defined]  # imageio's get_writer returns a Writer
             n += 1
     return n
 
 
-def write_frames(task: Task, ro: Rollout, folder: str | Path, width: int = 640, height: int = 480) -> int:
+def write_frames(task: Task, ro: Rollout | Recorded, folder: str | Path, width: int = 640, height: int = 480) -> int:
     """One PNG per recorded sample in `folder`; returns the number of frames."""
     import imageio.v2 as imageio
 
@@ -74,7 +77,11 @@ def plot_top_view(task: Task, ro: Rollout, path: str | Path, title: str = "") ->
 
     fig, ax = plt.subplots(figsize=(6, 6.5))
     lb, ub = task.pose_lb, task.pose_ub
-    ax.add_patch(plt.Rectangle(lb[:2], *(ub[:2] - lb[:2]), fill=False, ls=":", color="gray", label="pose bounds"))
+    ax.add_patch(
+        plt.Rectangle(
+            (float(lb[0]), float(lb[1])), *(ub[:2] - lb[:2]), fill=False, ls=":", color="gray", label="pose bounds"
+        )
+    )
     for i, e in enumerate(ro.episodes):
         c = plt.cm.viridis(i / max(1, len(ro.episodes) - 1))
         ax.plot(e.plan_object_pose[:, 0], e.plan_object_pose[:, 1], "--", color=c, lw=1)
@@ -84,7 +91,9 @@ def plot_top_view(task: Task, ro: Rollout, path: str | Path, title: str = "") ->
         p = e.object_pose[-1]
         ax.arrow(p[0], p[1], 0.05 * np.cos(p[2]), 0.05 * np.sin(p[2]), color=c, head_width=0.012)
     g = task.goal
-    ax.add_patch(plt.Circle(g[:2], task.success_position, color="green", alpha=0.2, label="goal region"))
+    ax.add_patch(
+        plt.Circle((float(g[0]), float(g[1])), task.success_position, color="green", alpha=0.2, label="goal region")
+    )
     ax.plot([], [], "k--", lw=1, label="planned")
     ax.plot([], [], "k-", lw=2, label="executed")
     ax.set_aspect("equal")

@@ -116,17 +116,32 @@ def knot_samples(chunk: Chunk, dt: float, cfg: RolloutConfig, n_o: int) -> np.nd
     return np.ceil(t / dt - 1e-9).astype(int)
 
 
-def execute_segment(world: MujocoWorld, seg: Segment, dt: float, cfg: RolloutConfig, settle_steps: int = 5,
-                    cm: ContactModel | None = None, task: Task | None = None) -> Episode:
+def execute_segment(
+    world: MujocoWorld,
+    seg: Segment,
+    dt: float,
+    cfg: RolloutConfig,
+    settle_steps: int = 5,
+    cm: ContactModel | None = None,
+    task: Task | None = None,
+) -> Episode:
     """One contact segment alone from its planned start, its last command then held for
     `settle_steps` planner steps (min_step each) so that its end is judged once the arms have
     caught up (how bench/fidelity.py measures drift)."""
-    hold = Segment(TRANSIT, np.repeat(seg.q[-1:], settle_steps + 1, axis=0), np.repeat(seg.u[-1:], settle_steps, axis=0))
+    hold = Segment(
+        TRANSIT, np.repeat(seg.q[-1:], settle_steps + 1, axis=0), np.repeat(seg.u[-1:], settle_steps, axis=0)
+    )
     return execute_chunk(world, Chunk(seg, hold), dt, cfg, cm, task)
 
 
-def execute_chunk(world: MujocoWorld, chunk: Chunk, dt: float, cfg: RolloutConfig,
-                  cm: ContactModel | None = None, task: Task | None = None) -> Episode:
+def execute_chunk(
+    world: MujocoWorld,
+    chunk: Chunk,
+    dt: float,
+    cfg: RolloutConfig,
+    cm: ContactModel | None = None,
+    task: Task | None = None,
+) -> Episode:
     """Reset to the chunk's planned start and track its commands, sampling every dt.
 
     Closed-loop execution needs the planner's contact model `cm` and `task`.
@@ -163,13 +178,18 @@ def _episode(states, cmd, contact_end, plan_q, q0, n_o, tilt) -> Episode:
     return Episode(obj, states[:, n_o:], np.asarray(cmd), contact_end, plan_q[:, :n_o], plan_q[:, n_o:], tilt)
 
 
-def _execute_closed_loop(world: MujocoWorld, chunk: Chunk, dt: float, cfg: RolloutConfig,
-                         cm: ContactModel, task: Task) -> Episode:
+def _execute_closed_loop(
+    world: MujocoWorld, chunk: Chunk, dt: float, cfg: RolloutConfig, cm: ContactModel, task: Task
+) -> Episode:
     """Contact steps commanded from the executed state; each step lasts whole samples of dt."""
     n_o = world.n_obj_q
     seg = chunk.contact
+    assert seg is not None, "closed-loop execution needs a contact segment"
     world.set_plan_state(seg.q[0])
-    states, cmds, plan_q, tilt = [], [], [], 0.0
+    states: list[np.ndarray] = []
+    cmds: list[np.ndarray] = []
+    plan_q: list[np.ndarray] = []
+    tilt = 0.0
     prev = seg.q[0, n_o:]
 
     def run(u_to, n_samples, q_from, q_to):
@@ -230,8 +250,9 @@ FINISHING = PlanContactConfig(trust_region=0.04, min_trust_region=0.005, squeeze
 # PlanContact as a tracking controller: a tighter trust region than planning since the command
 # only corrects the plan's own, and no squeeze penalty: in MuJoCo the joints lag their commands,
 # so u - q_a is large while the arms move and penalising it would hold the push back.
-TRACKING = PlanContactConfig(trust_region=0.04, min_trust_region=0.005, min_improvement=0.0,
-                             squeeze_weight=0.0, weights=(1.0, 1.0, 1.0))
+TRACKING = PlanContactConfig(
+    trust_region=0.04, min_trust_region=0.005, min_improvement=0.0, squeeze_weight=0.0, weights=(1.0, 1.0, 1.0)
+)
 
 
 @dataclass(frozen=True)
@@ -250,8 +271,9 @@ class Rollout:
         return sum(len(e) for e in self.episodes)
 
 
-def rollout_plan(task: Task, world: MujocoWorld, plan: Plan, cfg: RolloutConfig = RolloutConfig(),
-                 cm: ContactModel | None = None) -> Rollout:
+def rollout_plan(
+    task: Task, world: MujocoWorld, plan: Plan, cfg: RolloutConfig = RolloutConfig(), cm: ContactModel | None = None
+) -> Rollout:
     """Execute every chunk of `plan` and judge the result (closed loop uses `cm`, built if not given)."""
     if cfg.execution == "closed-loop" and cm is None:
         cm = ContactModel(task.scene)

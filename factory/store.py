@@ -22,6 +22,7 @@ import re
 import shutil
 import signal
 import stat
+from collections.abc import Collection
 from dataclasses import dataclass
 from pathlib import Path
 
@@ -61,8 +62,9 @@ def check_format(version: str, manifest: dict) -> None:
         readable = ", ".join(str(v) for v in READABLE_FORMATS)
         newer = isinstance(fmt, int) and fmt > max(READABLE_FORMATS)
         hint = "a newer contact-factory wrote it" if newer else "regenerate it with this version"
-        raise UnreadableFormat(f"dataset {version} has manifest format {fmt!r}; this contact-factory "
-                               f"reads format {readable} ({hint})")
+        raise UnreadableFormat(
+            f"dataset {version} has manifest format {fmt!r}; this contact-factory reads format {readable} ({hint})"
+        )
 
 
 def resolve_home(home: str | os.PathLike | None = None) -> Path:
@@ -111,8 +113,13 @@ def remove_tree(root: Path) -> None:
         shutil.rmtree(root)
 
 
-def write_layout(root: Path, data: dict[str, np.ndarray], meta: dict[str, np.ndarray],
-                 plan: dict[str, np.ndarray], extra_meta: dict[str, np.ndarray] | None = None) -> None:
+def write_layout(
+    root: Path,
+    data: dict[str, np.ndarray],
+    meta: dict[str, np.ndarray],
+    plan: dict[str, np.ndarray],
+    extra_meta: dict[str, np.ndarray] | None = None,
+) -> None:
     """Write the arrays of one dataset as a Zarr v3 group at `root` (time-chunked, zstd)."""
     import zarr
 
@@ -130,8 +137,12 @@ def field_stats(arr: np.ndarray) -> dict:
     a = np.asarray(arr, dtype=np.float64)
     stats = {"shape": list(arr.shape), "dtype": str(arr.dtype)}
     if a.ndim == 2 and len(a):
-        stats.update({k: [float(x) for x in f(a, axis=0)] for k, f in
-                      (("min", np.min), ("max", np.max), ("mean", np.mean), ("std", np.std))})
+        stats.update(
+            {
+                k: [float(x) for x in f(a, axis=0)]
+                for k, f in (("min", np.min), ("max", np.max), ("mean", np.mean), ("std", np.std))
+            }
+        )
     return stats
 
 
@@ -174,8 +185,7 @@ class Store:
         """Published versions, oldest first."""
         if not self.datasets.is_dir():
             return []
-        vs = [p.name for p in self.datasets.iterdir()
-              if VERSION_RE.match(p.name) and (p / MANIFEST).is_file()]
+        vs = [p.name for p in self.datasets.iterdir() if VERSION_RE.match(p.name) and (p / MANIFEST).is_file()]
         return sorted(vs, key=lambda v: int(v[1:]))
 
     def path(self, version: str) -> Path:
@@ -221,7 +231,9 @@ class Store:
         man = self.manifest(version)
         expected = man.get("files", {})
         actual = hashed_files(root)
-        problems = [f"{rel}: sha256 mismatch" for rel in sorted(expected) if rel in actual and actual[rel] != expected[rel]]
+        problems = [
+            f"{rel}: sha256 mismatch" for rel in sorted(expected) if rel in actual and actual[rel] != expected[rel]
+        ]
         problems += [f"{rel}: missing" for rel in sorted(set(expected) - set(actual))]
         problems += [f"{rel}: not in the manifest" for rel in sorted(set(actual) - set(expected))]
         try:
@@ -245,7 +257,7 @@ class Store:
         st.path.mkdir(exist_ok=True)
         return st
 
-    def clean_staging(self, keep: set[str] = frozenset()) -> list[str]:
+    def clean_staging(self, keep: Collection[str] = frozenset()) -> list[str]:
         """Remove staging folders no live process owns (except those in `keep`); returns their names."""
         if not self.staging_root.is_dir():
             return []

@@ -19,8 +19,13 @@ def _downsample(n: int, points: int) -> np.ndarray:
     return np.unique(np.linspace(0, n - 1, min(points, n)).round().astype(int))
 
 
-def dataset_views(task: Task, data: dict[str, np.ndarray], meta: dict[str, np.ndarray],
-                  plan: dict[str, np.ndarray], attempts: list[int]) -> dict:
+def dataset_views(
+    task: Task,
+    data: dict[str, np.ndarray],
+    meta: dict[str, np.ndarray],
+    plan: dict[str, np.ndarray],
+    attempts: list[int],
+) -> dict:
     """For the first MAX_CURVES demos, the normalised distance to goal against completion with its
     regrasps; for the first EXAMPLES demos, the executed and planned object paths. `attempts` gives
     each published demo's attempt number."""
@@ -31,16 +36,25 @@ def dataset_views(task: Task, data: dict[str, np.ndarray], meta: dict[str, np.nd
         n = d.end - d.start
         if i < MAX_CURVES:
             t = _downsample(n, CURVE_POINTS)
-            dist = np.array([task.progress_distance(p) for p in pose[d.start:d.end][t]])
+            dist = np.array([task.progress_distance(p) for p in pose[d.start : d.end][t]])
             d0 = dist[0] if dist[0] > 0 else 1.0
-            curves.append({"demo": i, "attempt": int(attempts[i]),
-                           "completion": [round(float(x / max(n - 1, 1)), 4) for x in t],
-                           "distance": [round(float(x / d0), 4) for x in dist],
-                           "regrasps": [round((r - d.start) / n, 4) for r in d.regrasps]})
+            curves.append(
+                {
+                    "demo": i,
+                    "attempt": int(attempts[i]),
+                    "completion": [round(float(x / max(n - 1, 1)), 4) for x in t],
+                    "distance": [round(float(x / d0), 4) for x in dist],
+                    "regrasps": [round((r - d.start) / n, 4) for r in d.regrasps],
+                }
+            )
         if i < EXAMPLES:
             t = _downsample(n, EXAMPLE_POINTS)
-            examples.append({"demo": i,
-                             "executed": np.round(pose[d.start:d.end][t], 4).tolist(),
-                             "planned": np.round(ppose[d.start:d.end][t], 4).tolist(),
-                             "segment_starts": [round((a - d.start) / n, 4) for a, _ in d.segments]})
+            examples.append(
+                {
+                    "demo": i,
+                    "executed": np.round(pose[d.start : d.end][t], 4).tolist(),
+                    "planned": np.round(ppose[d.start : d.end][t], 4).tolist(),
+                    "segment_starts": [round((a - d.start) / n, 4) for a, _ in d.segments],
+                }
+            )
     return {"curves": curves, "examples": examples}

@@ -50,15 +50,29 @@ class DatasetSummary(BaseModel):
     def from_manifest(cls, man: Manifest) -> DatasetSummary:
         ent, rates = man.entropy, man.rates
         return cls(
-            version=man.version, task=man.task, planner=man.planner, execution=man.execution, seed=man.seed,
-            demos=man.num_demos, attempted=man.num_demos_attempted, episodes=man.num_episodes, steps=man.num_steps,
-            plan_success=rates.plan_success, accepted=rates.accepted, execution_success=rates.execution_success,
-            velocity_linear_entropy=ent.velocity_linear.mean, velocity_angular_entropy=ent.velocity_angular.mean,
-            progress_entropy=ent.progress.entropy, progress_negative_fraction=ent.progress.negative_fraction,
+            version=man.version,
+            task=man.task,
+            planner=man.planner,
+            execution=man.execution,
+            seed=man.seed,
+            demos=man.num_demos,
+            attempted=man.num_demos_attempted,
+            episodes=man.num_episodes,
+            steps=man.num_steps,
+            plan_success=rates.plan_success,
+            accepted=rates.accepted,
+            execution_success=rates.execution_success,
+            velocity_linear_entropy=ent.velocity_linear.mean,
+            velocity_angular_entropy=ent.velocity_angular.mean,
+            progress_entropy=ent.progress.entropy,
+            progress_negative_fraction=ent.progress.negative_fraction,
             contact_segments=len(ent.progress.values),
             segments_per_demo_median=_median([d.num_segments for d in man.demos]),
             demo_seconds_median=_median([d.num_steps * man.dt for d in man.demos]),
-            regrasp_entropy=ent.regrasp.mean, size_bytes=man.size_bytes, created_at=man.created_at)
+            regrasp_entropy=ent.regrasp.mean,
+            size_bytes=man.size_bytes,
+            created_at=man.created_at,
+        )
 
     version: str
     task: str

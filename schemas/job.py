@@ -38,16 +38,19 @@ TERMINAL_STATES = frozenset({JobState.SUCCEEDED, JobState.FAILED, JobState.CANCE
 
 
 def _registered(registry: Registry):
-    """A string field whose value must name an entry of `registry` (the schema lists them)."""
+    """A validator: the value must name an entry of `registry` (the message lists them)."""
+
     def check(name: str) -> str:
         if name not in registry:
             raise ValueError(f"unknown {registry.kind} {name!r}; known {registry.kind}s: {', '.join(registry.names())}")
         return name
-    return Annotated[str, AfterValidator(check), Field(json_schema_extra={"enum": list(registry.names())})]
+
+    return AfterValidator(check)
 
 
-TaskName = _registered(TASKS)
-PlannerName = _registered(PLANNERS)
+# Strings checked against the registries; the JSON schema (the API's /docs) lists the names.
+TaskName = Annotated[str, _registered(TASKS), Field(json_schema_extra={"enum": list(TASKS.names())})]
+PlannerName = Annotated[str, _registered(PLANNERS), Field(json_schema_extra={"enum": list(PLANNERS.names())})]
 ExecutionMode = Literal[EXECUTION_MODES]  # type: ignore[valid-type]
 
 
@@ -58,16 +61,20 @@ class JobSpec(BaseModel):
 
     task: TaskName = "iiwa_bimanual"
     planner: PlannerName = "greedy"
-    execution: ExecutionMode = Field(default="closed-loop", description="how plans are executed in MuJoCo "
-                                     "(part of the data's identity)")
+    execution: ExecutionMode = Field(
+        default="closed-loop", description="how plans are executed in MuJoCo (part of the data's identity)"
+    )
     num_demos: int = Field(ge=1, le=MAX_DEMOS, description="accepted demos to publish")
     # JSON numbers are exact only up to 2^53: above it a client's float rounding can push a valid seed
     # past the bound (the fuzz test found 2^63 - 1 arriving as 2^63).
     seed: int = Field(default=0, ge=0, le=2**53 - 1)
     workers: int = Field(default=2, ge=1, le=MAX_WORKERS, description="shards run at once")
-    shard_size: int = Field(default=2, ge=1, le=1000, description="demo attempts per shard (part of the data's identity)")
-    max_attempts_factor: float = Field(default=3.0, ge=1.0, le=100.0,
-                                       description="give up after num_demos x this many attempts")
+    shard_size: int = Field(
+        default=2, ge=1, le=1000, description="demo attempts per shard (part of the data's identity)"
+    )
+    max_attempts_factor: float = Field(
+        default=3.0, ge=1.0, le=100.0, description="give up after num_demos x this many attempts"
+    )
     name: str | None = Field(default=None, max_length=64, pattern=r"^[A-Za-z0-9][A-Za-z0-9_.-]*$")
     notes: str | None = Field(default=None, max_length=2000)
 
@@ -78,7 +85,11 @@ class JobSpec(BaseModel):
     def data_identity(self) -> dict:
         """The spec's fields that determine the published bytes (not how many workers made them);
         the job adds the planner, rollout and simulator settings (workers.job.data_identity)."""
-        return {k: v for k, v in self.model_dump().items() if k in ("task", "planner", "execution", "num_demos", "seed", "shard_size")}
+        return {
+            k: v
+            for k, v in self.model_dump().items()
+            if k in ("task", "planner", "execution", "num_demos", "seed", "shard_size")
+        }
 
     def sha256(self) -> str:
         """Hash of the canonical JSON of the whole spec."""

@@ -121,8 +121,9 @@ class ManifestBody(_Frozen):
     planner: PlannerName
     execution: ExecutionMode
     config: DemoSettings
-    data_identity_sha256: str = Field(pattern=r"^[0-9a-f]{64}$",
-                                      description="sha256 of the job's data identity (spec fields and settings)")
+    data_identity_sha256: str = Field(
+        pattern=r"^[0-9a-f]{64}$", description="sha256 of the job's data identity (spec fields and settings)"
+    )
     created_at: str
     code_version: CodeVersion
     packages: dict[str, str]
@@ -154,8 +155,9 @@ class ManifestBody(_Frozen):
         entry = PLANNERS.get(self.planner)
         TypeAdapter(entry.config_type).validate_python(self.config.planner)
         if self.config.rollout.execution != self.execution:
-            raise ValueError(f"execution {self.execution!r} differs from the rollout settings' "
-                             f"{self.config.rollout.execution!r}")
+            raise ValueError(
+                f"execution {self.execution!r} differs from the rollout settings' {self.config.rollout.execution!r}"
+            )
         return self
 
     def planner_config(self) -> Any:
@@ -174,8 +176,10 @@ class Manifest(ManifestBody):
     @model_validator(mode="after")
     def _readable(self):
         if self.format_version not in READABLE_FORMATS:
-            raise ValueError(f"format_version {self.format_version} is not readable here "
-                             f"(readable: {', '.join(map(str, READABLE_FORMATS))})")
+            raise ValueError(
+                f"format_version {self.format_version} is not readable here "
+                f"(readable: {', '.join(map(str, READABLE_FORMATS))})"
+            )
         return self
 
 
@@ -228,8 +232,9 @@ class ManifestError(StoreError):
 def _invalid(version: str, name: str, e: ValidationError) -> ManifestError:
     err = e.errors()[0]
     where = ".".join(str(x) for x in err["loc"]) or "document"
-    return ManifestError(f"dataset {version}: {name} does not fit its schema ({e.error_count()} problems; "
-                         f"first: {where}: {err['msg']})")
+    return ManifestError(
+        f"dataset {version}: {name} does not fit its schema ({e.error_count()} problems; first: {where}: {err['msg']})"
+    )
 
 
 def load_manifest(store: Store, version: str) -> Manifest:
@@ -248,5 +253,14 @@ def load_views(store: Store, version: str) -> DatasetViews:
         raise _invalid(version, VIEWS, e) from None
 
 
-__all__ = ["Manifest", "ManifestBody", "DatasetViews", "DemoSettings", "load_manifest", "load_views",
-           "data_identity", "identity_sha256", "settings_of"]
+__all__ = [
+    "Manifest",
+    "ManifestBody",
+    "DatasetViews",
+    "DemoSettings",
+    "load_manifest",
+    "load_views",
+    "data_identity",
+    "identity_sha256",
+    "settings_of",
+]

@@ -46,8 +46,11 @@ class ActRequest(BaseModel):
     obs: list[Any] = Field(description="(h_o, state_dim) or (B, h_o, state_dim) numbers, oldest state first")
     goal: list[Any] = Field(description="(3,) or (B, 3): target object pose x [m], y [m], yaw [rad]")
     seed: int | None = Field(None, ge=0, lt=2**53, description="sampler seed; random (and returned) when absent")
-    init: list[Any] | None = Field(None, description="warm start: (h_a, action_dim) or (B, h_a, action_dim) actions "
-                                                     "to start the denoising from, e.g. the rest of the last chunk")
+    init: list[Any] | None = Field(
+        None,
+        description="warm start: (h_a, action_dim) or (B, h_a, action_dim) actions "
+        "to start the denoising from, e.g. the rest of the last chunk",
+    )
 
 
 class ActResponse(BaseModel):

@@ -77,5 +77,11 @@ def tiny_checkpoint(tiny_dataset, tmp_path_factory):
     from trainer.train import Trainer
 
     store, version = tiny_dataset
-    tr = Trainer(store, version, preset("tiny", seed=2), tmp_path_factory.mktemp("tinyck"), {"code_version": {"git_commit": "test"}})
+    tr = Trainer(
+        store,
+        version,
+        preset("tiny", seed=2),
+        tmp_path_factory.mktemp("tinyck"),
+        {"code_version": {"git_commit": "test"}},
+    )
     return tr.run()

@@ -70,13 +70,22 @@ def test_location_header_and_unknown_ids(service):
     assert client.post("/jobs/job-000000000000/cancel").status_code == 404
 
 
-@pytest.mark.parametrize("body, field", [
-    ({**TINY, "num_demos": 0}, "num_demos"), ({**TINY, "num_demos": -1}, "num_demos"),
-    ({**TINY, "num_demos": 10**9}, "num_demos"), ({**TINY, "bogus": 1}, "bogus"),
-    ({**TINY, "task": "allegro"}, "task"), ({**TINY, "name": "../x"}, "name"), ({**TINY, "name": "a/b"}, "name"),
-    ({**TINY, "name": "caf\u00e9"}, "name"), ({**TINY, "seed": 1.5}, "seed"), ({**TINY, "workers": "many"}, "workers"),
-    ({**TINY, "execution": "closed"}, "execution"),
-])
+@pytest.mark.parametrize(
+    "body, field",
+    [
+        ({**TINY, "num_demos": 0}, "num_demos"),
+        ({**TINY, "num_demos": -1}, "num_demos"),
+        ({**TINY, "num_demos": 10**9}, "num_demos"),
+        ({**TINY, "bogus": 1}, "bogus"),
+        ({**TINY, "task": "allegro"}, "task"),
+        ({**TINY, "name": "../x"}, "name"),
+        ({**TINY, "name": "a/b"}, "name"),
+        ({**TINY, "name": "caf\u00e9"}, "name"),
+        ({**TINY, "seed": 1.5}, "seed"),
+        ({**TINY, "workers": "many"}, "workers"),
+        ({**TINY, "execution": "closed"}, "execution"),
+    ],
+)
 def test_bad_specs_are_422_naming_the_field(service, body, field):
     client, _, store = service
     r = client.post("/jobs", json=body)
@@ -131,7 +140,9 @@ def test_events_stream_and_resume(service):
     assert events[-1]["data"]["state"] == "succeeded" and events[-1]["data"]["version"] == "v1"
     assert any(e["type"] == "progress" for e in events)
     with client.stream("GET", f"/jobs/{job['id']}/events", headers={"Last-Event-ID": str(ids[1])}) as r:
-        later = [json.loads(line[6:])["id"] for line in "".join(r.iter_text()).splitlines() if line.startswith("data: ")]
+        later = [
+            json.loads(line[6:])["id"] for line in "".join(r.iter_text()).splitlines() if line.startswith("data: ")
+        ]
     assert later == ids[2:]
 
 

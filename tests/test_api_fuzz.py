@@ -12,7 +12,6 @@ from api.app import create_app
 pytestmark = pytest.mark.usefixtures("ray_info")
 
 
-
 @schemathesis.check
 def valid_specs_accepted(ctx, response, case):
     """A schema-valid job spec is accepted unless its Idempotency-Key was used for another spec

@@ -6,12 +6,15 @@ import sys
 import pytest
 
 
-@pytest.mark.parametrize("args, needle", [
-    (["--task", "nope"], "--task"),
-    (["--planner", "astar"], "--planner"),
-    (["--seed", "1.5"], "--seed"),
-    (["--execution", "closed"], "--execution"),
-])
+@pytest.mark.parametrize(
+    "args, needle",
+    [
+        (["--task", "nope"], "--task"),
+        (["--planner", "astar"], "--planner"),
+        (["--seed", "1.5"], "--seed"),
+        (["--execution", "closed"], "--execution"),
+    ],
+)
 def test_bad_input_is_one_line_and_exit_2(args, needle):
     r = subprocess.run([sys.executable, "-m", "api.cli", "plan", *args], capture_output=True, text=True)
     assert r.returncode == 2

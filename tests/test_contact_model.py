@@ -31,8 +31,12 @@ def test_B_matches_finite_differences_random_contacts(cm):
     lo, hi = cm.lower, cm.upper
     checked = 0
     while checked < 3:
-        q = np.concatenate([[0.65 + rng.uniform(-0.1, 0.1), rng.uniform(-0.1, 0.1), rng.uniform(-3, 3)],
-                            rng.uniform(0.6 * lo, 0.6 * hi)])
+        q = np.concatenate(
+            [
+                [0.65 + rng.uniform(-0.1, 0.1), rng.uniform(-0.1, 0.1), rng.uniform(-3, 3)],
+                rng.uniform(0.6 * lo, 0.6 * hi),
+            ]
+        )
         c = cm.detect(q)
         if len(c) == 0 or c.phi.min() < 0.005:
             continue  # want pairs inside the tolerance, none penetrating

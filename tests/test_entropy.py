@@ -53,7 +53,6 @@ def test_back_and_forth_gives_one_bit_spread_over_16_sectors():
     assert g[4, 5] == pytest.approx(0.25)
 
 
-
 def test_rotation_classes_and_deadband():
     pose = line([0.12, 0.12, 0.0], [0.0, 0.0], 100, yaw_step=0.01)  # 0.6 rad per 60 steps: CCW
     _, ang = velocity_counts(pose, 60, GRID)

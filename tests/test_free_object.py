@@ -12,12 +12,16 @@ def sweeper():
     arm = Robot(
         name="sweeper",
         base=Pose(),
-        links=(Link("base", Pose(), Inertial(1.0)),
-               Link("arm", Pose(), Inertial(1.0, (0.15, 0, 0), (1e-3, 1e-2, 1e-2)), (Sphere((0.3, 0, 0), 0.05, 0.5),))),
+        links=(
+            Link("base", Pose(), Inertial(1.0)),
+            Link("arm", Pose(), Inertial(1.0, (0.15, 0, 0), (1e-3, 1e-2, 1e-2)), (Sphere((0.3, 0, 0), 0.05, 0.5),)),
+        ),
         joints=(Joint("yaw", "base", "arm", "revolute", (0, 0, 1), -2.0, 2.0, kp=100.0),),
     )
     box = ObjectSpec("box", Box((0.1, 0.1, 0.1)), 0.5, (8e-4, 8e-4, 8e-4), 0.5, "free")
-    scene = Scene("sweeper", (arm,), box, None, ContactParams(h=0.05, gravity=(0, 0, 0), n_d=4, detection_tolerance=0.05))
+    scene = Scene(
+        "sweeper", (arm,), box, None, ContactParams(h=0.05, gravity=(0, 0, 0), n_d=4, detection_tolerance=0.05)
+    )
     return ContactModel(scene)
 
 
@@ -34,8 +38,10 @@ def test_free_box_is_pushed_and_B_matches_finite_differences(sweeper):
     r = cm.smoothed_step(q, u)
     eps = 1e-5
     # B is the derivative of the tangent displacement at q: d/du log(q^-1 q+(u))
-    fd = (cm.pm.difference(q, cm.smoothed_step(q, u + eps).q_next)
-          - cm.pm.difference(q, cm.smoothed_step(q, u - eps).q_next)) / (2 * eps)
+    fd = (
+        cm.pm.difference(q, cm.smoothed_step(q, u + eps).q_next)
+        - cm.pm.difference(q, cm.smoothed_step(q, u - eps).q_next)
+    ) / (2 * eps)
     np.testing.assert_allclose(r.B[:, 0], fd, atol=1e-5)
     assert r.B[1, 0] > 0.01  # sweeping the sphere toward +y pushes the box toward +y
     for _ in range(5):

@@ -27,8 +27,11 @@ def ray_home(ray_info):
 def data_bytes(store, version):
     """Every published file except the manifest (which records time, workers and code version)."""
     root = store.path(version)
-    return {p.relative_to(root).as_posix(): p.read_bytes() for p in sorted(root.rglob("*"))
-            if p.is_file() and p.name != "manifest.json" and p.relative_to(root).as_posix() != "zarr.json"}
+    return {
+        p.relative_to(root).as_posix(): p.read_bytes()
+        for p in sorted(root.rglob("*"))
+        if p.is_file() and p.name != "manifest.json" and p.relative_to(root).as_posix() != "zarr.json"
+    }
 
 
 @pytest.fixture(scope="module")
@@ -44,7 +47,9 @@ def test_embedded_ray_is_bound_to_loopback(ray_home):
 
 
 def test_shard_seeds_are_spawned_from_the_job_seed():
-    assert shard_seed(7, 4).generate_state(4).tolist() == np.random.SeedSequence(7).spawn(5)[4].generate_state(4).tolist()
+    assert (
+        shard_seed(7, 4).generate_state(4).tolist() == np.random.SeedSequence(7).spawn(5)[4].generate_state(4).tolist()
+    )
     assert demo_seeds(7, 4, 3) != demo_seeds(7, 5, 3)
     assert len(set(demo_seeds(7, 0, 50))) == 50
 
@@ -133,21 +138,29 @@ def test_a_demo_replays_from_its_recorded_seed(one_worker):
     a = int(ends[np.flatnonzero(demo == 1)[0] - 1])
     replay = make_demo(get_task("iiwa_bimanual"), "greedy", seed)
     pose = np.concatenate([e.object_pose for e in replay.rollout.episodes]).astype(np.float32)
-    assert np.array_equal(pose, g["data/object_pose"][a:a + len(pose)])
+    assert np.array_equal(pose, g["data/object_pose"][a : a + len(pose)])
 
 
 def cli(*args, home, **kw):
-    return subprocess.run([sys.executable, "-m", "api.cli", *args, "--home", str(home)],
-                          capture_output=True, text=True, **kw)
+    return subprocess.run(
+        [sys.executable, "-m", "api.cli", *args, "--home", str(home)], capture_output=True, text=True, **kw
+    )
 
 
-@pytest.mark.parametrize("args, field", [
-    (["--num-demos", "0"], "--num-demos"), (["--num-demos", "-3"], "--num-demos"),
-    (["--num-demos", "1000000000"], "--num-demos"), (["--num-demos", "2", "--task", "allegro"], "--task"),
-    (["--num-demos", "2", "--planner", "prm"], "--planner"), (["--num-demos", "2", "--workers", "0"], "--workers"),
-    (["--num-demos", "2", "--seed", "-1"], "--seed"), (["--num-demos", "x"], "--num-demos"),
-    (["--num-demos", "2", "--execution", "openloop"], "--execution"),
-])
+@pytest.mark.parametrize(
+    "args, field",
+    [
+        (["--num-demos", "0"], "--num-demos"),
+        (["--num-demos", "-3"], "--num-demos"),
+        (["--num-demos", "1000000000"], "--num-demos"),
+        (["--num-demos", "2", "--task", "allegro"], "--task"),
+        (["--num-demos", "2", "--planner", "prm"], "--planner"),
+        (["--num-demos", "2", "--workers", "0"], "--workers"),
+        (["--num-demos", "2", "--seed", "-1"], "--seed"),
+        (["--num-demos", "x"], "--num-demos"),
+        (["--num-demos", "2", "--execution", "openloop"], "--execution"),
+    ],
+)
 def test_generate_refuses_bad_input_before_any_work(tmp_path, args, field):
     r = cli("generate", *args, home=tmp_path)
     assert r.returncode == 2, r.stderr
@@ -178,8 +191,24 @@ def test_generate_prints_the_version_last_and_ctrl_c_publishes_nothing(tmp_path)
     assert r.returncode == 0, r.stderr
     assert r.stdout.strip().splitlines()[-1] == "v1"
     # Ctrl-C in the middle of a job: no new version, staging removed.
-    p = subprocess.Popen([sys.executable, "-m", "api.cli", "generate", "--num-demos", "20", "--workers", "1",
-                          "--quiet", "--home", str(tmp_path)], stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
+    p = subprocess.Popen(
+        [
+            sys.executable,
+            "-m",
+            "api.cli",
+            "generate",
+            "--num-demos",
+            "20",
+            "--workers",
+            "1",
+            "--quiet",
+            "--home",
+            str(tmp_path),
+        ],
+        stdout=subprocess.PIPE,
+        stderr=subprocess.PIPE,
+        text=True,
+    )
     deadline = time.monotonic() + 180
     while time.monotonic() < deadline and not list((tmp_path / "staging").glob("*/shards/shard-*.npz")):
         time.sleep(0.2)  # the first shard is written: Ray is up and the job is mid-way

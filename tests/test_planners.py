@@ -82,8 +82,9 @@ print(h.hexdigest())
 
 def test_same_seed_same_demo_bit_for_bit():
     """Two fresh processes, same seed: identical recorded arrays (executed and planned)."""
-    runs = [subprocess.run([sys.executable, "-c", _DEMO_HASH], capture_output=True, text=True, check=True)
-            for _ in range(2)]
+    runs = [
+        subprocess.run([sys.executable, "-c", _DEMO_HASH], capture_output=True, text=True, check=True) for _ in range(2)
+    ]
     assert runs[0].stdout.strip() == runs[1].stdout.strip() != ""
 
 
@@ -91,7 +92,9 @@ def test_rrt_nearest_uses_the_reachability_metric(cm, task):
     """A node a hair away in Euclidean terms but with arms far off loses to a reachable one."""
     n_o = 3
     tree = Tree(n_o, 4, regularization=1e-3)
-    unreachable = Linearization(np.zeros((cm.nv, cm.n_robot)), np.array([0.60, 0.0, 0.0]), np.zeros(0), np.zeros((0, 6)))
+    unreachable = Linearization(
+        np.zeros((cm.nv, cm.n_robot)), np.array([0.60, 0.0, 0.0]), np.zeros(0), np.zeros((0, 6))
+    )
     B = np.zeros((cm.nv, cm.n_robot))
     B[:3, :3] = np.eye(3) * 0.5  # one step can move the object a lot
     reachable = Linearization(B, np.array([0.50, 0.0, 0.0]), np.zeros(0), np.zeros((0, 6)))
@@ -113,8 +116,12 @@ def test_chunking_splits_at_regrasps():
     segs = (_seg(TRANSIT, 2), _seg(CONTACT, 3), _seg(TRANSIT, 2), _seg(CONTACT, 4), _seg(TRANSIT, 1), _seg(CONTACT, 2))
     plan = Plan("greedy", segs[0].q[0], segs, True, 0)
     chunks = chunk_plan(plan)
-    assert [(c.contact is not None, c.transit is not None) for c in chunks] == \
-        [(False, True), (True, True), (True, True), (True, False)]
+    assert [(c.contact is not None, c.transit is not None) for c in chunks] == [
+        (False, True),
+        (True, True),
+        (True, True),
+        (True, False),
+    ]
     assert plan.num_contact_segments == 3 and plan.num_regrasps == 2
     q, u, k = chunks[1].steps()
     assert k == 3 and len(u) == 5 and len(q) == 6
@@ -131,8 +138,9 @@ def test_a_plan_that_leaves_the_pose_bounds_is_rejected(small_task, small_demo):
 def test_greedy_fails_honestly_when_no_grasp_can_move_the_object(cm, task, start):
     # An object outside both arms' reach: no segment, no claim of success.
     far = np.concatenate([[1.6, 0.0, 0.0], task.park])
-    plan = greedy_search(cm, replace(task, goal=np.array([1.6, 0.0, 0.4])), far, np.random.default_rng(0),
-                         GreedyConfig(max_grasps=3))
+    plan = greedy_search(
+        cm, replace(task, goal=np.array([1.6, 0.0, 0.4])), far, np.random.default_rng(0), GreedyConfig(max_grasps=3)
+    )
     assert not plan.reached_goal and plan.num_contact_segments == 0
 
 
@@ -162,8 +170,9 @@ def test_a_long_greedy_segment_executes_as_planned(cm, task, start, execution):
     assert seg.num_steps >= 30
     planned = seg.q[-1][2] - seg.q[0][2]
     assert planned > 0.5  # it really turns the cylinder toward the goal
-    ep = execute_segment(build_mujoco_world(task.scene), seg, task.data_dt, RolloutConfig(execution=execution),
-                         cm=cm, task=task)
+    ep = execute_segment(
+        build_mujoco_world(task.scene), seg, task.data_dt, RolloutConfig(execution=execution), cm=cm, task=task
+    )
     end = ep.object_pose[-1]
     assert np.hypot(*(end[:2] - seg.q[-1][:2])) < 0.02
     assert 0.85 < (end[2] - seg.q[0][2]) / planned < 1.15

@@ -30,9 +30,23 @@ def free_port() -> int:
 @pytest.fixture(scope="module")
 def server(tiny_checkpoint):
     port = free_port()
-    proc = subprocess.Popen([sys.executable, "-m", "deploy.cli", "--checkpoint", str(tiny_checkpoint),
-                             "--port", str(port), "--threads", "1"], env=ENV,
-                            stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True)
+    proc = subprocess.Popen(
+        [
+            sys.executable,
+            "-m",
+            "deploy.cli",
+            "--checkpoint",
+            str(tiny_checkpoint),
+            "--port",
+            str(port),
+            "--threads",
+            "1",
+        ],
+        env=ENV,
+        stdout=subprocess.PIPE,
+        stderr=subprocess.STDOUT,
+        text=True,
+    )
     url = f"http://127.0.0.1:{port}"
     deadline = time.time() + 120
     while time.time() < deadline:
@@ -91,8 +105,9 @@ def test_chunks_have_the_right_shape_and_are_deterministic(server, tiny_checkpoi
         assert np.array_equal(local, a)
         # Warm start: the server denoises from the given chunk, as the local policy does.
         w, _ = ws.act(obs, goal, seed=7, init=a)
-        assert np.array_equal(w, load_policy(tiny_checkpoint).act(obs[None], goal[None], torch.Generator().manual_seed(7),
-                                                                   a[None])[0])
+        assert np.array_equal(
+            w, load_policy(tiny_checkpoint).act(obs[None], goal[None], torch.Generator().manual_seed(7), a[None])[0]
+        )
         assert not np.array_equal(w, a)
 
 
@@ -125,8 +140,9 @@ def test_bad_json_gets_422_naming_the_field(server, body, field):
 def test_nan_inf_and_malformed_bodies(server):
     for bad in (b"NaN", b"Infinity", b"-Infinity", b"1e999"):
         obs = "[[" + ",".join([bad.decode()] + ["0"] * 8) + "]" + ",[0,0,0,0,0,0,0,0,0]" * 2 + "]"
-        r = httpx.post(server + "/act", content=f'{{"obs": {obs}, "goal": [0,0,0]}}',
-                       headers={"content-type": "application/json"})
+        r = httpx.post(
+            server + "/act", content=f'{{"obs": {obs}, "goal": [0,0,0]}}', headers={"content-type": "application/json"}
+        )
         assert r.status_code == 422 and r.json()["detail"][0]["loc"][-1] == "obs", r.text
     r = httpx.post(server + "/act", content=b"{not json", headers={"content-type": "application/json"})
     assert r.status_code == 422
@@ -151,8 +167,11 @@ def test_bad_websocket_frames_get_error_frames_and_the_connection_stays(server):
             c._ws.send(packb(req))
             reply = unpackb(c._ws.recv(timeout=30))
             assert reply["error"]["field"] == field, (req, reply)
-        for raw in (b"\xc1garbage", packb({"obs": {"__ndarray__": True, "dtype": "<f4", "shape": [3, 9], "data": b"xx"}}),
-                    packb({"obs": {"__ndarray__": True, "dtype": "|O", "shape": [1], "data": b"x" * 8}})):
+        for raw in (
+            b"\xc1garbage",
+            packb({"obs": {"__ndarray__": True, "dtype": "<f4", "shape": [3, 9], "data": b"xx"}}),
+            packb({"obs": {"__ndarray__": True, "dtype": "|O", "shape": [1], "data": b"x" * 8}}),
+        ):
             c._ws.send(raw)
             assert unpackb(c._ws.recv(timeout=30))["error"]["field"] == "frame"
         c._ws.send("text, not binary")
@@ -187,26 +206,49 @@ def test_token_required_beyond_loopback(tiny_checkpoint, monkeypatch):
 
 
 def run_cli(*args):
-    return subprocess.run([sys.executable, "-c", "import sys; from deploy.cli import client_main; sys.exit(client_main())",
-                           *args], capture_output=True, text=True, env=ENV, timeout=600)
+    return subprocess.run(
+        [sys.executable, "-c", "import sys; from deploy.cli import client_main; sys.exit(client_main())", *args],
+        capture_output=True,
+        text=True,
+        env=ENV,
+        timeout=600,
+    )
 
 
 def test_client_closed_loop_metrics_equal_trainer_eval(server, tiny_checkpoint):
     common = ["--episodes", "3", "--seed", "5", "--time-limit", "12", "--json"]
-    ev = subprocess.run([sys.executable, "-m", "trainer.cli", "eval", "--checkpoint", str(tiny_checkpoint), *common],
-                        capture_output=True, text=True, env=ENV, timeout=600)
+    ev = subprocess.run(
+        [sys.executable, "-m", "trainer.cli", "eval", "--checkpoint", str(tiny_checkpoint), *common],
+        capture_output=True,
+        text=True,
+        env=ENV,
+        timeout=600,
+    )
     assert ev.returncode == 0, ev.stderr
     cl = run_cli("--sim", "iiwa_bimanual", "--server", server.replace("http", "ws"), *common)
     assert cl.returncode == 0, cl.stderr
     m_ev, m_cl = json.loads(ev.stdout.splitlines()[-1]), json.loads(cl.stdout.splitlines()[-1])
-    keys = ["episodes", "success_rate", "position_error_mean", "position_error_std", "orientation_error_mean",
-            "orientation_error_std", "yaw_sign_changes_mean", "duration_s_mean"]
+    keys = [
+        "episodes",
+        "success_rate",
+        "position_error_mean",
+        "position_error_std",
+        "orientation_error_mean",
+        "orientation_error_std",
+        "yaw_sign_changes_mean",
+        "duration_s_mean",
+    ]
     assert {k: m_cl[k] for k in keys} == {k: m_ev[k] for k in keys}
     assert m_cl["episodes"] == 3 and np.isfinite(m_cl["position_error_mean"])
     # REST gives the same episodes, with a warm start too (the two paths share one rollout loop).
     warm = ["--execute", "30", "--warm-start"]
-    ev_w = subprocess.run([sys.executable, "-m", "trainer.cli", "eval", "--checkpoint", str(tiny_checkpoint), *common, *warm],
-                          capture_output=True, text=True, env=ENV, timeout=600)
+    ev_w = subprocess.run(
+        [sys.executable, "-m", "trainer.cli", "eval", "--checkpoint", str(tiny_checkpoint), *common, *warm],
+        capture_output=True,
+        text=True,
+        env=ENV,
+        timeout=600,
+    )
     cl_w = run_cli("--sim", "iiwa_bimanual", "--server", server, "--transport", "rest", *common, *warm)
     assert ev_w.returncode == 0 and cl_w.returncode == 0, (ev_w.stderr, cl_w.stderr)
     m_ev, m_cl = json.loads(ev_w.stdout.splitlines()[-1]), json.loads(cl_w.stdout.splitlines()[-1])

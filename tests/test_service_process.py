@@ -38,9 +38,13 @@ class Service:
     def __init__(self, home: Path, env=None):
         self.port = free_port()
         self.url = f"http://127.0.0.1:{self.port}"
-        self.proc = subprocess.Popen([sys.executable, "-m", "api.cli", "serve", "--port", str(self.port),
-                                      "--home", str(home)], env={**os.environ, **(env or {})},
-                                     stdout=subprocess.PIPE, stderr=subprocess.STDOUT, start_new_session=True)
+        self.proc = subprocess.Popen(
+            [sys.executable, "-m", "api.cli", "serve", "--port", str(self.port), "--home", str(home)],
+            env={**os.environ, **(env or {})},
+            stdout=subprocess.PIPE,
+            stderr=subprocess.STDOUT,
+            start_new_session=True,
+        )
         deadline = time.monotonic() + 90
         while time.monotonic() < deadline:
             try:
@@ -48,7 +52,7 @@ class Service:
                 return
             except OSError:
                 if self.proc.poll() is not None:
-                    raise AssertionError(self.proc.stdout.read().decode()) from None
+                    raise AssertionError(self.proc.stdout.read().decode() if self.proc.stdout else "") from None
                 time.sleep(0.3)
         raise AssertionError("service did not start")
 
@@ -112,9 +116,24 @@ def test_job_on_a_separately_started_ray_cluster(tmp_path):
     subprocess.run([str(ray_bin), "get-auth-token", "--generate"], env=env, check=True, capture_output=True, timeout=60)
     # `ray start --block` in its own process group: stopping it must not touch any other Ray on
     # this machine (`ray stop` kills every Ray process of the user, a running service included).
-    head = subprocess.Popen([str(ray_bin), "start", "--head", "--block", f"--port={port}", "--node-ip-address=127.0.0.1",
-                             "--num-cpus=1", "--include-dashboard=false", f"--temp-dir={temp}", "--disable-usage-stats"],
-                            env=env, stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL, start_new_session=True)
+    head = subprocess.Popen(
+        [
+            str(ray_bin),
+            "start",
+            "--head",
+            "--block",
+            f"--port={port}",
+            "--node-ip-address=127.0.0.1",
+            "--num-cpus=1",
+            "--include-dashboard=false",
+            f"--temp-dir={temp}",
+            "--disable-usage-stats",
+        ],
+        env=env,
+        stdout=subprocess.DEVNULL,
+        stderr=subprocess.DEVNULL,
+        start_new_session=True,
+    )
     svc = None
     try:
         deadline = time.monotonic() + 60
@@ -164,15 +183,40 @@ def test_dashboard_renders_its_plots_in_headless_chromium(tmp_path):
         job = http("POST", svc.url + "/jobs", TINY)[1]
         assert svc.wait(job["id"])["state"] == "succeeded"
         for path, n_plots in (("/ui/datasets/v1", 5), ("/ui/compare?a=v1&b=v1", 10)):
-            dom = subprocess.run([CHROMIUM, "--headless", "--no-sandbox", "--disable-gpu", "--no-first-run",
-                                  f"--user-data-dir={tmp_path / 'chrome'}", "--virtual-time-budget=15000",
-                                  "--dump-dom", svc.url + path], capture_output=True, text=True, timeout=120).stdout
+            dom = subprocess.run(
+                [
+                    CHROMIUM,
+                    "--headless",
+                    "--no-sandbox",
+                    "--disable-gpu",
+                    "--no-first-run",
+                    f"--user-data-dir={tmp_path / 'chrome'}",
+                    "--virtual-time-budget=15000",
+                    "--dump-dom",
+                    svc.url + path,
+                ],
+                capture_output=True,
+                text=True,
+                timeout=120,
+            ).stdout
             # Plotly replaces each empty plot div with an SVG figure once it has drawn.
             assert dom.count('class="main-svg"') >= n_plots, dom[:2000]
             assert dom.count("plot-container") == n_plots
-        dom = subprocess.run([CHROMIUM, "--headless", "--no-sandbox", "--disable-gpu", f"--user-data-dir={tmp_path / 'chrome'}",
-                              "--virtual-time-budget=8000", "--dump-dom", svc.url + "/"],
-                             capture_output=True, text=True, timeout=120).stdout
+        dom = subprocess.run(
+            [
+                CHROMIUM,
+                "--headless",
+                "--no-sandbox",
+                "--disable-gpu",
+                f"--user-data-dir={tmp_path / 'chrome'}",
+                "--virtual-time-budget=8000",
+                "--dump-dom",
+                svc.url + "/",
+            ],
+            capture_output=True,
+            text=True,
+            timeout=120,
+        ).stdout
         assert job["id"] in dom and "succeeded" in dom  # the live jobs table filled in by its script
     finally:
         svc.stop()

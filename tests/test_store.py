@@ -33,8 +33,12 @@ def publish_in_subprocess(home, job, failpoint=None):
 def tiny_version(store, job="job", n=20):
     st = store.create_staging(job)
     rng = np.random.default_rng(0)
-    write_layout(st.dataset, {"object_pose": rng.random((n, 3)).astype(np.float32)},
-                 {"episode_ends": np.array([n // 2, n], np.int64)}, {"object_pose": np.zeros((n, 3), np.float32)})
+    write_layout(
+        st.dataset,
+        {"object_pose": rng.random((n, 3)).astype(np.float32)},
+        {"episode_ends": np.array([n // 2, n], np.int64)},
+        {"object_pose": np.zeros((n, 3), np.float32)},
+    )
     v = store.publish(st, {"task": "t", "note": job})
     st.release()
     return v
@@ -100,8 +104,15 @@ def test_verify_catches_a_flipped_byte_and_a_stray_file(tmp_path):
 
 
 def test_concurrent_committers_get_distinct_versions(tmp_path):
-    procs = [subprocess.Popen([sys.executable, "-c", WRITER, str(tmp_path), f"job{i}"], stdout=subprocess.PIPE,
-                              stderr=subprocess.PIPE, text=True) for i in range(4)]
+    procs = [
+        subprocess.Popen(
+            [sys.executable, "-c", WRITER, str(tmp_path), f"job{i}"],
+            stdout=subprocess.PIPE,
+            stderr=subprocess.PIPE,
+            text=True,
+        )
+        for i in range(4)
+    ]
     outs = [p.communicate()[0].strip() for p in procs]
     assert all(p.returncode == 0 for p in procs)
     assert sorted(outs, key=lambda v: int(v[1:])) == ["v1", "v2", "v3", "v4"]

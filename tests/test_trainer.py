@@ -37,16 +37,18 @@ def synthetic_episodes(jump_at: int = 4) -> Episodes:
             t += 80
             ends.append(t)
             demo.append(d)
-    states = np.concatenate(states)
-    ends = np.array(ends, np.int64)
-    return Episodes(states, states[:, 3:] + 0.001, np.concatenate([[0], ends[:-1]]), ends, np.array(demo, np.int64))
+    s = np.concatenate(states)
+    e = np.array(ends, np.int64)
+    return Episodes(s, s[:, 3:] + 0.001, np.concatenate([[0], e[:-1]]), e, np.array(demo, np.int64))
 
 
 def test_runs_join_continuing_chunks_and_never_cross_a_reset_or_a_demo():
     ep = synthetic_episodes(jump_at=4)  # demo 1's second chunk starts after a reset
     starts, ends = ep.runs()
     assert starts.tolist() == [0, 240, 320] and ends.tolist() == [240, 320, 480]
-    assert [len(r) for r in (Episodes(ep.states, ep.actions, ep.starts, ep.ends).runs()[0],)] == [6]  # no demo ids: no joins
+    assert [len(r) for r in (Episodes(ep.states, ep.actions, ep.starts, ep.ends).runs()[0],)] == [
+        6
+    ]  # no demo ids: no joins
     assert ep.runs(RunTolerance(0.0, 0.0, 0.0))[0].tolist() == ep.starts.tolist()  # zero tolerance: every chunk alone
 
 
@@ -60,7 +62,7 @@ def test_goals_lie_after_the_action_window_in_the_same_run():
     for i in range(len(t)):
         a, b = next((a, b) for a, b in runs if a <= t[i] < b)
         assert t[i] + h_a + 1 < b  # the actions and at least one goal step fit: no padding
-        assert np.array_equal(act[i], ep.actions[t[i]:t[i] + h_a])
+        assert np.array_equal(act[i], ep.actions[t[i] : t[i] + h_a])
         assert np.array_equal(obs[i], ep.states[np.maximum(np.arange(t[i] - h_o + 1, t[i] + 1), a)])
         match = [j for j in range(t[i] + h_a + 1, b) if np.array_equal(goal[i], ep.states[j, :3])]
         assert match, i  # a state after the action window, in the same run (so never across a reset)
@@ -85,7 +87,7 @@ def test_dataset_windows_have_no_hold_padding(episodes):
     starts, ends = ep.runs()
     assert len(starts) < ep.num_episodes  # the greedy demo's chunks continue one another
     obs, act, goal, t = s.sample(np.random.default_rng(1), 500)
-    assert all(np.array_equal(act[i], ep.actions[t[i]:t[i] + 60]) for i in range(len(t)))
+    assert all(np.array_equal(act[i], ep.actions[t[i] : t[i] + 60]) for i in range(len(t)))
 
 
 def test_normaliser_round_trip_and_range(episodes):
@@ -159,7 +161,9 @@ def test_unknown_and_tampered_datasets_are_refused(tiny_dataset, tmp_path):
 def test_train_then_eval_from_the_command_line(tiny_dataset, tmp_path):
     store, version = tiny_dataset
     out = tmp_path / "run"
-    r = trainer_cli("--dataset", version, "--home", str(store.home), "--preset", "tiny", "--out", str(out), "--seed", "1")
+    r = trainer_cli(
+        "--dataset", version, "--home", str(store.home), "--preset", "tiny", "--out", str(out), "--seed", "1"
+    )
     assert r.returncode == 0, r.stderr
     best = r.stdout.strip().splitlines()[-1]
     assert best == str(out / "best.pt") and (out / "latest.pt").exists()
@@ -195,8 +199,16 @@ def test_timeouts_that_turned_the_object_are_counted():
     from factory.evaluation import EvalResult
 
     traj = [np.zeros((31, 9)), np.zeros((31, 9)), np.zeros((11, 9))]  # two ran the 3 s limit, one stopped early
-    r = EvalResult(np.array([False, False, True]), np.array([0.2, 0.2, 0.01]), np.array([1.0, 3.0, 0.1]), traj, 1.0,
-                   0.1, initial_orientation_error=np.array([3.1, 3.1, 3.1]), time_limit=3.0)
+    r = EvalResult(
+        np.array([False, False, True]),
+        np.array([0.2, 0.2, 0.01]),
+        np.array([1.0, 3.0, 0.1]),
+        traj,
+        1.0,
+        0.1,
+        initial_orientation_error=np.array([3.1, 3.1, 3.1]),
+        time_limit=3.0,
+    )
     m = r.metrics()
     assert (m["failures"], m["timeouts"], m["timeouts_partly_turned"]) == (2, 2, 1)
     assert m["success_duration_s_mean"] == pytest.approx(1.0)
@@ -220,8 +232,14 @@ def test_a_checkpoint_loads_and_acts_identically_on_cpu(tiny_checkpoint):
 
 
 @pytest.mark.skipif(torch.cuda.is_available(), reason="this machine has CUDA")
-@pytest.mark.parametrize("cmd", [("trainer.cli", "--dataset", "v1"), ("trainer.cli", "eval", "--checkpoint", "CK"),
-                                 ("deploy.cli", "--checkpoint", "CK")])
+@pytest.mark.parametrize(
+    "cmd",
+    [
+        ("trainer.cli", "--dataset", "v1"),
+        ("trainer.cli", "eval", "--checkpoint", "CK"),
+        ("deploy.cli", "--checkpoint", "CK"),
+    ],
+)
 def test_device_cuda_without_cuda_is_a_one_line_error(cmd, tiny_checkpoint):
     args = [str(tiny_checkpoint) if a == "CK" else a for a in cmd]
     r = subprocess.run([sys.executable, "-m", *args, "--device", "cuda"], capture_output=True, text=True, timeout=120)
@@ -237,12 +255,13 @@ def test_learning_curve_script_draws_the_snapshots(tiny_dataset, tmp_path):
     assert sorted(p.name for p in run.glob("step-*.pt")) == ["step-0000003.pt", "step-0000006.pt"]
     png = tmp_path / "curve.png"
     script = str(Path(__file__).resolve().parent.parent / "bench" / "learning_curve.py")
-    cmd = [sys.executable, script, "--run", f"tiny={run}", "--episodes", "2", "--time-limit", "3",
-           "--png", str(png)]
+    cmd = [sys.executable, script, "--run", f"tiny={run}", "--episodes", "2", "--time-limit", "3", "--png", str(png)]
     r = subprocess.run(cmd, capture_output=True, text=True, timeout=600)
     assert r.returncode == 0, r.stderr
     out = json.loads(r.stdout.strip().splitlines()[-1])
-    assert [p["step"] for p in out["curves"]["tiny"]] == [3, 6] and all(p["episodes"] == 2 for p in out["curves"]["tiny"])
+    assert [p["step"] for p in out["curves"]["tiny"]] == [3, 6] and all(
+        p["episodes"] == 2 for p in out["curves"]["tiny"]
+    )
     assert png.read_bytes()[:8] == b"\x89PNG\r\n\x1a\n"
     cached = json.loads((run / "curve.json").read_text())
     assert len(cached) == 2  # a second call re-evaluates nothing

@@ -21,8 +21,9 @@ def world(task):
 def test_collision_spheres_agree_at_random_configurations(cm, world):
     rng = np.random.default_rng(0)
     for _ in range(50):
-        q = np.concatenate([[rng.uniform(0.4, 0.9), rng.uniform(-0.3, 0.3), rng.uniform(-3, 3)],
-                            rng.uniform(cm.lower, cm.upper)])
+        q = np.concatenate(
+            [[rng.uniform(0.4, 0.9), rng.uniform(-0.3, 0.3), rng.uniform(-3, 3)], rng.uniform(cm.lower, cm.upper)]
+        )
         world.set_plan_state(q)
         np.testing.assert_allclose(world.sphere_positions(), sphere_positions(cm.pm, q), atol=1e-6)
         np.testing.assert_allclose(world.plan_state(), q, atol=1e-9)
@@ -33,11 +34,12 @@ def test_shared_parameters_reach_both_models(task, cm, world):
     assert m.opt.cone == mujoco.mjtCone.mjCONE_ELLIPTIC
     assert m.opt.impratio == task.scene.sim.impratio and m.opt.timestep == task.scene.sim.timestep
     # The object's damping: translation and rotation, as the scene says (docs/contact_model.md, "The IiwaBimanual scene").
-    d = m.dof_damping[world.obj_dof:world.obj_dof + 6]
+    d = m.dof_damping[world.obj_dof : world.obj_dof + 6]
     np.testing.assert_allclose(d, [task.scene.obj.damping] * 3 + [task.scene.obj.rotational_damping] * 3)
     np.testing.assert_allclose(m.actuator_gainprm[world.actuators, 0], task.scene.kp())  # kp = K_a
-    np.testing.assert_allclose(m.jnt_range[[m.dof_jntid[d] for d in world.robot_dof]],
-                               np.column_stack(task.scene.joint_limits()))
+    np.testing.assert_allclose(
+        m.jnt_range[[m.dof_jntid[d] for d in world.robot_dof]], np.column_stack(task.scene.joint_limits())
+    )
     r = cm.pm.spheres.radius
     np.testing.assert_allclose(m.geom_size[world.sphere_geoms, 0], r)
     cyl = mujoco.mj_name2id(m, mujoco.mjtObj.mjOBJ_GEOM, "cylinder_geom")
@@ -72,14 +74,17 @@ def test_push_moves_cylinder_the_same_way_in_both(task, seed):
 
 
 def test_factory_push_cli_prints_json_last(tmp_path):
-    out = subprocess.run([sys.executable, "-m", "api.cli", "push", "--seed", "4"],
-                         capture_output=True, text=True, timeout=120)
+    out = subprocess.run(
+        [sys.executable, "-m", "api.cli", "push", "--seed", "4"], capture_output=True, text=True, timeout=120
+    )
     assert out.returncode == 0, out.stderr
     summary = json.loads(out.stdout.strip().splitlines()[-1])
     assert summary["seed"] == 4 and summary["direction_cosine"] > 0.95
-    bad = subprocess.run([sys.executable, "-m", "api.cli", "push", "--steps", "0"],
-                         capture_output=True, text=True, timeout=120)
+    bad = subprocess.run(
+        [sys.executable, "-m", "api.cli", "push", "--steps", "0"], capture_output=True, text=True, timeout=120
+    )
     assert bad.returncode == 2 and "--steps" in bad.stderr
-    bad = subprocess.run([sys.executable, "-m", "api.cli", "push", "--task", "nope"],
-                         capture_output=True, text=True, timeout=120)
+    bad = subprocess.run(
+        [sys.executable, "-m", "api.cli", "push", "--task", "nope"], capture_output=True, text=True, timeout=120
+    )
     assert bad.returncode == 2 and "nope" in bad.stderr

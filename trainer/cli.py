@@ -24,10 +24,17 @@ def _train(argv) -> int:
     p.add_argument("--home", default=None, help="dataset home (default $FACTORY_HOME, else ./factory-data)")
     p.add_argument("--threads", type=int, default=None, help="torch CPU threads")
     add_device_arg(p)
-    p.add_argument("--compile", action="store_true", help="torch.compile the training step (faster after a "
-                   "compile of a few minutes; needs a C++ compiler on CPU)")
-    p.add_argument("--snapshots", default="", help="comma-separated training steps at which to keep a "
-                   "step-NNNNNNN.pt checkpoint (for bench/learning_curve.py)")
+    p.add_argument(
+        "--compile",
+        action="store_true",
+        help="torch.compile the training step (faster after a compile of a few minutes; needs a C++ compiler on CPU)",
+    )
+    p.add_argument(
+        "--snapshots",
+        default="",
+        help="comma-separated training steps at which to keep a "
+        "step-NNNNNNN.pt checkpoint (for bench/learning_curve.py)",
+    )
     args = p.parse_args(argv)
     if args.epochs is not None and args.epochs < 1:
         p.error("--epochs must be at least 1")
@@ -56,8 +63,7 @@ def _train(argv) -> int:
     store = Store(args.home)
     out = Path(args.out) if args.out else store.home / "runs" / f"{args.dataset}-{cfg.preset}-seed{cfg.seed}"
     try:
-        tr = Trainer(store, args.dataset, cfg, out, {"code_version": code_version()}, device, snapshots,
-                     args.compile)
+        tr = Trainer(store, args.dataset, cfg, out, {"code_version": code_version()}, device, snapshots, args.compile)
     except (StoreError, ValueError) as e:
         print(f"trainer: error: {e}", file=sys.stderr)
         return 2
@@ -71,10 +77,13 @@ def _train(argv) -> int:
         print(f"trainer: error: {out} already holds a run; pass --resume or another --out", file=sys.stderr)
         return 2
     n_params = sum(p.numel() for p in tr.model.parameters())
-    print(f"{args.dataset} ({tr.manifest.planner}, {tr.manifest.num_demos} demos, {tr.train.num_windows} train windows); "
-          f"preset {cfg.preset}, {n_params / 1e6:.2f} M parameters, {cfg.epochs} epochs x {tr.steps_per_epoch} steps "
-          f"on {device.type}; "
-          f"run folder {out}", file=sys.stderr)
+    print(
+        f"{args.dataset} ({tr.manifest.planner}, {tr.manifest.num_demos} demos, {tr.train.num_windows} train windows); "
+        f"preset {cfg.preset}, {n_params / 1e6:.2f} M parameters, {cfg.epochs} epochs x {tr.steps_per_epoch} steps "
+        f"on {device.type}; "
+        f"run folder {out}",
+        file=sys.stderr,
+    )
     bar = tqdm(total=tr.total_steps, initial=tr.step, unit="step", file=sys.stderr, dynamic_ncols=True)
     last = {"t": None}
 
@@ -85,8 +94,10 @@ def _train(argv) -> int:
         rate = t.cfg.batch_size / (now - last["t"]) if last["t"] else 0.0
         last["t"] = now
         bar.update(1)
-        bar.set_postfix_str(f"epoch {t.epoch + 1}/{t.cfg.epochs}, loss {loss:.4f}, lr {t.opt.param_groups[0]['lr']:.2e}, "
-                            f"{rate:.0f} samples/s")
+        bar.set_postfix_str(
+            f"epoch {t.epoch + 1}/{t.cfg.epochs}, loss {loss:.4f}, lr {t.opt.param_groups[0]['lr']:.2e}, "
+            f"{rate:.0f} samples/s"
+        )
 
     out.mkdir(parents=True, exist_ok=True)
     with open(out / "train_log.jsonl", "a") as log:
@@ -125,10 +136,16 @@ def _eval(argv) -> int:
         p.error(str(e))
     rc = check_eval_args(p, args, policy.cfg.action_horizon, policy.cfg.execute)
     res = evaluate(policy, args.episodes, args.seed, rc)
-    m = {**res.metrics(), "checkpoint": str(args.checkpoint), "seed": args.seed, "device": device.type,
-         "time_limit": rc.time_limit, "execute": args.execute or policy.cfg.execute,
-         "warm_start": args.warm_start,
-         "dataset_version": policy.meta.get("dataset_version")}
+    m = {
+        **res.metrics(),
+        "checkpoint": str(args.checkpoint),
+        "seed": args.seed,
+        "device": device.type,
+        "time_limit": rc.time_limit,
+        "execute": args.execute or policy.cfg.execute,
+        "warm_start": args.warm_start,
+        "dataset_version": policy.meta.get("dataset_version"),
+    }
     if args.video:
         from factory.render import Recorded, write_video
         from factory.tasks import get_task

@@ -59,15 +59,20 @@ class TrainConfig:
 
     def __post_init__(self):
         if self.action_horizon < 4 or self.action_horizon % 4:
-            raise ValueError(f"action_horizon must be a positive multiple of 4 (the U-Net halves it twice), "
-                             f"got {self.action_horizon}")
+            raise ValueError(
+                f"action_horizon must be a positive multiple of 4 (the U-Net halves it twice), "
+                f"got {self.action_horizon}"
+            )
         if self.obs_horizon < 1:
             raise ValueError(f"obs_horizon must be at least 1, got {self.obs_horizon}")
         if not 1 <= self.inference_steps <= self.train_steps:
-            raise ValueError(f"inference_steps must be in [1, train_steps={self.train_steps}], got {self.inference_steps}")
+            raise ValueError(
+                f"inference_steps must be in [1, train_steps={self.train_steps}], got {self.inference_steps}"
+            )
         if self.execute_horizon is not None and not 1 <= self.execute_horizon <= self.action_horizon:
-            raise ValueError(f"execute_horizon must be in [1, action_horizon={self.action_horizon}], "
-                             f"got {self.execute_horizon}")
+            raise ValueError(
+                f"execute_horizon must be in [1, action_horizon={self.action_horizon}], got {self.execute_horizon}"
+            )
         for name in ("batch_size", "epochs"):
             if getattr(self, name) < 1:
                 raise ValueError(f"{name} must be at least 1, got {getattr(self, name)}")
@@ -100,12 +105,25 @@ PRESETS = {
     # h_a = 32 executed 16 at a time (1.6 s between replans) instead of the paper's 60 in one go:
     # half the cost per sample, so twice the samples in the budget, and a policy that sees the
     # pushed object twice as often (docs/trainer.md, "Reproduction").
-    "cpu": TrainConfig(preset="cpu", model=ModelConfig(down_dims=(32, 64, 128), step_embed_dim=64, cond_dim=64),
-                       action_horizon=32, execute_horizon=16,
-                       batch_size=64, epochs=60, lr=3e-4, warmup_steps=500, windows_per_epoch=25_600),
-    "tiny": TrainConfig(preset="tiny", model=ModelConfig(down_dims=(16, 32), kernel_size=3, n_groups=4,
-                                                         step_embed_dim=16, cond_dim=16, attn_heads=2),
-                        batch_size=32, epochs=2, warmup_steps=5, windows_per_epoch=256),
+    "cpu": TrainConfig(
+        preset="cpu",
+        model=ModelConfig(down_dims=(32, 64, 128), step_embed_dim=64, cond_dim=64),
+        action_horizon=32,
+        execute_horizon=16,
+        batch_size=64,
+        epochs=60,
+        lr=3e-4,
+        warmup_steps=500,
+        windows_per_epoch=25_600,
+    ),
+    "tiny": TrainConfig(
+        preset="tiny",
+        model=ModelConfig(down_dims=(16, 32), kernel_size=3, n_groups=4, step_embed_dim=16, cond_dim=16, attn_heads=2),
+        batch_size=32,
+        epochs=2,
+        warmup_steps=5,
+        windows_per_epoch=256,
+    ),
 }
 
 

@@ -49,7 +49,8 @@ class Episodes:
     actions: np.ndarray  # (T, n_robot) float32
     starts: np.ndarray  # (E,) int64
     ends: np.ndarray  # (E,) int64
-    demo: np.ndarray | None = None  # (E,) demo index of each episode (None: every episode its own demo)
+    # (E,) demo index of each episode; left out, every episode is its own demo (set in __post_init__)
+    demo: np.ndarray = None  # type: ignore[assignment]
 
     def __post_init__(self):
         if self.demo is None:
@@ -70,10 +71,15 @@ class Episodes:
     def runs(self, tol: RunTolerance = RunTolerance()) -> tuple[np.ndarray, np.ndarray]:
         """(starts, ends) of the runs: consecutive chunks of one demo that continue without a reset."""
         n_obj = self.states.shape[1] - self.actions.shape[1]
-        starts, ends = [], []
+        starts: list[int] = []
+        ends: list[int] = []
         for i, (s, e) in enumerate(zip(self.starts, self.ends)):
-            if ends and ends[-1] == s and self.demo[i - 1] == self.demo[i] and \
-                    _continues(self.states[s - 1], self.states[s], n_obj, tol):
+            if (
+                ends
+                and ends[-1] == s
+                and self.demo[i - 1] == self.demo[i]
+                and _continues(self.states[s - 1], self.states[s], n_obj, tol)
+            ):
                 ends[-1] = e
             else:
                 starts.append(s)
@@ -97,8 +103,11 @@ def load_version(store: Store, version: str) -> tuple[Episodes, Manifest, str]:
     ends = g["meta/episode_ends"][:].astype(np.int64)
     starts = np.concatenate([[0], ends[:-1]]).astype(np.int64)
     demo = g["meta/episode_demo"][:].astype(np.int64)
-    return Episodes(states, g["data/action"][:].astype(np.float32), starts, ends, demo), \
-        manifest, store.manifest_sha256(version)
+    return (
+        Episodes(states, g["data/action"][:].astype(np.float32), starts, ends, demo),
+        manifest,
+        store.manifest_sha256(version),
+    )
 
 
 @dataclass(frozen=True)
@@ -114,14 +123,15 @@ class Normalizer:
         """State, goal and action ranges from the manifest; `delta` adds the range of action offsets."""
         f = man.fields
         pose, q, act = f["data/object_pose"], f["data/robot_q"], f["data/action"]
-        if None in (pose.min, pose.max, q.min, q.max, act.min, act.max):
+        if pose.min is None or pose.max is None or q.min is None or q.max is None or act.min is None or act.max is None:
             raise DatasetRefused("the manifest has no ranges for data/object_pose, data/robot_q or data/action")
         lo = {"state": np.array(pose.min + q.min), "action": np.array(act.min), "goal": np.array(pose.min)}
         hi = {"state": np.array(pose.max + q.max), "action": np.array(act.max), "goal": np.array(pose.max)}
         if delta is not None:
             lo["delta"], hi["delta"] = delta
-        return Normalizer({k: np.asarray(v, np.float32) for k, v in lo.items()},
-                          {k: np.asarray(v, np.float32) for k, v in hi.items()})
+        return Normalizer(
+            {k: np.asarray(v, np.float32) for k, v in lo.items()}, {k: np.asarray(v, np.float32) for k, v in hi.items()}
+        )
 
     def _scale(self, key):
         span = np.maximum(self.hi[key] - self.lo[key], 1e-4)  # a constant dimension maps to -1
@@ -140,8 +150,10 @@ class Normalizer:
 
     @staticmethod
     def from_dict(d: dict) -> Normalizer:
-        return Normalizer({k: np.array(v, np.float32) for k, v in d["lo"].items()},
-                          {k: np.array(v, np.float32) for k, v in d["hi"].items()})
+        return Normalizer(
+            {k: np.array(v, np.float32) for k, v in d["lo"].items()},
+            {k: np.array(v, np.float32) for k, v in d["hi"].items()},
+        )
 
 
 def window_starts(run_starts: np.ndarray, run_ends: np.ndarray, h_a: int) -> np.ndarray:

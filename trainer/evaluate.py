@@ -9,11 +9,23 @@ from factory.evaluation import EvalConfig, EvalResult, rollout
 from trainer.policy import Policy
 
 
-def evaluate(policy: Policy, episodes: int, seed: int, cfg: EvalConfig = EvalConfig(),
-             starts: np.ndarray | None = None) -> EvalResult:
+def evaluate(
+    policy: Policy, episodes: int, seed: int, cfg: EvalConfig = EvalConfig(), starts: np.ndarray | None = None
+) -> EvalResult:
     """Closed-loop episodes of a local policy (all running episodes batched in one network call)."""
+
     def act(obs, goal, s, init):
         return policy.act(obs, goal, torch.Generator().manual_seed(s), init)
 
-    return rollout(act, policy.meta["task"], float(policy.meta["dt"]), policy.cfg.obs_horizon,
-                   policy.cfg.action_horizon, episodes, seed, cfg, starts, policy.cfg.execute)
+    return rollout(
+        act,
+        policy.meta["task"],
+        float(policy.meta["dt"]),
+        policy.cfg.obs_horizon,
+        policy.cfg.action_horizon,
+        episodes,
+        seed,
+        cfg,
+        starts,
+        policy.cfg.execute,
+    )

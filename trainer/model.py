@@ -4,6 +4,7 @@ history and a goal that MLP encoders embed and cross-attention fuses, plus the D
 from __future__ import annotations
 
 import math
+from typing import Any, cast
 
 import torch
 from torch import nn
@@ -63,7 +64,7 @@ class ConditionEncoder(nn.Module):
         self.norm = nn.LayerNorm(dim)
 
     def forward(self, obs: torch.Tensor, goal: torch.Tensor) -> torch.Tensor:
-        g = self.goal(torch.cat([goal, goal - obs[:, -1, :self.goal_dim]], dim=-1)).unsqueeze(1)
+        g = self.goal(torch.cat([goal, goal - obs[:, -1, : self.goal_dim]], dim=-1)).unsqueeze(1)
         tokens = torch.cat([self.obs(obs), g], dim=1) + self.pos
         fused, _ = self.attn(tokens[:, -1:], tokens, tokens)
         return self.norm(fused[:, 0] + g[:, 0])
@@ -82,14 +83,28 @@ class GoalConditionedUnet(nn.Module):
         self.down = nn.ModuleList()
         for i, (a, b) in enumerate(zip(dims[:-1], dims[1:])):
             last = i == len(dims) - 2
-            self.down.append(nn.ModuleList([FiLMResBlock(a, b, cond, k, g), FiLMResBlock(b, b, cond, k, g),
-                                            nn.Conv1d(b, b, 3, 2, 1) if not last else nn.Identity()]))
+            self.down.append(
+                nn.ModuleList(
+                    [
+                        FiLMResBlock(a, b, cond, k, g),
+                        FiLMResBlock(b, b, cond, k, g),
+                        nn.Conv1d(b, b, 3, 2, 1) if not last else nn.Identity(),
+                    ]
+                )
+            )
         mid = dims[-1]
         self.mid = nn.ModuleList([FiLMResBlock(mid, mid, cond, k, g), FiLMResBlock(mid, mid, cond, k, g)])
         self.up = nn.ModuleList()
         for a, b in zip(reversed(dims[2:]), reversed(dims[1:-1])):
-            self.up.append(nn.ModuleList([FiLMResBlock(a * 2, b, cond, k, g), FiLMResBlock(b, b, cond, k, g),
-                                          nn.ConvTranspose1d(b, b, 4, 2, 1)]))
+            self.up.append(
+                nn.ModuleList(
+                    [
+                        FiLMResBlock(a * 2, b, cond, k, g),
+                        FiLMResBlock(b, b, cond, k, g),
+                        nn.ConvTranspose1d(b, b, 4, 2, 1),
+                    ]
+                )
+            )
         self.out = nn.Sequential(ConvBlock(dims[1], dims[1], k, g), nn.Conv1d(dims[1], action_dim, 1))
 
     def forward(self, x: torch.Tensor, k: torch.Tensor, obs: torch.Tensor, goal: torch.Tensor) -> torch.Tensor:
@@ -103,13 +118,13 @@ class GoalConditionedUnet(nn.Module):
         cond = torch.cat([context, self.step(k)], dim=-1)
         h = x.transpose(1, 2)  # (B, A, h_a): convolve along time
         skips = []
-        for r1, r2, down in self.down:
+        for r1, r2, down in cast(list[tuple[nn.Module, nn.Module, nn.Module]], self.down):
             h = r2(r1(h, cond), cond)
             skips.append(h)
             h = down(h)
         for r in self.mid:
             h = r(h, cond)
-        for r1, r2, up in self.up:
+        for r1, r2, up in cast(list[tuple[nn.Module, nn.Module, nn.Module]], self.up):
             h = torch.cat([h, skips.pop()], dim=1)
             h = up(r2(r1(h, cond), cond))
         return self.out(h).transpose(1, 2)
@@ -136,8 +151,17 @@ class DDPM:
         return [int(round(x)) for x in torch.linspace(start, 0, steps).tolist()]
 
     @torch.no_grad()
-    def sample(self, model: nn.Module, shape, obs, goal, steps: int, generator: torch.Generator | None = None,
-               init: torch.Tensor | None = None, strength: float = 0.5) -> torch.Tensor:
+    def sample(
+        self,
+        model: Any,
+        shape,
+        obs,
+        goal,
+        steps: int,
+        generator: torch.Generator | None = None,
+        init: torch.Tensor | None = None,
+        strength: float = 0.5,
+    ) -> torch.Tensor:
         """Denoise from Gaussian noise in `steps` strided steps; with `init` (a warm start), noise
         `init` to the fraction `strength` of the schedule and denoise from there in proportionally
         fewer steps, so the chunk stays in the mode of `init` unless the observation disagrees."""

@@ -42,8 +42,14 @@ class Policy:
         return len(self.normalizer.lo["action"])
 
     @torch.no_grad()
-    def act(self, obs: np.ndarray, goal: np.ndarray, generator: torch.Generator | None = None,
-            init: np.ndarray | None = None, strength: float = WARM_STRENGTH) -> np.ndarray:
+    def act(
+        self,
+        obs: np.ndarray,
+        goal: np.ndarray,
+        generator: torch.Generator | None = None,
+        init: np.ndarray | None = None,
+        strength: float = WARM_STRENGTH,
+    ) -> np.ndarray:
         """obs (B, h_o, S), goal (B, 3) -> actions (B, h_a, A); `init` (B, h_a, A) warm-starts the denoising
         (its offsets are clipped to the trained range [-1, 1] first)."""
         n, dev = self.normalizer, self.device
@@ -53,12 +59,13 @@ class Policy:
 
         o = t(n.normalize("state", np.asarray(obs, np.float32)))
         g = t(n.normalize("goal", np.asarray(goal, np.float32)))
-        q = np.asarray(obs, np.float32)[:, -1:, self.state_dim - self.action_dim:]  # actions are offsets from q
+        q = np.asarray(obs, np.float32)[:, -1:, self.state_dim - self.action_dim :]  # actions are offsets from q
         x0 = None if init is None else t(np.clip(n.normalize("delta", np.asarray(init, np.float32) - q), -1.0, 1.0))
         shape = (o.shape[0], self.cfg.action_horizon, self.action_dim)
         with autocast(dev):
-            x = DDPM(self.cfg.train_steps).sample(self.model, shape, o, g, self.cfg.inference_steps, generator, x0,
-                                                  strength)
+            x = DDPM(self.cfg.train_steps).sample(
+                self.model, shape, o, g, self.cfg.inference_steps, generator, x0, strength
+            )
         return n.unnormalize("delta", x.float().cpu().numpy()) + q
 
 
@@ -66,8 +73,10 @@ def load_policy(path: str | Path, device: torch.device | str = "cpu") -> Policy:
     """The EMA policy stored in a checkpoint written by the trainer, on `device`."""
     ck = torch.load(path, map_location="cpu", weights_only=True)  # plain data and tensors only: no pickle code
     if ck.get("format") != CHECKPOINT_FORMAT:
-        raise ValueError(f"{path}: checkpoint format {ck.get('format')}, this trainer reads format {CHECKPOINT_FORMAT} "
-                         f"(retrain with this code version)")
+        raise ValueError(
+            f"{path}: checkpoint format {ck.get('format')}, this trainer reads format {CHECKPOINT_FORMAT} "
+            f"(retrain with this code version)"
+        )
     cfg = TrainConfig.from_dict(ck["config"])
     norm = Normalizer.from_dict(ck["normalizer"])
     model = build_model(cfg, len(norm.lo["state"]), len(norm.lo["action"]))

@@ -9,6 +9,7 @@ import math
 import time
 from dataclasses import dataclass
 from pathlib import Path
+from typing import cast
 
 import numpy as np
 import torch
@@ -18,7 +19,7 @@ from factory.store import Store
 from trainer.config import TrainConfig
 from trainer.data import Normalizer, WindowSampler, delta_range, load_version, split_demos
 from trainer.device import autocast
-from trainer.model import DDPM
+from trainer.model import DDPM, GoalConditionedUnet
 from trainer.policy import CHECKPOINT_FORMAT, Policy, build_model
 
 
@@ -54,11 +55,17 @@ class Batch:
     goal: torch.Tensor
 
 
-def make_batch(sampler: WindowSampler, norm: Normalizer, rng: np.random.Generator, size: int, index=None,
-               device: torch.device | str = "cpu") -> Batch:
+def make_batch(
+    sampler: WindowSampler,
+    norm: Normalizer,
+    rng: np.random.Generator,
+    size: int,
+    index=None,
+    device: torch.device | str = "cpu",
+) -> Batch:
     """Normalised windows; the actions become offsets from the last observed joints."""
     o, a, g, _ = sampler.sample(rng, size, index)
-    delta = a - o[:, -1:, o.shape[2] - a.shape[2]:]
+    delta = a - o[:, -1:, o.shape[2] - a.shape[2] :]
 
     def t(x):
         return torch.from_numpy(np.ascontiguousarray(x, np.float32)).to(device)
@@ -91,17 +98,31 @@ def _cpu(tree):
 class Trainer:
     """One training run of one dataset version into one output folder."""
 
-    def __init__(self, store: Store, version: str, cfg: TrainConfig, out: Path, meta: dict,
-                 device: torch.device | str = "cpu", snapshot_steps: tuple[int, ...] = (), compile: bool = False):
+    def __init__(
+        self,
+        store: Store,
+        version: str,
+        cfg: TrainConfig,
+        out: Path,
+        meta: dict,
+        device: torch.device | str = "cpu",
+        snapshot_steps: tuple[int, ...] = (),
+        compile: bool = False,
+    ):
         self.cfg, self.out, self.device = cfg, Path(out), torch.device(device)
         self.snapshot_steps = frozenset(snapshot_steps)
         episodes, self.manifest, self.manifest_sha = load_version(store, version)
         # Offsets are not in the manifest: their range is computed once from the whole dataset.
-        self.norm = Normalizer.from_manifest(self.manifest, delta_range(episodes, cfg.action_horizon, cfg.run_tolerance))
+        self.norm = Normalizer.from_manifest(
+            self.manifest, delta_range(episodes, cfg.action_horizon, cfg.run_tolerance)
+        )
         train_ep, val_ep = split_demos(episodes, cfg.val_fraction, cfg.seed)
         self.train = WindowSampler(train_ep, cfg.obs_horizon, cfg.action_horizon, cfg.run_tolerance)
-        self.val = WindowSampler(val_ep, cfg.obs_horizon, cfg.action_horizon, cfg.run_tolerance) \
-            if val_ep is not None else None
+        self.val = (
+            WindowSampler(val_ep, cfg.obs_horizon, cfg.action_horizon, cfg.run_tolerance)
+            if val_ep is not None
+            else None
+        )
         if self.val is not None and not self.val.num_windows:
             self.val = None
         torch.manual_seed(cfg.seed)
@@ -111,7 +132,9 @@ class Trainer:
         # rate on one CPU core, docs/trainer.md, "Speed") for a compile of a few minutes; it shares the
         # parameters, so checkpoints, the EMA and evaluation use the plain module.
         self.train_model = torch.compile(self.model) if compile else self.model
-        self.opt = torch.optim.AdamW(self.model.parameters(), lr=cfg.lr, betas=(0.95, 0.999), weight_decay=cfg.weight_decay)
+        self.opt = torch.optim.AdamW(
+            self.model.parameters(), lr=cfg.lr, betas=(0.95, 0.999), weight_decay=cfg.weight_decay
+        )
         self.ddpm = DDPM(cfg.train_steps)
         self.windows = cfg.windows_per_epoch or self.train.num_windows
         self.steps_per_epoch = max(1, self.windows // cfg.batch_size)
@@ -119,18 +142,38 @@ class Trainer:
         self.rng = np.random.default_rng(cfg.seed)
         self.gen = torch.Generator().manual_seed(cfg.seed)
         self.step, self.epoch, self.best = 0, 0, math.inf
-        self.meta = {**meta, "dataset_version": version, "manifest_sha256": self.manifest_sha,
-                     "task": self.manifest.task, "planner": self.manifest.planner, "dt": self.manifest.dt,
-                     "seed": cfg.seed, "device": self.device.type, "compiled": compile, "train_windows": self.train.num_windows,
-                     "train_demos": int(len(np.unique(train_ep.demo)))}
+        self.meta = {
+            **meta,
+            "dataset_version": version,
+            "manifest_sha256": self.manifest_sha,
+            "task": self.manifest.task,
+            "planner": self.manifest.planner,
+            "dt": self.manifest.dt,
+            "seed": cfg.seed,
+            "device": self.device.type,
+            "compiled": compile,
+            "train_windows": self.train.num_windows,
+            "train_demos": int(len(np.unique(train_ep.demo))),
+        }
 
     # --- checkpoints -------------------------------------------------------------------------
     def state(self) -> dict:
-        return {"format": CHECKPOINT_FORMAT, "config": self.cfg.to_dict(), "normalizer": self.norm.to_dict(),
-                "meta": self.meta, "model": _cpu(self.model.state_dict()), "ema": _cpu(self.ema.model.state_dict()),
-                "ema_step": self.ema.step, "optimizer": _cpu(self.opt.state_dict()), "step": self.step,
-                "epoch": self.epoch, "best": self.best, "rng": self.rng.bit_generator.state,
-                "gen": self.gen.get_state(), "torch_rng": torch.get_rng_state()}
+        return {
+            "format": CHECKPOINT_FORMAT,
+            "config": self.cfg.to_dict(),
+            "normalizer": self.norm.to_dict(),
+            "meta": self.meta,
+            "model": _cpu(self.model.state_dict()),
+            "ema": _cpu(self.ema.model.state_dict()),
+            "ema_step": self.ema.step,
+            "optimizer": _cpu(self.opt.state_dict()),
+            "step": self.step,
+            "epoch": self.epoch,
+            "best": self.best,
+            "rng": self.rng.bit_generator.state,
+            "gen": self.gen.get_state(),
+            "torch_rng": torch.get_rng_state(),
+        }
 
     def save(self, name: str) -> Path:
         self.out.mkdir(parents=True, exist_ok=True)
@@ -157,9 +200,12 @@ class Trainer:
         for group in self.opt.param_groups:
             group["lr"] = self.cfg.lr * lr_factor(self.step, self.cfg.warmup_steps, self.total_steps)
         self.model.train()
-        loss = diffusion_loss(self.train_model, self.ddpm,
-                              make_batch(self.train, self.norm, self.rng, self.cfg.batch_size, device=self.device),
-                              self.gen)
+        loss = diffusion_loss(
+            self.train_model,
+            self.ddpm,
+            make_batch(self.train, self.norm, self.rng, self.cfg.batch_size, device=self.device),
+            self.gen,
+        )
         self.opt.zero_grad(set_to_none=True)
         loss.backward()
         self.opt.step()
@@ -175,7 +221,9 @@ class Trainer:
         sampler = self.val or self.train
         rng, gen = np.random.default_rng(12345), torch.Generator().manual_seed(12345)
         idx = rng.integers(0, sampler.num_windows, n)
-        return float(diffusion_loss(self.ema.model, self.ddpm, make_batch(sampler, self.norm, rng, n, idx, self.device), gen))
+        return float(
+            diffusion_loss(self.ema.model, self.ddpm, make_batch(sampler, self.norm, rng, n, idx, self.device), gen)
+        )
 
     @torch.no_grad()
     def action_error(self, n: int = 256, samples: int = 2) -> float:
@@ -184,10 +232,16 @@ class Trainer:
         sampler = self.val or self.train
         rng = np.random.default_rng(54321)
         o, a, g, _ = sampler.sample(rng, n, rng.integers(0, sampler.num_windows, n))
-        policy = Policy(self.ema.model, self.norm, self.cfg, self.meta, self.device)
+        policy = Policy(cast(GoalConditionedUnet, self.ema.model), self.norm, self.cfg, self.meta, self.device)
         k = self.cfg.execute
-        return float(np.mean([np.abs(policy.act(o, g, torch.Generator().manual_seed(s))[:, :k] - a[:, :k]).mean()
-                              for s in range(samples)]))
+        return float(
+            np.mean(
+                [
+                    np.abs(policy.act(o, g, torch.Generator().manual_seed(s))[:, :k] - a[:, :k]).mean()
+                    for s in range(samples)
+                ]
+            )
+        )
 
     def run(self, progress=None, log=None) -> Path:
         """Train to the configured epoch count; returns the best checkpoint's path."""
@@ -201,9 +255,15 @@ class Trainer:
             val = self.validation_loss()
             act_err = self.action_error()
             rate = self.steps_per_epoch * self.cfg.batch_size / (time.perf_counter() - t0)
-            record = {"epoch": self.epoch, "step": self.step, "loss": float(np.mean(losses)), "val_loss": val,
-                      "val_action_error": act_err,
-                      "lr": self.opt.param_groups[0]["lr"], "samples_per_s": round(rate, 1)}
+            record = {
+                "epoch": self.epoch,
+                "step": self.step,
+                "loss": float(np.mean(losses)),
+                "val_loss": val,
+                "val_action_error": act_err,
+                "lr": self.opt.param_groups[0]["lr"],
+                "samples_per_s": round(rate, 1),
+            }
             if act_err < self.best:  # the best checkpoint is the one whose sampled actions are closest
                 self.best = act_err
                 self.save("best.pt")

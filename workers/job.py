@@ -43,9 +43,11 @@ from workers.errors import WorkerError
 from workers.ray_runtime import ensure_ray
 from workers.shard import load_shard, run_shard, shard_path
 
-SEED_RULE = ("shard k = SeedSequence(seed).spawn(k + 1)[k]; attempt j of shard k has seed "
-             "int(child_j.generate_state(1, uint64)[0] >> 1) for child_j = shard.spawn(shard_size)[j]; "
-             "replay one with `factory plan --seed <meta/demo_seed[i]>`")
+SEED_RULE = (
+    "shard k = SeedSequence(seed).spawn(k + 1)[k]; attempt j of shard k has seed "
+    "int(child_j.generate_state(1, uint64)[0] >> 1) for child_j = shard.spawn(shard_size)[j]; "
+    "replay one with `factory plan --seed <meta/demo_seed[i]>`"
+)
 
 
 class JobFailed(WorkerError):
@@ -84,9 +86,15 @@ class Progress:
         return 60.0 * self.attempted / self.elapsed_s if self.elapsed_s > 0 else 0.0
 
     def to_dict(self) -> dict:
-        return {"attempted": self.attempted, "accepted": self.accepted, "rejected": self.rejected,
-                "shards_done": self.shards_done, "elapsed_s": round(self.elapsed_s, 3),
-                "demos_per_minute": round(self.demos_per_minute, 3), "target": self.target}
+        return {
+            "attempted": self.attempted,
+            "accepted": self.accepted,
+            "rejected": self.rejected,
+            "shards_done": self.shards_done,
+            "elapsed_s": round(self.elapsed_s, 3),
+            "demos_per_minute": round(self.demos_per_minute, 3),
+            "target": self.target,
+        }
 
 
 @dataclass(frozen=True)
@@ -179,15 +187,18 @@ def _schedule(spec: JobSpec, staging, progress: Progress, on_progress, cancel, t
             ray.cancel(ref, force=True)
     if prefix_accepted < spec.num_demos:
         reasons = ", ".join(f"{n} {r}" for r, n in progress.reasons.most_common()) or "none"
-        raise JobFailed(f"only {progress.accepted} of {spec.num_demos} demos accepted after "
-                        f"{progress.attempted} attempts, the cap for this job (num_demos x "
-                        f"max_attempts_factor {spec.max_attempts_factor:g}); rejected: {reasons}")
+        raise JobFailed(
+            f"only {progress.accepted} of {spec.num_demos} demos accepted after "
+            f"{progress.attempted} attempts, the cap for this job (num_demos x "
+            f"max_attempts_factor {spec.max_attempts_factor:g}); rejected: {reasons}"
+        )
     return done
 
 
 def _select(spec: JobSpec, done: dict[int, list]) -> tuple[list[dict], list[dict]]:
     """The first num_demos accepted attempts (in attempt order) and every attempt up to the last one."""
-    taken, attempted = [], []
+    taken: list[dict] = []
+    attempted: list[dict] = []
     for k in sorted(done):
         for s in done[k]:
             if len(taken) == spec.num_demos:
@@ -202,8 +213,12 @@ def _assemble(spec: JobSpec, staging, taken: list[dict]) -> tuple[dict, dict, di
     """Concatenate the chosen demos' episodes from the shard files into the published layout."""
     index = {s["attempt"]: i for i, s in enumerate(taken)}
     last_shard = taken[-1]["attempt"] // spec.shard_size
-    parts = {k: [] for k in ("object_pose", "robot_q", "action", "plan_object_pose", "plan_robot_q")}
-    lengths, demo, contact_off = [], [], []
+    parts: dict[str, list[np.ndarray]] = {
+        k: [] for k in ("object_pose", "robot_q", "action", "plan_object_pose", "plan_robot_q")
+    }
+    lengths: list[int] = []
+    demo: list[int] = []
+    contact_off: list[int] = []
     for k in range(last_shard + 1):
         sh = load_shard(shard_path(staging.shards, k))
         ends = sh["episode_ends"]
@@ -221,21 +236,38 @@ def _assemble(spec: JobSpec, staging, taken: list[dict]) -> tuple[dict, dict, di
     starts = ends - np.array(lengths, np.int64)
     cat = {k: np.concatenate(v).astype(np.float32) for k, v in parts.items()}
     data = {"object_pose": cat["object_pose"], "robot_q": cat["robot_q"], "action": cat["action"]}
-    meta = {"episode_ends": ends, "episode_demo": np.array(demo, np.int64),
-            "episode_contact_end": starts + np.array(contact_off, np.int64)}
-    plan = {"object_pose": cat["plan_object_pose"], "robot_q": cat["plan_robot_q"],
-            "action": cat["action"], "episode_ends": ends.copy()}
-    extra = {"demo_seed": np.array([s["demo_seed"] for s in taken], np.int64),
-             "demo_attempt": np.array([s["attempt"] for s in taken], np.int64)}
+    meta = {
+        "episode_ends": ends,
+        "episode_demo": np.array(demo, np.int64),
+        "episode_contact_end": starts + np.array(contact_off, np.int64),
+    }
+    plan = {
+        "object_pose": cat["plan_object_pose"],
+        "robot_q": cat["plan_robot_q"],
+        "action": cat["action"],
+        "episode_ends": ends.copy(),
+    }
+    extra = {
+        "demo_seed": np.array([s["demo_seed"] for s in taken], np.int64),
+        "demo_attempt": np.array([s["attempt"] for s in taken], np.int64),
+    }
     return data, meta, plan, extra
 
 
-def build_manifest(spec: JobSpec, task, settings: DemoSettings, data, meta, plan, extra, taken, attempted,
-                   job_id, wall_s) -> ManifestBody:
+def build_manifest(
+    spec: JobSpec, task, settings: DemoSettings, data, meta, plan, extra, taken, attempted, job_id, wall_s
+) -> ManifestBody:
     """Everything a reader needs to trust and use the version, except what the store adds."""
     grid = Grid.covering(task.pose_lb, task.pose_ub)
-    ent = entropy_report(data["object_pose"], meta["episode_ends"], meta["episode_demo"],
-                         meta["episode_contact_end"], task.progress_distance, grid, task.action_horizon)
+    ent = entropy_report(
+        data["object_pose"],
+        meta["episode_ends"],
+        meta["episode_demo"],
+        meta["episode_contact_end"],
+        task.progress_distance,
+        grid,
+        task.action_horizon,
+    )
     n_att = len(attempted)
     fields = {f"data/{k}": field_stats(v) for k, v in data.items()}
     fields.update({f"plan/{k}": field_stats(v) for k, v in plan.items()})
@@ -278,14 +310,22 @@ def build_manifest(spec: JobSpec, task, settings: DemoSettings, data, meta, plan
         },
         rejected=dict(reasons.most_common()),
         demos=[{k: s.get(k) for k in keep} for s in taken],
-        generation={"wall_seconds": round(wall_s, 3), "workers": spec.workers,
-                    "demos_per_minute": round(60 * n_att / wall_s, 3) if wall_s > 0 else None},
+        generation={
+            "wall_seconds": round(wall_s, 3),
+            "workers": spec.workers,
+            "demos_per_minute": round(60 * n_att / wall_s, 3) if wall_s > 0 else None,
+        },
     )
 
 
-def run_job(spec: JobSpec, home=None, job_id: str | None = None,
-            on_progress: Callable[[Progress], None] | None = None,
-            cancel: CancelToken | None = None, clean: bool = True) -> JobResult:
+def run_job(
+    spec: JobSpec,
+    home=None,
+    job_id: str | None = None,
+    on_progress: Callable[[Progress], None] | None = None,
+    cancel: CancelToken | None = None,
+    clean: bool = True,
+) -> JobResult:
     """Generate and publish one dataset version; raises JobFailed / JobCancelled, publishing nothing.
 
     A `job_id` whose staging holds finished shards resumes from them. `clean` first removes

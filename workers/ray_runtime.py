@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import hashlib
+import logging
 import os
 import secrets
 import tempfile
@@ -54,7 +55,7 @@ def ensure_ray(home: Path, num_cpus: int | None = None) -> dict:
         if threading.current_thread() is not threading.main_thread():
             warnings.warn("starting Ray outside the main thread: it stops when this thread ends", stacklevel=2)
         if address:
-            ray.init(address=address, logging_level="WARNING", log_to_driver=False)
+            ray.init(address=address, logging_level=logging.WARNING, log_to_driver=False)
         else:
             temp = ray_temp_dir(Path(home))
             temp.mkdir(parents=True, exist_ok=True)
@@ -65,13 +66,22 @@ def ensure_ray(home: Path, num_cpus: int | None = None) -> dict:
                 token.write_text(secrets.token_hex(32))
                 token.chmod(0o600)
             os.environ.setdefault("RAY_AUTH_TOKEN_PATH", str(token))
-            ray.init(num_cpus=num_cpus or os.cpu_count(), include_dashboard=False,
-                     _node_ip_address="127.0.0.1", _temp_dir=str(temp), namespace="contact-factory",
-                     logging_level="WARNING", log_to_driver=False,
-                     object_store_memory=512 * 1024 * 1024)
+            ray.init(
+                num_cpus=num_cpus or os.cpu_count(),
+                include_dashboard=False,
+                _node_ip_address="127.0.0.1",
+                _temp_dir=str(temp),
+                namespace="contact-factory",
+                logging_level=logging.WARNING,
+                log_to_driver=False,
+                object_store_memory=512 * 1024 * 1024,
+            )
     nodes = [n for n in ray.nodes() if n.get("Alive")]
-    return {"address": address or "embedded", "nodes": [n["NodeManagerAddress"] for n in nodes],
-            "cpus": int(ray.cluster_resources().get("CPU", 0))}
+    return {
+        "address": address or "embedded",
+        "nodes": [n["NodeManagerAddress"] for n in nodes],
+        "cpus": int(ray.cluster_resources().get("CPU", 0)),
+    }
 
 
 def shutdown_ray() -> None:

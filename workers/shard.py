@@ -70,42 +70,60 @@ def run_shard(spec_json: str, shard: int, shards_dir: str, failpoint: str | None
     spec = JobSpec.model_validate_json(spec_json)
     task, cm, world = _models(spec.task)
     first = shard * spec.shard_size
-    arrays = {k: [] for k in ("object_pose", "robot_q", "action", "plan_object_pose", "plan_robot_q")}
-    ends, attempt_of, contact_end, summaries = [], [], [], []
+    arrays: dict[str, list[np.ndarray]] = {
+        k: [] for k in ("object_pose", "robot_q", "action", "plan_object_pose", "plan_robot_q")
+    }
+    ends: list[int] = []
+    attempt_of: list[int] = []
+    contact_end: list[int] = []
+    summaries: list[dict] = []
     n = 0
     for j, seed in enumerate(demo_seeds(spec.seed, shard, spec.shard_size)):
         attempt = first + j
         try:
-            demo = make_demo(task, spec.planner, seed, cm=cm, world=world,
-                             rollout_cfg=RolloutConfig(execution=spec.execution))
+            demo = make_demo(
+                task, spec.planner, seed, cm=cm, world=world, rollout_cfg=RolloutConfig(execution=spec.execution)
+            )
             s = demo.summary(task)
         except Exception as e:  # a planner failure is a rejected attempt, not a failed job
-            demo, s = None, {"accepted": False, "reject_reason": f"error: {type(e).__name__}: {e}",
-                             "plan_success": False, "success": False}
+            demo, s = (
+                None,
+                {
+                    "accepted": False,
+                    "reject_reason": f"error: {type(e).__name__}: {e}",
+                    "plan_success": False,
+                    "success": False,
+                },
+            )
         s.update(attempt=attempt, demo_seed=seed)
         summaries.append(s)
         if j == 0:
             _maybe_die(failpoint, shard, Path(shards_dir))
         if demo is None or not s["accepted"]:
             continue
-        for e in demo.rollout.episodes:
-            arrays["object_pose"].append(e.object_pose)
-            arrays["robot_q"].append(e.robot_q)
-            arrays["action"].append(e.action)
-            arrays["plan_object_pose"].append(e.plan_object_pose)
-            arrays["plan_robot_q"].append(e.plan_robot_q)
-            contact_end.append(n + e.contact_end)
-            n += len(e)
+        for ep in demo.rollout.episodes:
+            arrays["object_pose"].append(ep.object_pose)
+            arrays["robot_q"].append(ep.robot_q)
+            arrays["action"].append(ep.action)
+            arrays["plan_object_pose"].append(ep.plan_object_pose)
+            arrays["plan_robot_q"].append(ep.plan_robot_q)
+            contact_end.append(n + ep.contact_end)
+            n += len(ep)
             ends.append(n)
             attempt_of.append(attempt)
-    out = {k: (np.concatenate(v) if v else np.zeros((0, 3 if "pose" in k else cm.n_robot))).astype(np.float32)
-           for k, v in arrays.items()}
-    out.update(episode_ends=np.array(ends, np.int64), episode_attempt=np.array(attempt_of, np.int64),
-               episode_contact_end=np.array(contact_end, np.int64),
-               summaries=np.array(json.dumps(summaries, sort_keys=True)))
+    out = {
+        k: (np.concatenate(v) if v else np.zeros((0, 3 if "pose" in k else cm.n_robot))).astype(np.float32)
+        for k, v in arrays.items()
+    }
+    out.update(
+        episode_ends=np.array(ends, np.int64),
+        episode_attempt=np.array(attempt_of, np.int64),
+        episode_contact_end=np.array(contact_end, np.int64),
+        summaries=np.array(json.dumps(summaries, sort_keys=True)),
+    )
     path = shard_path(Path(shards_dir), shard)
     with atomic_open(path) as f:
-        np.savez(f, **out)
+        np.savez(f, **out)  # type: ignore[arg-type]  # numpy's stub types **kwds as allow_pickle
     return {"shard": shard, "summaries": summaries}
 
 

@@ -36,8 +36,7 @@ class Contacts:
         J_rel maps v to the velocity of A's witness point relative to B's. With world-frame
         Jacobians the point velocity is v_O + omega x p, and d'(omega x p) = (p x d)' omega.
         """
-        D = np.concatenate([dirs, cross(self.p_a[:, None, :], dirs),
-                            -dirs, -cross(self.p_b[:, None, :], dirs)], axis=2)
+        D = np.concatenate([dirs, cross(self.p_a[:, None, :], dirs), -dirs, -cross(self.p_b[:, None, :], dirs)], axis=2)
         return np.matmul(D, self.J_ab)
 
     @property

@@ -87,9 +87,9 @@ class StepResult:
 class SmoothedStepResult(StepResult):
     """A smoothed step plus its linearisation q+ ~ c (+) B (u' - q_a) around the command used."""
 
-    B: np.ndarray = None  # (nv, n_robot): d/du of q+'s tangent displacement from q, i.e. h dv/du
-    c: np.ndarray = None  # (nq,) drift: the linear model's prediction at u' = q_a
-    dz_du: np.ndarray = None  # (rows, n_robot): sensitivity of the barrier impulses z to u
+    B: np.ndarray = None  # type: ignore[assignment]  # set by every smoothed step; (nv, n_robot): d/du of q+'s tangent displacement from q, i.e. h dv/du
+    c: np.ndarray = None  # type: ignore[assignment]  # (nq,) drift: the linear model's prediction at u' = q_a
+    dz_du: np.ndarray = None  # type: ignore[assignment]  # (rows, n_robot): sensitivity of the barrier impulses z to u
 
 
 class InvalidInput(FactoryError, ValueError):
@@ -118,7 +118,7 @@ class ContactModel:
     def check_q(self, q) -> np.ndarray:
         """q as a float array, or InvalidInput naming what is wrong."""
         q = self._checked(q, self.nq, "configuration q")
-        self._check_limits(q[self.pm.n_obj_q:], "configuration q")
+        self._check_limits(q[self.pm.n_obj_q :], "configuration q")
         if self.scene.obj.motion == "free":
             nrm = np.linalg.norm(q[3:7])
             if abs(nrm - 1.0) > 1e-6:
@@ -148,7 +148,8 @@ class ContactModel:
             raise InvalidInput(
                 f"{what}: joint {self._names[k]} = {x[k]:.4f} rad is outside its limits "
                 f"[{self.lower[k]:.4f}, {self.upper[k]:.4f}]"
-                + (f" (and {len(out) - 1} more joints)" if len(out) > 1 else ""))
+                + (f" (and {len(out) - 1} more joints)" if len(out) > 1 else "")
+            )
 
     # ----------------------------------------------------------------- assembly
     def detect(self, q) -> Contacts:
@@ -161,7 +162,7 @@ class ContactModel:
         qd = np.concatenate([self._mass_diag, h * h * self.kp])
         b = np.zeros(self.nv)
         b[:n_o] = h * self._object_gravity(q)
-        b[n_o:] = h * self.kp * (u - q[self.pm.n_obj_q:])
+        b[n_o:] = h * self.kp * (u - q[self.pm.n_obj_q :])
         rays = pyramid_rays(contacts, self.params.n_d)
         C = contacts.project(rays).reshape(-1, self.nv)
         e = np.repeat(contacts.phi / h, self.params.n_d)
@@ -220,9 +221,8 @@ class ContactModel:
         rhs[rows, np.arange(self.n_robot)] = kappa * h * h * self.kp
         B = np.zeros((self.nv, self.n_robot))
         B[prob.free] = dpotrs(sol.chol, rhs, lower=1)[0]
-        dq_c = h * v - B @ (u - q[self.pm.n_obj_q:])
+        dq_c = h * v - B @ (u - q[self.pm.n_obj_q :])
         c = self.pm.integrate(q, dq_c)
         # z = 1 / (kappa slack), slack = C v + e: dz/du = -kappa z^2 C dv/du, with dv/du = B / h.
         dz_du = -(kappa * z * z)[:, None] * (prob.C @ (B[prob.free] / h))
         return SmoothedStepResult(q_next, v, contacts, imp, forces, sol.iterations, z, B=B, c=c, dz_du=dz_du)
-

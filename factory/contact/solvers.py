@@ -70,8 +70,9 @@ class BarrierSolution:
     iterations: int
 
 
-def barrier_newton(qd, b, C, e, kappa: float, v0=None, tol: float = 1e-10,
-                   max_iter: int = 100, alpha: float = 0.4, beta: float = 0.5) -> BarrierSolution:
+def barrier_newton(
+    qd, b, C, e, kappa: float, v0=None, tol: float = 1e-10, max_iter: int = 100, alpha: float = 0.4, beta: float = 0.5
+) -> BarrierSolution:
     """Damped Newton with backtracking on the log-barrier problem, from a strictly feasible v0."""
     n = len(qd)
     kq = kappa * qd
@@ -129,8 +130,15 @@ def solve_dense_qp(H, g, C, lower, upper, eps: float = 1e-9) -> np.ndarray:
     # always feasible in the callers); a tiny threshold keeps it from stopping early.
     qp.settings.eps_primal_inf = 1e-14
     qp.settings.eps_dual_inf = 1e-14
-    qp.init(np.asarray(H, float), np.asarray(g, float), None, None, np.asarray(C, float),
-            np.asarray(lower, float), np.asarray(upper, float))
+    qp.init(
+        np.asarray(H, float),
+        np.asarray(g, float),
+        None,
+        None,
+        np.asarray(C, float),
+        np.asarray(lower, float),
+        np.asarray(upper, float),
+    )
     qp.solve()
     status = qp.results.info.status
     if status != proxsuite.proxqp.QPSolverOutput.PROXQP_SOLVED:

@@ -32,8 +32,16 @@ class GraspConfig:
     min_gap: float = 0.002  # m; and stay this far away, so the transit ends free
 
     def __post_init__(self):
-        require_positive(self, "tries_per_arm", "sweep_samples", "sweep_tolerance", "envelop_tolerance",
-                         "envelop_step", "pair_tries", "max_gap")
+        require_positive(
+            self,
+            "tries_per_arm",
+            "sweep_samples",
+            "sweep_tolerance",
+            "envelop_tolerance",
+            "envelop_step",
+            "pair_tries",
+            "max_gap",
+        )
         if not 0 <= self.min_gap < self.max_gap:
             raise BadConfig(f"GraspConfig needs 0 <= min_gap < max_gap, got {self.min_gap}, {self.max_gap}")
 
@@ -65,9 +73,16 @@ class Grasp:
     near: np.ndarray  # (n_robot,) first joints at the swept contact angle, second joints still open
 
 
-def sample_arm(cm: ContactModel, task: Task, q_obj: np.ndarray, robot: int, rng: np.random.Generator,
-               cfg: GraspConfig = GraspConfig()) -> tuple[np.ndarray, np.ndarray, np.ndarray] | None:
+def sample_arm(
+    cm: ContactModel,
+    task: Task,
+    q_obj: np.ndarray,
+    robot: int,
+    rng: np.random.Generator,
+    cfg: GraspConfig = GraspConfig(),
+) -> tuple[np.ndarray, np.ndarray, np.ndarray] | None:
     """One arm's near-contact joints (others parked) with its far and near approach poses, or None."""
+    assert task.grasp_sweeps is not None and task.park is not None, f"task {task.name} has no grasp sweeps"
     sl = robot_slices(cm)[robot]
     sweeps = task.grasp_sweeps[sl]
     base = task.park.copy()
@@ -110,14 +125,16 @@ def sample_arm(cm: ContactModel, task: Task, q_obj: np.ndarray, robot: int, rng:
     return arm, far, near
 
 
-def sample_grasp(cm: ContactModel, task: Task, q_obj: np.ndarray, rng: np.random.Generator,
-                 cfg: GraspConfig = GraspConfig()) -> Grasp | None:
+def sample_grasp(
+    cm: ContactModel, task: Task, q_obj: np.ndarray, rng: np.random.Generator, cfg: GraspConfig = GraspConfig()
+) -> Grasp | None:
     """Robot joints (all arms) near contact with the object at q_obj, or None."""
     slices = robot_slices(cm)
     candidates = []
     for robot in range(len(slices)):
-        found = [a for a in (sample_arm(cm, task, q_obj, robot, rng, cfg) for _ in range(cfg.tries_per_arm))
-                 if a is not None]
+        found = [
+            a for a in (sample_arm(cm, task, q_obj, robot, rng, cfg) for _ in range(cfg.tries_per_arm)) if a is not None
+        ]
         if not found:
             return None
         candidates.append(found)

@@ -42,11 +42,21 @@ class GreedyConfig:
     transit: TransitConfig = field(default_factory=TransitConfig)
 
     def __post_init__(self):
-        require_positive(self, "max_grasps", "grasp_candidates", "max_segments", "max_segment_steps",
-                         "stall_window", "goal_fraction", "max_approach_steps")
+        require_positive(
+            self,
+            "max_grasps",
+            "grasp_candidates",
+            "max_segments",
+            "max_segment_steps",
+            "stall_window",
+            "goal_fraction",
+            "max_approach_steps",
+        )
         if self.limit_tolerance < 0 or self.stall_progress < 0 or self.backtrack_after < 1 or self.max_backtracks < 0:
-            raise BadConfig("GreedyConfig: limit_tolerance, stall_progress and max_backtracks must be "
-                            "non-negative, backtrack_after at least 1")
+            raise BadConfig(
+                "GreedyConfig: limit_tolerance, stall_progress and max_backtracks must be "
+                "non-negative, backtrack_after at least 1"
+            )
 
 
 def reached(task: Task, q_obj: np.ndarray, fraction: float) -> bool:
@@ -65,8 +75,9 @@ END_SAFETY_CAP = "safety_cap"  # max_segment_steps reached (far above typical le
 SEGMENT_ENDS = (END_GOAL, END_JOINT_LIMIT, END_NO_IMPROVEMENT, END_STALL, END_LOST_CONTACT, END_SAFETY_CAP)
 
 
-def push_segment(cm: ContactModel, task: Task, q: np.ndarray, goal: np.ndarray,
-                 cfg: GreedyConfig) -> tuple[Segment | None, str]:
+def push_segment(
+    cm: ContactModel, task: Task, q: np.ndarray, goal: np.ndarray, cfg: GreedyConfig
+) -> tuple[Segment | None, str]:
     """Iterate PlanContact toward `goal` from grasp q until it gives up; the segment (None if not one
     step moved the object) and why it ended (one of SEGMENT_ENDS).
 
@@ -74,7 +85,9 @@ def push_segment(cm: ContactModel, task: Task, q: np.ndarray, goal: np.ndarray,
     pushing: the segment ends when no command improves, and that end counts as a joint limit if
     one was active then, which is the paper's "push until a joint limit".
     """
-    qs, us, errs = [q], [], []
+    qs: list[np.ndarray] = [q]
+    us: list[np.ndarray] = []
+    errs: list[float] = []
     n_o = cm.pm.n_obj_q
     approaching = 0
     why = END_SAFETY_CAP
@@ -109,7 +122,7 @@ def push_segment(cm: ContactModel, task: Task, q: np.ndarray, goal: np.ndarray,
 def _at_padded_limit(cm: ContactModel, q: np.ndarray, u: np.ndarray, cfg: GreedyConfig) -> bool:
     """Whether the command or the joints sit at (or beyond) a padded joint limit."""
     lo, hi = padded_limits(cm, cfg.contact.limit_padding)
-    r = q[cm.pm.n_obj_q:]
+    r = q[cm.pm.n_obj_q :]
     tol = cfg.limit_tolerance
     return bool(np.any((u <= lo + tol) | (u >= hi - tol) | (r <= lo + tol) | (r >= hi - tol)))
 
@@ -121,8 +134,9 @@ def transit_segment(q: np.ndarray, waypoints: list[np.ndarray], n_o: int) -> Seg
     return Segment(TRANSIT, qs, np.array(robot))
 
 
-def greedy_search(cm: ContactModel, task: Task, q0: np.ndarray, rng: np.random.Generator,
-                  cfg: GreedyConfig = GreedyConfig()) -> Plan:
+def greedy_search(
+    cm: ContactModel, task: Task, q0: np.ndarray, rng: np.random.Generator, cfg: GreedyConfig = GreedyConfig()
+) -> Plan:
     """Plan from q0 (object pose + robot joints) to the task's goal."""
     n_o = cm.pm.n_obj_q
     q = np.asarray(q0, float)
@@ -137,7 +151,7 @@ def greedy_search(cm: ContactModel, task: Task, q0: np.ndarray, rng: np.random.G
         # Sample a few grasps, push from each as far as PlanContact goes and keep the one that
         # brings the object closest to the goal (still greedy: every push aims at the goal).
         err_now = object_error(task, cfg.contact, q[:n_o], task.goal)
-        candidates = []
+        candidates: list = []
         for _ in range(cfg.grasp_candidates):
             if grasps >= cfg.max_grasps:
                 break
@@ -178,5 +192,11 @@ def greedy_search(cm: ContactModel, task: Task, q0: np.ndarray, rng: np.random.G
         segments += [transit_segment(q, path, n_o), push]
         ends.append(end)
         q = push.q[-1]
-    return Plan("greedy", np.asarray(q0, float), tuple(segments), reached(task, q[:n_o], cfg.goal_fraction),
-                calls, {"grasps_sampled": grasps, "grasps_unused": why, "segment_ends": ends})
+    return Plan(
+        "greedy",
+        np.asarray(q0, float),
+        tuple(segments),
+        reached(task, q[:n_o], cfg.goal_fraction),
+        calls,
+        {"grasps_sampled": grasps, "grasps_unused": why, "segment_ends": ends},
+    )

@@ -102,16 +102,23 @@ def forward(cm: ContactModel, q: np.ndarray, u: np.ndarray, cfg: PlanContactConf
     return cm.smoothed_step(q, u, kappa=cfg.forward_kappa).q_next
 
 
-def linearize(cm: ContactModel, q: np.ndarray, u_bar: np.ndarray,
-              cfg: PlanContactConfig = PlanContactConfig()) -> Linearization:
+def linearize(
+    cm: ContactModel, q: np.ndarray, u_bar: np.ndarray, cfg: PlanContactConfig = PlanContactConfig()
+) -> Linearization:
     """B of the smoothed model and the forward step's object pose, both at u_bar."""
     sm = cm.smoothed_step(q, u_bar, kappa=cfg.kappa)
-    return Linearization(sm.B, forward(cm, q, u_bar, cfg)[:cm.pm.n_obj_q], sm.z, sm.dz_du)
+    return Linearization(sm.B, forward(cm, q, u_bar, cfg)[: cm.pm.n_obj_q], sm.z, sm.dz_du)
 
 
-def plan_contact(cm: ContactModel, task: Task, q: np.ndarray, q_des: np.ndarray, u_bar: np.ndarray,
-                 cfg: PlanContactConfig = PlanContactConfig(),
-                 lin: Linearization | None = None) -> ContactStep | None:
+def plan_contact(
+    cm: ContactModel,
+    task: Task,
+    q: np.ndarray,
+    q_des: np.ndarray,
+    u_bar: np.ndarray,
+    cfg: PlanContactConfig = PlanContactConfig(),
+    lin: Linearization | None = None,
+) -> ContactStep | None:
     """The best accepted command toward q_des from q, or None if no trust region improves."""
     n_o = cm.pm.n_obj_q
     if lin is None:
@@ -157,7 +164,7 @@ def plan_contact(cm: ContactModel, task: Task, q: np.ndarray, q_des: np.ndarray,
     while s >= cfg.min_trust_region - 1e-12:
         lower = np.concatenate([np.maximum(-s, lo - u_bar), lb_xy - base[:2]])
         upper = np.concatenate([np.minimum(s, hi - u_bar), ub_xy - base[:2]])
-        lower[:cm.n_robot] = np.minimum(lower[:cm.n_robot], upper[:cm.n_robot])  # u_bar beyond padding
+        lower[: cm.n_robot] = np.minimum(lower[: cm.n_robot], upper[: cm.n_robot])  # u_bar beyond padding
         if len(C) > len(lower):
             lower = np.concatenate([lower, -lin.z])
             upper = np.concatenate([upper, np.full(len(lin.z), 1e20)])
@@ -181,8 +188,9 @@ def plan_contact(cm: ContactModel, task: Task, q: np.ndarray, q_des: np.ndarray,
     return _approach_step(cm, task, q, u_bar, err0, cfg, lo, hi)
 
 
-def _approach_step(cm: ContactModel, task: Task, q, u_bar, err0: float, cfg: PlanContactConfig,
-                   lo, hi) -> ContactStep | None:
+def _approach_step(
+    cm: ContactModel, task: Task, q, u_bar, err0: float, cfg: PlanContactConfig, lo, hi
+) -> ContactStep | None:
     """Turn the first joint of every arm that has lost the object back toward it (as the grasp
     sampler's sweep does), stopping just short of contact; the object is not touched.
 
@@ -198,6 +206,7 @@ def _approach_step(cm: ContactModel, task: Task, q, u_bar, err0: float, cfg: Pla
         if object_clearance(cm, q_try, robot) <= cfg.approach_gap:
             continue
         j = sl.start
+        assert task.grasp_sweeps is not None
         direction = np.sign(task.grasp_sweeps[j, 1] - task.grasp_sweeps[j, 0])
 
         def clear(d, j=j, direction=direction, robot=robot):  # called only in this iteration
@@ -229,6 +238,8 @@ def _approach_step(cm: ContactModel, task: Task, q, u_bar, err0: float, cfg: Pla
 
 def _inside_or_not_further(task: Task, xy: np.ndarray, xy_next: np.ndarray) -> bool:
     """The next object position is inside the pose bounds, or no further outside than now."""
+
     def excess(p):
         return np.maximum(task.pose_lb[:2] - p, 0.0) + np.maximum(p - task.pose_ub[:2], 0.0)
+
     return bool(np.all(excess(xy_next) <= excess(xy) + 1e-9))

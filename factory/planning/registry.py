@@ -21,8 +21,7 @@ from factory.tasks.base import Task
 
 
 class Planner(Protocol):
-    def __call__(self, cm: ContactModel, task: Task, q0: np.ndarray, rng: np.random.Generator,
-                 cfg: Any, /) -> Plan: ...
+    def __call__(self, cm: ContactModel, task: Task, q0: np.ndarray, rng: np.random.Generator, cfg: Any, /) -> Plan: ...
 
 
 @dataclass(frozen=True)
@@ -41,7 +40,12 @@ class PlannerEntry:
 
 
 PLANNERS: Registry[PlannerEntry] = Registry("planner")
-PLANNERS.register("greedy", PlannerEntry(greedy_search, GreedyConfig,
-                                         "Greedy Search: push toward the goal until stuck, then regrasp (low entropy)"))
-PLANNERS.register("rrt", PlannerEntry(contact_rrt, RRTConfig,
-                                      "Contact-RRT: a tree over sampled subgoals (high entropy)"))
+PLANNERS.register(
+    "greedy",
+    PlannerEntry(
+        greedy_search, GreedyConfig, "Greedy Search: push toward the goal until stuck, then regrasp (low entropy)"
+    ),
+)
+PLANNERS.register(
+    "rrt", PlannerEntry(contact_rrt, RRTConfig, "Contact-RRT: a tree over sampled subgoals (high entropy)")
+)

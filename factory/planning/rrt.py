@@ -38,8 +38,8 @@ class RRTConfig:
     # one QP step per extension (the first trust region that improves): the
     # reference's extension, and each tree node costs one step.
     contact: PlanContactConfig = field(
-        default_factory=lambda: PlanContactConfig(weights=(1.0, 1.0, 1.0), squeeze_weight=0.0,
-                                                  selection="first"))
+        default_factory=lambda: PlanContactConfig(weights=(1.0, 1.0, 1.0), squeeze_weight=0.0, selection="first")
+    )
     grasp: GraspConfig = field(default_factory=GraspConfig)
     transit: TransitConfig = field(default_factory=TransitConfig)
 
@@ -56,8 +56,12 @@ class Tree:
     """Nodes with parents, edge kinds and commands, and stacked metric data for nearest queries."""
 
     def __init__(self, n_obj: int, capacity: int, regularization: float):
-        self.q, self.u_bar, self.lin, self.parent, self.edge_u = [], [], [], [], []
-        self.grasps = {}  # node -> Grasp, for regrasp nodes
+        self.q: list[np.ndarray] = []
+        self.u_bar: list[np.ndarray] = []
+        self.lin: list = []
+        self.parent: list[int] = []
+        self.edge_u: list = []
+        self.grasps: dict[int, tuple] = {}  # node -> (Grasp, checked waypoints), for regrasp nodes
         self.base = np.zeros((capacity, n_obj))
         self.sigma_inv = np.zeros((capacity, n_obj, n_obj))
         self.reg = regularization
@@ -72,7 +76,7 @@ class Tree:
         self.lin.append(lin)
         self.parent.append(parent)
         self.edge_u.append(edge_u)  # None marks a regrasp edge
-        Bo = lin.B[:len(lin.base)]
+        Bo = lin.B[: len(lin.base)]
         self.base[k] = lin.base
         self.sigma_inv[k] = np.linalg.inv(Bo @ Bo.T + self.reg * np.eye(len(lin.base)))
         return k
@@ -94,8 +98,9 @@ class Tree:
         return out[::-1]
 
 
-def contact_rrt(cm: ContactModel, task: Task, q0: np.ndarray, rng: np.random.Generator,
-                cfg: RRTConfig = RRTConfig()) -> Plan:
+def contact_rrt(
+    cm: ContactModel, task: Task, q0: np.ndarray, rng: np.random.Generator, cfg: RRTConfig = RRTConfig()
+) -> Plan:
     """Grow the tree from q0 until a node reaches the goal or the node budget is spent."""
     n_o = cm.pm.n_obj_q
     q0 = np.asarray(q0, float)
@@ -121,6 +126,7 @@ def contact_rrt(cm: ContactModel, task: Task, q0: np.ndarray, rng: np.random.Gen
             k = tree.add(q_new, grasp.q, lin, i, None)
             tree.grasps[k] = (grasp, way)
         else:
+            assert task.subgoal_lb is not None and task.subgoal_ub is not None, f"task {task.name} has no subgoal box"
             sub = task.goal if rng.random() < cfg.p_goal else rng.uniform(task.subgoal_lb, task.subgoal_ub)
             i = tree.nearest(sub)
             step = plan_contact(cm, task, tree.q[i], sub, tree.u_bar[i], cfg.contact, lin=tree.lin[i])
@@ -166,13 +172,15 @@ def _linearize_or_none(cm, q, u_bar, cfg) -> Linearization | None:
         return None
 
 
-def extract_segments(cm: ContactModel, task: Task, tree: Tree, path: list[int], rng: np.random.Generator,
-                     transit_cfg: TransitConfig) -> list[Segment]:
+def extract_segments(
+    cm: ContactModel, task: Task, tree: Tree, path: list[int], rng: np.random.Generator, transit_cfg: TransitConfig
+) -> list[Segment]:
     """Split a root-to-goal path into contact segments and transits (repeated regrasps trimmed)."""
     n_o = cm.pm.n_obj_q
     segments: list[Segment] = []
     q = tree.q[path[0]]
-    run_q, run_u = [q], []
+    run_q: list[np.ndarray] = [q]
+    run_u: list[np.ndarray] = []
     chain = []  # consecutive regrasps: (grasp, checked waypoints from the node before)
     for k in path[1:]:
         if tree.edge_u[k] is None:

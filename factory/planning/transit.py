@@ -84,6 +84,7 @@ class _Checker:
 
 def set_joint(task: Task, cm: ContactModel, r: np.ndarray, k: int, end: int) -> np.ndarray:
     """Every arm's k-th joint set to its grasp-sweep value `end` (0: the away start, 1: the far end)."""
+    assert task.grasp_sweeps is not None, f"task {task.name} has no grasp sweeps"
     out = r.copy()
     for sl in robot_slices(cm):
         out[sl.start + k] = task.grasp_sweeps[sl.start + k, end]
@@ -111,8 +112,15 @@ def retreat(check: _Checker, start: np.ndarray, lo, hi, cfg: TransitConfig) -> l
     return out
 
 
-def plan_transit(cm: ContactModel, task: Task, q_obj: np.ndarray, start: np.ndarray, grasp: Grasp,
-                 rng: np.random.Generator, cfg: TransitConfig = TransitConfig()) -> list[np.ndarray] | None:
+def plan_transit(
+    cm: ContactModel,
+    task: Task,
+    q_obj: np.ndarray,
+    start: np.ndarray,
+    grasp: Grasp,
+    rng: np.random.Generator,
+    cfg: TransitConfig = TransitConfig(),
+) -> list[np.ndarray] | None:
     """Waypoints start, ..., grasp.q of a collision-free robot path, or None."""
     lo, hi = padded_limits(cm, cfg.limit_padding)
     goal = grasp.q
@@ -121,16 +129,27 @@ def plan_transit(cm: ContactModel, task: Task, q_obj: np.ndarray, start: np.ndar
     opened = np.clip(set_joint(task, cm, start, 1, 0), lo, hi)  # elbows open
     away = np.clip(set_joint(task, cm, start, 0, 0), lo, hi)  # first joints turned away
     both = np.clip(set_joint(task, cm, opened, 0, 0), lo, hi)
-    structured = [[start] + retreat(check, start, lo, hi, cfg) + arrive,
-                  [start, opened, both] + arrive, [start, away] + arrive, [start, away, both] + arrive,
-                  [start, opened] + arrive, [start] + arrive]
+    structured = [
+        [start] + retreat(check, start, lo, hi, cfg) + arrive,
+        [start, opened, both] + arrive,
+        [start, away] + arrive,
+        [start, away, both] + arrive,
+        [start, opened] + arrive,
+        [start] + arrive,
+    ]
     for path in structured:
         if len(path) > 3 and check.path(path, leave=max(1, len(path) - 4), arrive=2):
             return _dedupe(path)
     plain = [[start, goal]]
     for lam in cfg.retreats:
-        plain.append([start, np.clip(start + lam * (task.park - start), lo, hi),
-                      np.clip(goal + lam * (task.park - goal), lo, hi), goal])
+        plain.append(
+            [
+                start,
+                np.clip(start + lam * (task.park - start), lo, hi),
+                np.clip(goal + lam * (task.park - goal), lo, hi),
+                goal,
+            ]
+        )
     for path in plain:
         if check.path(path):
             return _dedupe(path)
@@ -201,5 +220,5 @@ def _shortcut(check: _Checker, path, rng, tries: int = 50):
             break
         i, j = sorted(rng.choice(len(path), 2, replace=False))
         if j - i > 1 and check.line(path[i], path[j]):
-            path = path[:i + 1] + path[j:]
+            path = path[: i + 1] + path[j:]
     return path

@@ -29,7 +29,9 @@ def _iiwa_bimanual() -> Task:
     return make_task()
 
 
-TASKS.register("iiwa_bimanual", TaskEntry(_iiwa_bimanual, "two 3-link arms rotate a cylinder by 180 degrees on a table"))
+TASKS.register(
+    "iiwa_bimanual", TaskEntry(_iiwa_bimanual, "two 3-link arms rotate a cylinder by 180 degrees on a table")
+)
 
 
 def get_task(name: str) -> Task:

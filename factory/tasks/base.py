@@ -52,8 +52,7 @@ class Task:
     def pose_errors(self, pose) -> tuple[float, float]:
         """Position error (m) and orientation error (rad) of an object pose to the goal."""
         pose = np.asarray(pose, dtype=float)
-        return (float(np.linalg.norm(pose[:2] - self.goal[:2])),
-                float(abs(wrap_angle(pose[2] - self.goal[2]))))
+        return (float(np.linalg.norm(pose[:2] - self.goal[:2])), float(abs(wrap_angle(pose[2] - self.goal[2]))))
 
     def is_success(self, pose) -> bool:
         """Whether a pose meets the task's position and orientation thresholds."""

@@ -37,26 +37,48 @@ def _iiwa_planar_arm(name: str, base_y: float) -> Robot:
     s = lambda x, y, z, r: Sphere((x, y, z), r, MU)  # noqa: E731
     links = (
         Link("link_0", Pose(), Inertial(3.863, (-0.013, 0, 0.07), (0.0141, 0.0171, 0.0178))),
-        Link("link_1", Pose((0, 0, 0.1575)), Inertial(2.7025, (0, -0.0347, 0.113), (0.0171, 0.0163, 0.006)),
-             (s(0, -0.05, 0.175, 0.067),)),
-        Link("link_2", Pose((0, 0, PLANE_HEIGHT), (0, -HALF_PI, -HALF_PI)),
-             Inertial(2.7258, (0, 0.0668, 0.0344), (0.017, 0.0162, 0.0061)),
-             (s(0, 0.18, 0, 0.067), s(0, 0.01, 0.05, 0.065))),
-        Link("link_3", Pose((0.184, 0, PLANE_HEIGHT), (HALF_PI, 0, HALF_PI)),
-             Inertial(3.175, (0, 0.0296, 0.1265), (0.025, 0.0238, 0.0076)),
-             (s(0, 0.05, 0.21, 0.063), s(0, 0, 0.035, 0.067))),
-        Link("link_4", Pose((0.3995, 0, PLANE_HEIGHT), (-3.1416, 0, HALF_PI)),
-             Inertial(2.73, (0, 0.067, 0.034), (0.017, 0.0162, 0.0061)),
-             (s(0, 0.01, 0.052, 0.063), s(0, 0.177, 0, 0.067))),
-        Link("link_5", Pose((0.5835, 0, PLANE_HEIGHT), (-HALF_PI, 0, -HALF_PI)),
-             Inertial(1.69, (0.0001, 0.021, 0.076), (0.01, 0.0087, 0.00449)),
-             (s(0, 0, 0.03, 0.067), s(0, 0.035, 0.22, 0.06), s(0, 0.058, 0.18, 0.04), s(0, 0.04, 0.12, 0.045))),
-        Link("link_6", Pose((0.799, 0, PLANE_HEIGHT), (0, 0, -HALF_PI)),
-             Inertial(1.8, (0, 0.0026, 0.0005), (0.0051, 0.0049, 0.0035)),
-             (s(0, -0.03, 0.007, 0.06), s(0, 0.05, 0, 0.055))),
-        Link("link_7", Pose((0.8795, 0, PLANE_HEIGHT), (HALF_PI, 0, HALF_PI)),
-             Inertial(0.4, (0, 0, 0.0294), (0.0004, 0.0004, 0.0005)),
-             (s(0, 0, 0.06, 0.031),)),
+        Link(
+            "link_1",
+            Pose((0, 0, 0.1575)),
+            Inertial(2.7025, (0, -0.0347, 0.113), (0.0171, 0.0163, 0.006)),
+            (s(0, -0.05, 0.175, 0.067),),
+        ),
+        Link(
+            "link_2",
+            Pose((0, 0, PLANE_HEIGHT), (0, -HALF_PI, -HALF_PI)),
+            Inertial(2.7258, (0, 0.0668, 0.0344), (0.017, 0.0162, 0.0061)),
+            (s(0, 0.18, 0, 0.067), s(0, 0.01, 0.05, 0.065)),
+        ),
+        Link(
+            "link_3",
+            Pose((0.184, 0, PLANE_HEIGHT), (HALF_PI, 0, HALF_PI)),
+            Inertial(3.175, (0, 0.0296, 0.1265), (0.025, 0.0238, 0.0076)),
+            (s(0, 0.05, 0.21, 0.063), s(0, 0, 0.035, 0.067)),
+        ),
+        Link(
+            "link_4",
+            Pose((0.3995, 0, PLANE_HEIGHT), (-3.1416, 0, HALF_PI)),
+            Inertial(2.73, (0, 0.067, 0.034), (0.017, 0.0162, 0.0061)),
+            (s(0, 0.01, 0.052, 0.063), s(0, 0.177, 0, 0.067)),
+        ),
+        Link(
+            "link_5",
+            Pose((0.5835, 0, PLANE_HEIGHT), (-HALF_PI, 0, -HALF_PI)),
+            Inertial(1.69, (0.0001, 0.021, 0.076), (0.01, 0.0087, 0.00449)),
+            (s(0, 0, 0.03, 0.067), s(0, 0.035, 0.22, 0.06), s(0, 0.058, 0.18, 0.04), s(0, 0.04, 0.12, 0.045)),
+        ),
+        Link(
+            "link_6",
+            Pose((0.799, 0, PLANE_HEIGHT), (0, 0, -HALF_PI)),
+            Inertial(1.8, (0, 0.0026, 0.0005), (0.0051, 0.0049, 0.0035)),
+            (s(0, -0.03, 0.007, 0.06), s(0, 0.05, 0, 0.055)),
+        ),
+        Link(
+            "link_7",
+            Pose((0.8795, 0, PLANE_HEIGHT), (HALF_PI, 0, HALF_PI)),
+            Inertial(0.4, (0, 0, 0.0294), (0.0004, 0.0004, 0.0005)),
+            (s(0, 0, 0.06, 0.031),),
+        ),
     )
     joints = (
         Joint("joint_1", "link_0", "link_1", "revolute", (0, 0, 1), -2.96706, 2.96706, kp=800.0),
@@ -118,8 +140,16 @@ def make_task() -> Task:
         success_orientation=0.2,
         data_dt=0.1,
         # Left arm (base at +y) first, then right; the left mirrors the right.
-        grasp_sweeps=np.array([[HALF_PI, -HALF_PI], [-HALF_PI, HALF_PI], [0.0, -HALF_PI],
-                               [-HALF_PI, HALF_PI], [HALF_PI, -HALF_PI], [0.0, HALF_PI]]),
+        grasp_sweeps=np.array(
+            [
+                [HALF_PI, -HALF_PI],
+                [-HALF_PI, HALF_PI],
+                [0.0, -HALF_PI],
+                [-HALF_PI, HALF_PI],
+                [HALF_PI, -HALF_PI],
+                [0.0, HALF_PI],
+            ]
+        ),
         park=np.array([HALF_PI, 0.0, 0.0, -HALF_PI, 0.0, 0.0]),
         # Yaw may overshoot the goal a little on either side, as in the reference RRT's box.
         subgoal_lb=np.array([0.35, -0.35, -0.1]),

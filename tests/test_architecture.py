@@ -1,0 +1,202 @@
+"""The shape of the code base: registries, the typed and versioned manifest, the layer contracts
+and the tools that keep the tree clean, and the bytes of a small job unchanged by all of it."""
+
+import json
+import shutil
+import subprocess
+import sys
+from pathlib import Path
+
+import pytest
+from fastapi.testclient import TestClient
+
+from factory.planning.registry import PLANNERS
+from factory.registry import Registry, UnknownName
+from factory.store import FORMAT_VERSION, MANIFEST, VIEWS, Store, StoreError, UnreadableFormat
+from factory.tasks import TASKS, get_task
+from schemas.api import DatasetSummary
+from schemas.job import JobSpec
+from schemas.manifest import data_identity, identity_sha256, load_manifest, load_views, settings_of
+
+ROOT = Path(__file__).resolve().parent.parent
+GOLDEN = Path(__file__).parent / "data" / "golden_tiny_job.json"
+
+
+# --- registries ------------------------------------------------------------------------------
+def test_unknown_names_are_refused_with_the_known_ones():
+    with pytest.raises(UnknownName, match="unknown task 'nope'; known tasks: iiwa_bimanual"):
+        get_task("nope")
+    with pytest.raises(UnknownName, match="known planners: greedy, rrt"):
+        PLANNERS.get("prm")
+    r: Registry[int] = Registry("widget")
+    r.register("a", 1)
+    with pytest.raises(ValueError, match="already registered"):
+        r.register("a", 2)
+
+
+def test_job_spec_and_cli_take_their_names_from_the_registries():
+    assert JobSpec.model_json_schema()["properties"]["planner"]["enum"] == list(PLANNERS.names())
+    assert JobSpec.model_json_schema()["properties"]["task"]["enum"] == list(TASKS.names())
+    with pytest.raises(ValueError, match="known planners: greedy, rrt"):
+        JobSpec(num_demos=1, planner="prm")
+    out = subprocess.run([sys.executable, "-m", "api.cli", "plan", "--planner", "prm"], capture_output=True, text=True)
+    assert out.returncode == 2 and "invalid choice: 'prm' (choose from greedy, rrt)" in out.stderr
+
+
+def test_every_planner_has_default_settings_that_check_themselves():
+    for name in PLANNERS:
+        entry = PLANNERS.get(name)
+        cfg = entry.config()
+        assert entry.config(cfg) is cfg
+        with pytest.raises(ValueError):
+            type(cfg)(max_nodes=0) if name == "rrt" else type(cfg)(max_grasps=0)
+
+
+# --- the manifest ----------------------------------------------------------------------------
+def test_published_manifest_is_typed_and_round_trips(tiny_dataset):
+    store, v = tiny_dataset
+    raw = store.manifest(v)
+    man = load_manifest(store, v)
+    assert man.format_version == FORMAT_VERSION and man.version == v
+    assert man.model_dump(mode="json") == raw  # nothing lost or added by the typed model
+    assert man.planner_config() == PLANNERS.get("greedy").config()
+    assert man.config.rollout.execution == man.execution == "closed-loop"
+    # The dashboard's views are their own hashed document, not part of the manifest.
+    assert VIEWS in man.files and "curves" not in json.dumps(raw["demos"])
+    views = load_views(store, v)
+    assert [c.demo for c in views.curves] == list(range(man.num_demos))
+    assert DatasetSummary.from_manifest(man).demos == man.num_demos
+
+
+def test_settings_are_part_of_the_data_identity(task):
+    spec = JobSpec(num_demos=2)
+    base = settings_of(task, "greedy", "closed-loop")
+    changed = base.model_copy(update={"planner": {**base.planner, "grasp_candidates": 3}})
+    assert identity_sha256(data_identity(spec, base)) != identity_sha256(data_identity(spec, changed))
+    assert identity_sha256(data_identity(spec, base)) == identity_sha256(
+        data_identity(spec, settings_of(task, "greedy", "closed-loop"))
+    )
+
+
+def _copy_version(store: Store, v: str, tmp_path: Path, edit) -> Store:
+    """A copy of the store whose manifest (and group attributes) `edit` has changed."""
+    home = tmp_path / "home"
+    shutil.copytree(store.home / "datasets", home / "datasets")
+    for p in [*(home / "datasets").rglob("*")]:
+        p.chmod(0o755 if p.is_dir() else 0o644)
+    path = home / "datasets" / v / MANIFEST
+    man = json.loads(path.read_text())
+    edit(man)
+    path.write_text(json.dumps(man))
+    return Store(home)
+
+
+@pytest.mark.parametrize("fmt", [1, FORMAT_VERSION + 1])
+def test_other_manifest_formats_are_refused_everywhere(tiny_dataset, tmp_path, fmt):
+    store, v = tiny_dataset
+    other = _copy_version(store, v, tmp_path, lambda m: m.update(format_version=fmt))
+    with pytest.raises(
+        UnreadableFormat, match=f"manifest format {fmt}; this contact-factory reads format {FORMAT_VERSION}"
+    ):
+        other.manifest(v)
+    from trainer.data import load_version
+
+    with pytest.raises(StoreError, match="reads format"):
+        load_version(other, v)
+    out = subprocess.run(
+        [sys.executable, "-m", "api.cli", "datasets", "show", v, "--home", str(other.home)],
+        capture_output=True,
+        text=True,
+    )
+    assert out.returncode == 2 and "reads format" in out.stderr and "Traceback" not in out.stderr
+    from api.app import create_app
+
+    with TestClient(create_app(other.home, max_running=0)) as client:
+        r = client.get(f"/datasets/{v}")
+        assert r.status_code == 409 and "reads format" in r.json()["detail"]
+
+
+def test_a_manifest_that_does_not_fit_the_schema_is_one_clear_error(tiny_dataset, tmp_path):
+    store, v = tiny_dataset
+    other = _copy_version(store, v, tmp_path, lambda m: m["rates"].pop("accepted"))
+    with pytest.raises(StoreError, match=r"manifest.json does not fit its schema .*rates.accepted"):
+        load_manifest(other, v)
+
+
+def test_a_changed_views_document_fails_verification(tiny_dataset, tmp_path):
+    store, v = tiny_dataset
+    other = _copy_version(store, v, tmp_path, lambda m: None)
+    views = other.path(v) / VIEWS
+    views.chmod(0o644)
+    views.write_text(views.read_text().replace('"demo": 0', '"demo": 7', 1))
+    assert f"{VIEWS}: sha256 mismatch" in other.verify(v)
+
+
+# --- same seeds, same bytes ------------------------------------------------------------------
+def test_the_tiny_job_publishes_the_bytes_it_did_before_the_refactor(tiny_dataset):
+    """The array files of JobSpec(num_demos=2, seed=3, shard_size=1) against their sha256 as
+    published by commit c24fe14 (before registries and the typed manifest). Floating-point
+    results may differ with another CPU's vector units or other library versions, so the check
+    runs where those match the recording."""
+    import numpy as np
+
+    golden = json.loads(GOLDEN.read_text())
+    rec = golden["recorded_with"]
+    try:
+        from numpy._core._multiarray_umath import __cpu_features__
+    except ImportError:  # numpy < 2.0 layout
+        from numpy.core._multiarray_umath import __cpu_features__
+    features = sorted(k for k, on in __cpu_features__.items() if on)
+    store, v = tiny_dataset
+    man = load_manifest(store, v)
+    numeric = ("numpy", "mujoco", "pin", "coal", "proxsuite", "scipy")
+    differ = [k for k in numeric if man.packages.get(k) != rec["packages"].get(k)]
+    if features != rec["cpu_features"] or differ:
+        pytest.skip(
+            f"recorded on other CPU features or packages ({', '.join(differ) or 'cpu features'}); "
+            f"numpy {np.__version__}"
+        )
+    assert man.job.num_demos == golden["spec"]["num_demos"] and man.job.seed == golden["spec"]["seed"]
+    assert {k: man.files[k] for k in golden["files"]} == golden["files"]
+
+
+# --- layers and tools ------------------------------------------------------------------------
+def _tool(name: str) -> str:
+    path = Path(sys.executable).parent / name
+    if not path.exists():
+        pytest.fail(f"{name} is not installed next to {sys.executable}: run `make install`")
+    return str(path)
+
+
+@pytest.mark.parametrize(
+    "cmd",
+    [
+        ["lint-imports"],
+        ["ruff", "check", "."],
+        ["ruff", "format", "--check", "."],
+        ["mypy"],
+    ],
+    ids=["import-linter", "ruff-check", "ruff-format", "mypy"],
+)
+def test_the_tree_is_clean(cmd):
+    out = subprocess.run([_tool(cmd[0]), *cmd[1:]], cwd=ROOT, capture_output=True, text=True, timeout=900)
+    assert out.returncode == 0, out.stdout[-4000:] + out.stderr[-2000:]
+
+
+def test_the_layer_contract_catches_a_core_module_that_imports_the_service(tmp_path):
+    """import-linter really checks: a copy of the tree with one bad import breaks the contract."""
+    tree = tmp_path / "tree"
+    for pkg in ("factory", "schemas", "workers", "trainer", "api", "deploy"):
+        shutil.copytree(ROOT / pkg, tree / pkg, ignore=shutil.ignore_patterns("__pycache__"))
+    shutil.copy(ROOT / "pyproject.toml", tree / "pyproject.toml")
+    bad = tree / "factory" / "store.py"
+    bad.write_text(bad.read_text() + "\nfrom workers.job import run_job  # noqa\n")
+    out = subprocess.run(
+        [_tool("lint-imports")],
+        cwd=tree,
+        capture_output=True,
+        text=True,
+        timeout=600,
+        env={"PATH": str(Path(sys.executable).parent), "PYTHONPATH": str(tree)},
+    )
+    assert out.returncode != 0 and "factory.store -> workers.job" in out.stdout, out.stdout[-3000:]
