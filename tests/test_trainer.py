@@ -303,3 +303,48 @@ def test_sampler_recovers_the_sequence_an_exact_denoiser_knows():
     assert Cached.calls == 2  # one encoding per chunk, not one per denoising step
     warm = ddpm.sample(Exact(), x0.shape, obs, goal, 20, torch.Generator().manual_seed(0), init=x0 + 0.05)
     assert torch.allclose(warm, x0, atol=1e-4)
+
+
+def test_ddpm_schedule_and_posterior_step_match_their_closed_forms():
+    """The cosine schedule telescopes: alpha_bar_k = f(k + 1) / f(0) with f(t) = cos^2(((t / T) + s)
+    / (1 + s) * pi / 2) wherever beta is below its clamp; the strides are evenly spaced; one
+    sampler step from x_t is the Gaussian posterior q(x_prev | x_t, x0) across the stride."""
+    import math
+
+    from trainer.model import DDPM
+
+    T, s = 100, 0.008
+    ddpm = DDPM(T)
+
+    def f(t):
+        return math.cos((t / T + s) / (1 + s) * math.pi / 2) ** 2
+
+    ab = ddpm.alpha_bar.double()
+    for k in range(T - 1):  # the last beta is clamped at 0.999
+        assert ab[k].item() == pytest.approx(f(k + 1) / f(0), rel=1e-5, abs=1e-7)
+    assert torch.all(ab[1:] < ab[:-1]) and 0.999 < ab[0] < 1
+    assert ddpm.timesteps(5) == [99, 74, 50, 25, 0]
+    assert ddpm.timesteps(3, 40) == [40, 20, 0]
+    x0 = torch.tensor([0.3, -0.5]).reshape(1, 2, 1)
+    eps = torch.tensor([0.7, 0.2]).reshape(1, 2, 1)
+    k = torch.tensor([60])
+    a = ab[60].float()
+    assert torch.allclose(ddpm.add_noise(x0, eps, k), a.sqrt() * x0 + (1 - a).sqrt() * eps)
+
+    class Zero(torch.nn.Module):  # predicts no noise, so x0_hat = clamp(x_t / sqrt(alpha_bar_t))
+        def forward(self, x, k, obs, goal):
+            return torch.zeros_like(x)
+
+    gen = torch.Generator().manual_seed(3)
+    out = ddpm.sample(Zero(), (1, 2, 1), torch.zeros(1, 1, 1), torch.zeros(1, 3), 3, gen)
+    g = torch.Generator().manual_seed(3)
+    x = torch.randn((1, 2, 1), generator=g)
+    ks = ddpm.timesteps(3)  # [99, 50, 0]
+    a_ = ddpm.alpha_bar
+    for i, kk in enumerate(ks[:-1]):
+        at, ap = a_[kk], a_[ks[i + 1]]
+        x0_hat = (x / at.sqrt()).clamp(-1, 1)
+        beta = 1 - at / ap
+        mean = ap.sqrt() * beta / (1 - at) * x0_hat + (1 - beta).sqrt() * (1 - ap) / (1 - at) * x
+        x = mean + (beta * (1 - ap) / (1 - at)).sqrt() * torch.randn((1, 2, 1), generator=g)
+    assert torch.allclose(out, (x / a_[0].sqrt()).clamp(-1, 1), atol=1e-6)
