@@ -19,9 +19,9 @@ from api.db import JobDB, KeyConflict
 from api.jobs import JobManager
 from api.security import TokenGuard
 from factory.store import VERSION_PATTERN, Store, StoreError, UnreadableFormat
-from schemas.api import DatasetList, DatasetSummary, DemoTrajectories, Health, Job, JobEvent, JobList
+from schemas.api import Catalog, DatasetList, DatasetSummary, DemoTrajectories, Health, Job, JobEvent, JobList
 from schemas.job import JOB_ID_PATTERN, TERMINAL_STATES, JobSpec, JobState
-from schemas.manifest import DatasetViews, Manifest, load_manifest, load_views
+from schemas.manifest import DatasetViews, Manifest, load_all, load_manifest, load_views
 
 TOKEN_ENV = "FACTORY_API_TOKEN"
 MAX_BODY = 64 * 1024  # bytes; a job spec is a few hundred
@@ -180,7 +180,8 @@ def create_app(home=None, host: str = "127.0.0.1", token: str | None = None, max
     @app.get("/datasets", response_model=DatasetList)
     def list_datasets() -> DatasetList:
         """Published versions, oldest first, with their headline figures."""
-        return DatasetList(datasets=[DatasetSummary.from_manifest(get_manifest(v)) for v in store.versions()])
+        readable, unreadable = load_all(store)
+        return DatasetList(datasets=[DatasetSummary.from_manifest(m) for m in readable], unreadable=unreadable)
 
     @app.get(
         "/datasets/{version}",
@@ -214,6 +215,11 @@ def create_app(home=None, host: str = "127.0.0.1", token: str | None = None, max
         if demo >= man.num_demos:
             raise HTTPException(404, f"{version} has {man.num_demos} demos (0 to {man.num_demos - 1})")
         return demo_trajectories(store, version, demo, man)
+
+    @app.get("/catalog", response_model=Catalog)
+    def catalog() -> Catalog:
+        """The registered tasks and planners, with one line on each."""
+        return Catalog.from_registries()
 
     @app.get("/healthz", response_model=Health)
     def health(request: Request) -> Health:

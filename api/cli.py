@@ -165,7 +165,7 @@ def _cmd_datasets(args) -> int:
     from api.report import format_list, format_table
     from factory.store import StoreError
     from schemas.api import DatasetSummary
-    from schemas.manifest import load_manifest
+    from schemas.manifest import load_all, load_manifest
 
     store = _store(args)
 
@@ -174,13 +174,16 @@ def _cmd_datasets(args) -> int:
 
     try:
         if args.action == "list":
-            sums = [summary(v) for v in store.versions()]
+            readable, unreadable = load_all(store)
+            sums = [DatasetSummary.from_manifest(m) for m in readable]
             if args.json:
                 print(json.dumps([s.model_dump(mode="json") for s in sums]))
-            elif not sums:
+            elif not sums and not unreadable:
                 print(f"no datasets in {store.datasets}")
-            else:
+            elif sums:
                 print(format_list(sums))
+            for why in unreadable.values():  # one old version does not hide the others
+                print(f"factory datasets list: {why}", file=sys.stderr)
         elif args.action == "show":
             if args.json:
                 print(json.dumps(store.manifest(args.version)))

@@ -17,8 +17,8 @@ from api.figures import dataset_figures
 from api.report import ROWS
 from factory.fsio import atomic_target
 from factory.store import VERSION_PATTERN, Store, StoreError, UnreadableFormat
-from schemas.api import DatasetSummary
-from schemas.manifest import Manifest, load_manifest, load_views
+from schemas.api import Catalog, DatasetSummary
+from schemas.manifest import Manifest, load_all, load_manifest, load_views
 
 TEMPLATES = Jinja2Templates(directory=str(Path(__file__).parent / "templates"))
 VersionParam = Annotated[str, PathParam(pattern=VERSION_PATTERN)]
@@ -121,9 +121,19 @@ def add_dashboard(app: FastAPI, store: Store) -> None:
 
     @app.get("/", response_class=HTMLResponse, include_in_schema=False)
     def index(request: Request):
-        sums = [DatasetSummary.from_manifest(manifest(v)) for v in store.versions()]
+        readable, unreadable = load_all(store)
+        sums = [DatasetSummary.from_manifest(m) for m in readable]
         return TEMPLATES.TemplateResponse(
-            request, "index.html", {"datasets": sums, "fmt": _fmt, "pct": lambda v: _fmt(v, ".0%"), "size": _size}
+            request,
+            "index.html",
+            {
+                "datasets": sums,
+                "unreadable": unreadable,
+                "catalog": Catalog.from_registries(),
+                "fmt": _fmt,
+                "pct": lambda v: _fmt(v, ".0%"),
+                "size": _size,
+            },
         )
 
     @app.get("/ui/datasets/{version}", response_class=HTMLResponse, include_in_schema=False)

@@ -74,6 +74,7 @@ def load_served(checkpoint: str | Path, device: str | torch.device = "cpu") -> S
         obs_horizon=spaces.h_o,
         action_horizon=spaces.h_a,
         execute_horizon=cfg.execute,
+        data_identity_sha256=meta.get("data_identity_sha256"),
         step_seconds=float(meta["dt"]),
         inference_steps=cfg.inference_steps,
         max_batch=MAX_BATCH,

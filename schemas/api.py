@@ -100,6 +100,29 @@ class DatasetSummary(BaseModel):
 
 class DatasetList(BaseModel):
     datasets: list[DatasetSummary]
+    unreadable: dict[str, str] = {}  # version -> why this code cannot read it (e.g. an older format)
+
+
+class CatalogEntry(BaseModel):
+    name: str
+    summary: str
+
+
+class Catalog(BaseModel):
+    """The registered tasks and planners: the names a JobSpec accepts."""
+
+    tasks: list[CatalogEntry]
+    planners: list[CatalogEntry]
+
+    @classmethod
+    def from_registries(cls) -> Catalog:
+        from factory.planning.registry import PLANNERS
+        from factory.tasks import TASKS
+
+        return cls(
+            tasks=[CatalogEntry(name=n, summary=TASKS.get(n).summary) for n in TASKS],
+            planners=[CatalogEntry(name=n, summary=PLANNERS.get(n).summary) for n in PLANNERS],
+        )
 
 
 class Trajectory(BaseModel):

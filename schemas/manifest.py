@@ -246,6 +246,18 @@ def load_manifest(store: Store, version: str) -> Manifest:
         raise _invalid(version, "manifest.json", e) from None
 
 
+def load_all(store: Store) -> tuple[list[Manifest], dict[str, str]]:
+    """Every published version's manifest, oldest first, and the versions that cannot be read here
+    (version -> why), so one old or damaged version does not hide the others."""
+    readable, unreadable = [], {}
+    for v in store.versions():
+        try:
+            readable.append(load_manifest(store, v))
+        except StoreError as e:
+            unreadable[v] = str(e)
+    return readable, unreadable
+
+
 def load_views(store: Store, version: str) -> DatasetViews:
     try:
         return DatasetViews.model_validate(store.document(version, VIEWS))

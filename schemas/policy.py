@@ -32,6 +32,8 @@ class Metadata(BaseModel):
     max_batch: int
     dataset_version: str
     manifest_sha256: str
+    # The dataset's data identity (spec fields and every generation setting; schemas/manifest.py).
+    data_identity_sha256: str | None = None
     checkpoint_sha256: str
     code_version: dict  # {"git_commit", "dirty"} of the trainer that wrote the checkpoint
     training_seed: int

@@ -40,7 +40,9 @@ def test_job_spec_and_cli_take_their_names_from_the_registries():
     with pytest.raises(ValueError, match="known planners: greedy, rrt"):
         JobSpec(num_demos=1, planner="prm")
     out = subprocess.run([sys.executable, "-m", "api.cli", "plan", "--planner", "prm"], capture_output=True, text=True)
-    assert out.returncode == 2 and "invalid choice: 'prm' (choose from greedy, rrt)" in out.stderr
+    assert (
+        out.returncode == 2 and "invalid choice: 'prm'" in out.stderr and "greedy" in out.stderr and "rrt" in out.stderr
+    )
 
 
 def test_every_planner_has_default_settings_that_check_themselves():
@@ -114,6 +116,27 @@ def test_other_manifest_formats_are_refused_everywhere(tiny_dataset, tmp_path, f
     with TestClient(create_app(other.home, max_running=0)) as client:
         r = client.get(f"/datasets/{v}")
         assert r.status_code == 409 and "reads format" in r.json()["detail"]
+        # Lists and the dashboard still work, naming the version they cannot read.
+        listed = client.get("/datasets").json()
+        assert listed["datasets"] == [] and "reads format" in listed["unreadable"][v]
+        page = client.get("/")
+        assert page.status_code == 200 and "Not readable here" in page.text
+    out = subprocess.run(
+        [sys.executable, "-m", "api.cli", "datasets", "list", "--home", str(other.home)], capture_output=True, text=True
+    )
+    assert out.returncode == 0 and "reads format" in out.stderr
+
+
+def test_the_catalog_lists_the_registries(tmp_path):
+    from api.app import create_app
+
+    with TestClient(create_app(tmp_path, max_running=0)) as client:
+        cat = client.get("/catalog").json()
+        assert [t["name"] for t in cat["tasks"]] == list(TASKS.names())
+        assert [p["name"] for p in cat["planners"]] == list(PLANNERS.names()) and all(
+            p["summary"] for p in cat["planners"]
+        )
+        assert '<code title="Greedy Search' in client.get("/").text
 
 
 def test_a_manifest_that_does_not_fit_the_schema_is_one_clear_error(tiny_dataset, tmp_path):

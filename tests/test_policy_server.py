@@ -79,6 +79,8 @@ def test_metadata_matches_the_checkpoint(server, tiny_checkpoint):
     assert md["checkpoint_sha256"] == sha256_file(tiny_checkpoint)
     assert md["dataset_version"] == ck["meta"]["dataset_version"]
     assert md["manifest_sha256"] == ck["meta"]["manifest_sha256"]
+    # The policy traces back to the exact generation settings of its data.
+    assert md["data_identity_sha256"] == ck["meta"]["data_identity_sha256"] and len(md["data_identity_sha256"]) == 64
     assert md["code_version"] == ck["meta"]["code_version"] and md["training_seed"] == 2
     assert (md["obs_horizon"], md["action_horizon"]) == (ck["config"]["obs_horizon"], ck["config"]["action_horizon"])
     assert md["observation"]["shape"] == [3, 9] and md["action"]["shape"] == [60, 6] and md["goal"]["shape"] == [3]

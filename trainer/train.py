@@ -146,6 +146,7 @@ class Trainer:
             **meta,
             "dataset_version": version,
             "manifest_sha256": self.manifest_sha,
+            "data_identity_sha256": self.manifest.data_identity_sha256,
             "task": self.manifest.task,
             "planner": self.manifest.planner,
             "dt": self.manifest.dt,
