@@ -12,7 +12,7 @@ from typing import Any
 import numpy as np
 
 from deploy.codec import packb, unpackb
-from deploy.errors import DeployError
+from deploy.errors import BadArgument, DeployError
 
 
 class PolicyServerError(DeployError, RuntimeError):
@@ -117,5 +117,5 @@ class RestPolicyClient:
 def connect(url: str, token: str | None = None, transport: str = "ws", timeout: float = 60.0):
     """A WebSocket (`ws`) or REST (`rest`) client for the server at `url`."""
     if transport not in ("ws", "rest"):
-        raise ValueError(f"transport must be ws or rest, got {transport!r}")
+        raise BadArgument(f"transport must be ws or rest, got {transport!r}")
     return (PolicyClient if transport == "ws" else RestPolicyClient)(url, token, timeout)

@@ -14,6 +14,7 @@ from dataclasses import dataclass
 import numpy as np
 import pinocchio as pin
 
+from factory.errors import BadConfig
 from factory.scene import Scene, link_frames, relative, sphere_name
 
 
@@ -94,7 +95,7 @@ def build_planning_model(scene: Scene) -> PlanningModel:
         obj_joint = model.addJoint(0, pin.JointModelFreeFlyer(), pin.SE3.Identity(), f"{obj.name}_free")
         n_obj_q, n_obj_v = 7, 6
     else:
-        raise ValueError(f"object motion must be 'planar' or 'free', got {obj.motion!r}")
+        raise BadConfig(f"object motion must be 'planar' or 'free', got {obj.motion!r}")
     model.appendBodyToJoint(obj_joint, obj_inertia, pin.SE3.Identity())
 
     sph_joint, sph_local, sph_r, sph_mu, sph_robot, sph_names = [], [], [], [], [], []

@@ -16,6 +16,7 @@ from dataclasses import dataclass
 import numpy as np
 
 from factory.contact import ContactModel
+from factory.errors import BadConfig
 from factory.mujoco_model import MujocoWorld, object_tilt
 from factory.planning.plan import CONTACT, TRANSIT, Plan, Segment
 from factory.planning.plan_contact import PlanContactConfig, plan_contact
@@ -45,10 +46,10 @@ class RolloutConfig:
 
     def __post_init__(self):
         if self.execution not in EXECUTION_MODES:
-            raise ValueError(f"execution must be one of {', '.join(EXECUTION_MODES)}, got {self.execution!r}")
+            raise BadConfig(f"execution must be one of {', '.join(EXECUTION_MODES)}, got {self.execution!r}")
         for name in ("v_contact", "v_transit", "min_step"):
             if not getattr(self, name) > 0:
-                raise ValueError(f"{name} must be positive, got {getattr(self, name)}")
+                raise BadConfig(f"{name} must be positive, got {getattr(self, name)}")
 
 
 @dataclass(frozen=True)
@@ -148,9 +149,9 @@ def execute_chunk(
     """
     if cfg.execution == "closed-loop" and chunk.contact is not None:
         if cm is None or task is None:
-            raise ValueError("closed-loop execution needs the contact model and the task")
+            raise BadConfig("closed-loop execution needs the contact model and the task")
         if world.scene.obj.motion != "planar":
-            raise ValueError("closed-loop execution supports planar objects (x, y, yaw) only")
+            raise BadConfig("closed-loop execution supports planar objects (x, y, yaw) only")
         return _execute_closed_loop(world, chunk, dt, cfg, cm, task)
     q, u, k_contact = chunk.steps()
     n_o = world.n_obj_q

@@ -113,7 +113,7 @@ class Robot:
         while pending:
             ready = [j for j in pending if j.parent in known]
             if not ready:
-                raise ValueError(f"robot {self.name}: joints {[j.name for j in pending]} are not connected")
+                raise BadConfig(f"robot {self.name}: joints {[j.name for j in pending]} are not connected")
             for j in ready:
                 order.append(j)
                 known.add(j.child)
@@ -202,7 +202,7 @@ class SimParams:
 
     def __post_init__(self):
         if not self.timestep > 0 or not self.impratio >= 1.0:
-            raise ValueError("need timestep > 0 and impratio >= 1")
+            raise BadConfig("need timestep > 0 and impratio >= 1")
 
 
 @dataclass(frozen=True)

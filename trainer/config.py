@@ -5,6 +5,7 @@ from __future__ import annotations
 from dataclasses import asdict, dataclass, field, replace
 
 from trainer.data import RunTolerance
+from trainer.errors import BadTrainConfig
 
 
 @dataclass(frozen=True)
@@ -20,16 +21,20 @@ class ModelConfig:
 
     def __post_init__(self):
         if not self.down_dims or min(self.down_dims) < 1:
-            raise ValueError(f"ModelConfig.down_dims must be positive widths, got {self.down_dims}")
+            raise BadTrainConfig(f"ModelConfig.down_dims must be positive widths, got {self.down_dims}")
         if self.kernel_size < 1 or self.kernel_size % 2 == 0:
-            raise ValueError(f"ModelConfig.kernel_size must be odd and positive, got {self.kernel_size}")
+            raise BadTrainConfig(f"ModelConfig.kernel_size must be odd and positive, got {self.kernel_size}")
         for name in ("n_groups", "step_embed_dim", "cond_dim", "attn_heads"):
             if getattr(self, name) < 1:
-                raise ValueError(f"ModelConfig.{name} must be at least 1, got {getattr(self, name)}")
+                raise BadTrainConfig(f"ModelConfig.{name} must be at least 1, got {getattr(self, name)}")
         if any(d % self.n_groups for d in self.down_dims):
-            raise ValueError(f"ModelConfig.down_dims {self.down_dims} must be multiples of n_groups {self.n_groups}")
+            raise BadTrainConfig(
+                f"ModelConfig.down_dims {self.down_dims} must be multiples of n_groups {self.n_groups}"
+            )
         if self.cond_dim % self.attn_heads:
-            raise ValueError(f"ModelConfig.cond_dim {self.cond_dim} must be a multiple of attn_heads {self.attn_heads}")
+            raise BadTrainConfig(
+                f"ModelConfig.cond_dim {self.cond_dim} must be a multiple of attn_heads {self.attn_heads}"
+            )
 
 
 @dataclass(frozen=True)
@@ -59,27 +64,27 @@ class TrainConfig:
 
     def __post_init__(self):
         if self.action_horizon < 4 or self.action_horizon % 4:
-            raise ValueError(
+            raise BadTrainConfig(
                 f"action_horizon must be a positive multiple of 4 (the U-Net halves it twice), "
                 f"got {self.action_horizon}"
             )
         if self.obs_horizon < 1:
-            raise ValueError(f"obs_horizon must be at least 1, got {self.obs_horizon}")
+            raise BadTrainConfig(f"obs_horizon must be at least 1, got {self.obs_horizon}")
         if not 1 <= self.inference_steps <= self.train_steps:
-            raise ValueError(
+            raise BadTrainConfig(
                 f"inference_steps must be in [1, train_steps={self.train_steps}], got {self.inference_steps}"
             )
         if self.execute_horizon is not None and not 1 <= self.execute_horizon <= self.action_horizon:
-            raise ValueError(
+            raise BadTrainConfig(
                 f"execute_horizon must be in [1, action_horizon={self.action_horizon}], got {self.execute_horizon}"
             )
         for name in ("batch_size", "epochs"):
             if getattr(self, name) < 1:
-                raise ValueError(f"{name} must be at least 1, got {getattr(self, name)}")
+                raise BadTrainConfig(f"{name} must be at least 1, got {getattr(self, name)}")
         if not self.lr > 0:
-            raise ValueError(f"lr must be positive, got {self.lr}")
+            raise BadTrainConfig(f"lr must be positive, got {self.lr}")
         if not 0 <= self.val_fraction < 1:
-            raise ValueError(f"val_fraction must be in [0, 1), got {self.val_fraction}")
+            raise BadTrainConfig(f"val_fraction must be in [0, 1), got {self.val_fraction}")
 
     @property
     def execute(self) -> int:
@@ -129,5 +134,5 @@ PRESETS = {
 
 def preset(name: str, **overrides) -> TrainConfig:
     if name not in PRESETS:
-        raise ValueError(f"unknown preset {name!r}; known presets: {', '.join(PRESETS)}")
+        raise BadTrainConfig(f"unknown preset {name!r}; known presets: {', '.join(PRESETS)}")
     return replace(PRESETS[name], **{k: v for k, v in overrides.items() if v is not None})

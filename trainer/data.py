@@ -18,7 +18,7 @@ import numpy as np
 
 from factory.store import Store, StoreError
 from schemas.manifest import Manifest, load_manifest
-from trainer.errors import TrainerError
+from trainer.errors import BadTrainConfig, TrainerError
 
 
 class DatasetRefused(TrainerError, StoreError):
@@ -37,7 +37,7 @@ class RunTolerance:
     def __post_init__(self):
         for name in ("position", "yaw", "joints"):
             if not getattr(self, name) >= 0:
-                raise ValueError(f"RunTolerance.{name} must be non-negative, got {getattr(self, name)}")
+                raise BadTrainConfig(f"RunTolerance.{name} must be non-negative, got {getattr(self, name)}")
 
 
 @dataclass(frozen=True)
@@ -172,7 +172,7 @@ def delta_range(ep: Episodes, h_a: int, tol: RunTolerance = RunTolerance()) -> t
     n_obj = ep.states.shape[1] - ep.actions.shape[1]
     t = window_starts(*ep.runs(tol), h_a)
     if not len(t):
-        raise ValueError(f"no run of the dataset is longer than h_a + 1 = {h_a + 1} steps: no training window fits")
+        raise BadTrainConfig(f"no run of the dataset is longer than h_a + 1 = {h_a + 1} steps: no training window fits")
     q = ep.states[t, n_obj:]
     lo = np.empty((h_a, ep.actions.shape[1]), np.float32)
     hi = np.empty_like(lo)

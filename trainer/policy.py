@@ -11,6 +11,7 @@ import torch
 from trainer.config import TrainConfig
 from trainer.data import Normalizer
 from trainer.device import autocast
+from trainer.errors import CheckpointRefused
 from trainer.model import DDPM, GoalConditionedUnet
 
 # 2: actions are predicted as offsets from the current joints; 3: windows and goals span runs of
@@ -73,7 +74,7 @@ def load_policy(path: str | Path, device: torch.device | str = "cpu") -> Policy:
     """The EMA policy stored in a checkpoint written by the trainer, on `device`."""
     ck = torch.load(path, map_location="cpu", weights_only=True)  # plain data and tensors only: no pickle code
     if ck.get("format") != CHECKPOINT_FORMAT:
-        raise ValueError(
+        raise CheckpointRefused(
             f"{path}: checkpoint format {ck.get('format')}, this trainer reads format {CHECKPOINT_FORMAT} "
             f"(retrain with this code version)"
         )

@@ -19,6 +19,7 @@ from factory.store import Store
 from trainer.config import TrainConfig
 from trainer.data import Normalizer, WindowSampler, delta_range, load_version, split_demos
 from trainer.device import autocast
+from trainer.errors import CheckpointRefused
 from trainer.model import DDPM, GoalConditionedUnet
 from trainer.policy import CHECKPOINT_FORMAT, Policy, build_model
 
@@ -186,7 +187,7 @@ class Trainer:
     def load(self, path: Path) -> None:
         ck = torch.load(path, map_location="cpu", weights_only=True)
         if ck["meta"]["manifest_sha256"] != self.manifest_sha:
-            raise ValueError(f"{path} was trained on another dataset (manifest hash differs)")
+            raise CheckpointRefused(f"{path} was trained on another dataset (manifest hash differs)")
         self.model.load_state_dict(ck["model"])
         self.ema.model.load_state_dict(ck["ema"])
         self.ema.step = ck["ema_step"]

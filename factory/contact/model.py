@@ -21,7 +21,7 @@ from scipy.linalg.lapack import dpotrs
 from factory.contact.detection import Contacts, detect
 from factory.contact.geometry import cross
 from factory.contact.solvers import barrier_newton, solve_qp, strictly_feasible_point
-from factory.errors import FactoryError
+from factory.errors import BadConfig, FactoryError
 from factory.planning_model import PlanningModel, build_planning_model
 from factory.scene import ContactParams, Scene
 
@@ -34,7 +34,7 @@ def object_mass_diag(scene: Scene, params: ContactParams) -> np.ndarray:
     else:
         M = np.array([obj.mass] * 3 + list(obj.inertia_diag))
     if params.mass_scale <= 0:
-        raise ValueError("mass_scale must be positive (hold the object with object_fixed=True instead)")
+        raise BadConfig("mass_scale must be positive (hold the object with object_fixed=True instead)")
     eps = float(np.min(scene.kp())) * params.h**2 / (params.mass_scale * float(np.max(M)))
     return eps * M
 

@@ -26,6 +26,7 @@ import numpy as np
 
 from factory.contact import ContactModel
 from factory.contact.solvers import SolverError, solve_dense_qp
+from factory.errors import BadConfig
 from factory.planning.collision import min_clearance, object_clearance
 from factory.planning.grasp import robot_slices
 from factory.tasks import Task
@@ -58,9 +59,9 @@ class PlanContactConfig:
 
     def __post_init__(self):
         if self.selection not in ("best", "first"):
-            raise ValueError(f"selection must be 'best' or 'first', got {self.selection!r}")
+            raise BadConfig(f"selection must be 'best' or 'first', got {self.selection!r}")
         if not 0 < self.min_trust_region <= self.trust_region:
-            raise ValueError("need 0 < min_trust_region <= trust_region")
+            raise BadConfig("need 0 < min_trust_region <= trust_region")
 
 
 @dataclass(frozen=True)
