@@ -16,7 +16,7 @@ from dataclasses import dataclass
 import numpy as np
 
 from factory.contact import ContactModel
-from factory.errors import BadConfig
+from factory.errors import BadConfig, require_positive
 from factory.mujoco_model import MujocoWorld, object_tilt
 from factory.planning.plan import CONTACT, TRANSIT, Plan, Segment
 from factory.planning.plan_contact import PlanContactConfig, plan_contact
@@ -47,9 +47,9 @@ class RolloutConfig:
     def __post_init__(self):
         if self.execution not in EXECUTION_MODES:
             raise BadConfig(f"execution must be one of {', '.join(EXECUTION_MODES)}, got {self.execution!r}")
-        for name in ("v_contact", "v_transit", "min_step"):
-            if not getattr(self, name) > 0:
-                raise BadConfig(f"{name} must be positive, got {getattr(self, name)}")
+        require_positive(self, "v_contact", "v_transit", "min_step", "max_tilt")
+        if self.finish_steps < 0:
+            raise BadConfig(f"RolloutConfig.finish_steps must be non-negative, got {self.finish_steps}")
 
 
 @dataclass(frozen=True)

@@ -10,13 +10,19 @@ from pathlib import Path
 import pytest
 from fastapi.testclient import TestClient
 
+from factory.evaluation import EvalConfig
+from factory.planning.grasp import GraspConfig
 from factory.planning.registry import PLANNERS
+from factory.planning.transit import TransitConfig
 from factory.registry import Registry, UnknownName
+from factory.rollout import RolloutConfig
+from factory.scene import ContactParams
 from factory.store import FORMAT_VERSION, MANIFEST, VIEWS, Store, StoreError, UnreadableFormat
 from factory.tasks import TASKS, get_task
 from schemas.api import DatasetSummary
 from schemas.job import JobSpec
 from schemas.manifest import data_identity, identity_sha256, load_manifest, load_views, settings_of
+from trainer.config import ModelConfig, TrainConfig
 
 ROOT = Path(__file__).resolve().parent.parent
 GOLDEN = Path(__file__).parent / "data" / "golden_tiny_job.json"
@@ -223,3 +229,26 @@ def test_the_layer_contract_catches_a_core_module_that_imports_the_service(tmp_p
         env={"PATH": str(Path(sys.executable).parent), "PYTHONPATH": str(tree)},
     )
     assert out.returncode != 0 and "factory.store -> workers.job" in out.stdout, out.stdout[-3000:]
+
+
+@pytest.mark.parametrize(
+    ("make", "field"),
+    [
+        (lambda: RolloutConfig(v_contact=0), "v_contact"),
+        (lambda: ContactParams(kappa=-1), "kappa"),
+        (lambda: GraspConfig(min_gap=0.1), "min_gap"),
+        (
+            lambda: TransitConfig(retreats=(1.5,)),
+            "retreats",
+        ),
+        (lambda: EvalConfig(time_limit=0), "time_limit"),
+        (lambda: ModelConfig(kernel_size=4), "kernel_size"),
+        (
+            lambda: TrainConfig(action_horizon=30),
+            "action_horizon",
+        ),
+    ],
+)
+def test_settings_refuse_values_outside_their_constraints(make, field):
+    with pytest.raises(ValueError, match=field):
+        make()
