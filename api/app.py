@@ -16,9 +16,10 @@ from fastapi.responses import JSONResponse
 from fastapi.sse import EventSourceResponse, ServerSentEvent
 
 from api.db import JobDB, KeyConflict
+from api.errors import store_http_error
 from api.jobs import JobManager
 from api.security import TokenGuard
-from factory.store import VERSION_PATTERN, Store, StoreError, UnreadableFormat
+from factory.store import VERSION_PATTERN, Store, StoreError
 from schemas.api import Catalog, DatasetList, DatasetSummary, DemoTrajectories, Health, Job, JobEvent, JobList
 from schemas.job import JOB_ID_PATTERN, TERMINAL_STATES, JobSpec, JobState
 from schemas.manifest import DatasetViews, Manifest, load_all, load_manifest, load_views
@@ -85,10 +86,8 @@ def create_app(home=None, host: str = "127.0.0.1", token: str | None = None, max
     def get_manifest(version: str) -> Manifest:
         try:
             return load_manifest(store, version)
-        except UnreadableFormat as e:
-            raise HTTPException(409, str(e)) from None
         except StoreError as e:
-            raise HTTPException(404, str(e)) from None
+            raise store_http_error(e) from None
 
     # --- jobs --------------------------------------------------------------------------------
     @app.post(
@@ -200,7 +199,10 @@ def create_app(home=None, host: str = "127.0.0.1", token: str | None = None, max
     def read_views(version: VersionParam) -> DatasetViews:
         """What the dashboard draws of the version: distance curves and example object paths."""
         get_manifest(version)
-        return load_views(store, version)
+        try:
+            return load_views(store, version)
+        except StoreError as e:
+            raise store_http_error(e) from None
 
     @app.get(
         "/datasets/{version}/demos/{demo}",

@@ -8,15 +8,16 @@ import threading
 from pathlib import Path
 from typing import Annotated
 
-from fastapi import FastAPI, HTTPException, Query, Request
+from fastapi import FastAPI, Query, Request
 from fastapi import Path as PathParam
 from fastapi.responses import FileResponse, HTMLResponse, JSONResponse, Response
 from fastapi.templating import Jinja2Templates
 
+from api.errors import store_http_error
 from api.figures import dataset_figures
 from api.report import ROWS
 from factory.fsio import atomic_target
-from factory.store import VERSION_PATTERN, Store, StoreError, UnreadableFormat
+from factory.store import VERSION_PATTERN, Store, StoreError
 from schemas.api import Catalog, DatasetSummary
 from schemas.manifest import Manifest, load_all, load_manifest, load_views
 
@@ -100,7 +101,7 @@ def add_dashboard(app: FastAPI, store: Store) -> None:
         try:
             return load_manifest(store, version)
         except StoreError as e:
-            raise HTTPException(409 if isinstance(e, UnreadableFormat) else 404, str(e)) from None
+            raise store_http_error(e) from None
 
     def page(request: Request, versions: list[str]) -> HTMLResponse:
         mans = [manifest(v) for v in versions]
@@ -112,7 +113,10 @@ def add_dashboard(app: FastAPI, store: Store) -> None:
                 (label, [(_fmt(v, spec) if spec and v is not None else ("–" if v is None else v)) for v in cells])
             )
         rows.append(("size", [_size(s.size_bytes) for s in sums]))
-        figs = {m.version: dataset_figures(m, load_views(store, m.version)) for m in mans}
+        try:
+            figs = {m.version: dataset_figures(m, load_views(store, m.version)) for m in mans}
+        except StoreError as e:
+            raise store_http_error(e) from None
         return TEMPLATES.TemplateResponse(
             request,
             "dataset.html",

@@ -39,3 +39,32 @@ def package_versions() -> dict:
         except metadata.PackageNotFoundError:
             pass
     return out
+
+
+def _plain(obj):
+    """Dataclasses, arrays, tuples and numbers as JSON values (floats exact via repr)."""
+    import dataclasses
+
+    import numpy as np
+
+    if dataclasses.is_dataclass(obj) and not isinstance(obj, type):
+        return {f.name: _plain(getattr(obj, f.name)) for f in dataclasses.fields(obj)}
+    if isinstance(obj, np.ndarray):
+        return _plain(obj.tolist())
+    if isinstance(obj, np.generic):
+        return obj.item()
+    if isinstance(obj, dict):
+        return {str(k): _plain(v) for k, v in obj.items()}
+    if isinstance(obj, list | tuple):
+        return [_plain(x) for x in obj]
+    if obj is None or isinstance(obj, bool | int | float | str):
+        return obj
+    raise TypeError(f"cannot fingerprint a {type(obj).__name__}")
+
+
+def fingerprint(obj) -> str:
+    """sha256 of a dataclass tree's every field (a task: its scene, goal, bounds and samplers)."""
+    import hashlib
+    import json
+
+    return hashlib.sha256(json.dumps(_plain(obj), sort_keys=True).encode()).hexdigest()

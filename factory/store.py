@@ -55,6 +55,23 @@ class UnreadableFormat(StoreError):
     """A version written in a manifest format this code does not read."""
 
 
+class BadDocument(StoreError):
+    """A version's manifest or other JSON document that is damaged or does not fit its schema."""
+
+
+def _read_json(version: str, path: Path) -> dict:
+    try:
+        with open(path) as f:
+            doc = json.load(f)
+    except FileNotFoundError:
+        raise BadDocument(f"dataset {version}: {path.name} is missing") from None
+    except (OSError, ValueError) as e:
+        raise BadDocument(f"dataset {version}: {path.name} is unreadable ({e})") from None
+    if not isinstance(doc, dict):
+        raise BadDocument(f"dataset {version}: {path.name} is not a JSON object")
+    return doc
+
+
 def check_format(version: str, manifest: dict) -> None:
     """UnreadableFormat unless the manifest's format_version is one this code reads."""
     fmt = manifest.get("format_version")
@@ -204,17 +221,16 @@ class Store:
         mtime = path.stat().st_mtime_ns
         hit = self._manifests.get(version)
         if hit is None or hit[0] != mtime:
-            with open(path) as f:
-                man = json.load(f)
+            man = _read_json(version, path)
             check_format(version, man)
             hit = (mtime, man)
             self._manifests[version] = hit
         return hit[1]
 
     def document(self, version: str, name: str) -> dict:
-        """A JSON document of a published version (e.g. VIEWS), as parsed JSON."""
-        with open(self.path(version) / name) as f:
-            return json.load(f)
+        """A JSON document of a published version (e.g. VIEWS), as parsed JSON (BadDocument if it
+        is missing or damaged)."""
+        return _read_json(version, self.path(version) / name)
 
     def manifest_sha256(self, version: str) -> str:
         return sha256_file(self.path(version) / MANIFEST)

@@ -84,7 +84,7 @@ class JobSpec(BaseModel):
 
     def data_identity(self) -> dict:
         """The spec's fields that determine the published bytes (not how many workers made them);
-        the job adds the planner, rollout and simulator settings (workers.job.data_identity)."""
+        schemas.manifest.data_identity adds the settings and the task."""
         return {
             k: v
             for k, v in self.model_dump().items()

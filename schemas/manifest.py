@@ -17,9 +17,11 @@ from typing import Any
 from pydantic import BaseModel, ConfigDict, Field, TypeAdapter, ValidationError, model_validator
 
 from factory.planning.registry import PLANNERS
+from factory.provenance import fingerprint
 from factory.rollout import RolloutConfig
 from factory.scene import ContactParams
-from factory.store import READABLE_FORMATS, VERSION_PATTERN, VIEWS, Store, StoreError
+from factory.store import READABLE_FORMATS, VERSION_PATTERN, VIEWS, BadDocument, Store, StoreError
+from factory.tasks import Task
 from schemas.job import ExecutionMode, JobSpec, PlannerName, TaskName
 
 
@@ -216,23 +218,22 @@ def settings_of(task, planner: str, execution: str) -> DemoSettings:
     return DemoSettings.model_validate(demo_config(task, planner, rollout_cfg=RolloutConfig(execution=execution)))
 
 
-def data_identity(spec: JobSpec, settings: DemoSettings) -> dict:
-    """The spec's data fields plus every setting: equal identities give equal bytes."""
-    return {**spec.data_identity(), "settings": settings.model_dump(mode="json")}
+def data_identity(spec: JobSpec, settings: DemoSettings, task: Task) -> dict:
+    """What determines the published bytes besides the code itself: the spec's data fields, every
+    planner, rollout and simulator setting, and a fingerprint of the task (scene geometry, joint
+    limits and gains, goal, bounds, start and grasp samplers). The code version is recorded in
+    the manifest beside it, not in it."""
+    return {**spec.data_identity(), "settings": settings.model_dump(mode="json"), "task_sha256": fingerprint(task)}
 
 
 def identity_sha256(identity: dict) -> str:
     return hashlib.sha256(json.dumps(identity, sort_keys=True).encode()).hexdigest()
 
 
-class ManifestError(StoreError):
-    """A version's manifest or views document does not fit its schema."""
-
-
-def _invalid(version: str, name: str, e: ValidationError) -> ManifestError:
+def _invalid(version: str, name: str, e: ValidationError) -> BadDocument:
     err = e.errors()[0]
     where = ".".join(str(x) for x in err["loc"]) or "document"
-    return ManifestError(
+    return BadDocument(
         f"dataset {version}: {name} does not fit its schema ({e.error_count()} problems; first: {where}: {err['msg']})"
     )
 

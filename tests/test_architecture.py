@@ -76,14 +76,34 @@ def test_published_manifest_is_typed_and_round_trips(tiny_dataset):
     assert DatasetSummary.from_manifest(man).demos == man.num_demos
 
 
-def test_settings_are_part_of_the_data_identity(task):
+def test_settings_and_the_task_are_part_of_the_data_identity(task):
+    import dataclasses
+
     spec = JobSpec(num_demos=2)
     base = settings_of(task, "greedy", "closed-loop")
     changed = base.model_copy(update={"planner": {**base.planner, "grasp_candidates": 3}})
-    assert identity_sha256(data_identity(spec, base)) != identity_sha256(data_identity(spec, changed))
-    assert identity_sha256(data_identity(spec, base)) == identity_sha256(
-        data_identity(spec, settings_of(task, "greedy", "closed-loop"))
-    )
+    moved_goal = dataclasses.replace(task, goal=task.goal + [0.0, 0.0, 0.1])
+
+    def sha(settings, t=task):
+        return identity_sha256(data_identity(spec, settings, t))
+
+    assert sha(base) == sha(settings_of(get_task("iiwa_bimanual"), "greedy", "closed-loop"), get_task("iiwa_bimanual"))
+    assert sha(base) != sha(changed) and sha(base) != sha(base, moved_goal)
+
+
+def test_a_job_refuses_to_resume_staging_made_with_other_settings(ray_info, tmp_path):
+    from workers.job import StaleStaging, run_job
+
+    store = Store(tmp_path)
+    shards = tmp_path / "staging" / "job-000000000001" / "shards"
+    shards.mkdir(parents=True)
+    (shards / "shard-000000.npz").write_bytes(b"from an older factory")
+    with pytest.raises(StaleStaging, match="no identity.json"):
+        run_job(JobSpec(num_demos=1, shard_size=1, workers=1), store.home, job_id="job-000000000001")
+    (shards.parent / "identity.json").write_text(json.dumps({"seed": 99}))
+    with pytest.raises(StaleStaging, match="different job spec, settings or task"):
+        run_job(JobSpec(num_demos=1, shard_size=1, workers=1), store.home, job_id="job-000000000001")
+    assert (shards / "shard-000000.npz").read_bytes() == b"from an older factory"  # left as it was
 
 
 def _copy_version(store: Store, v: str, tmp_path: Path, edit) -> Store:
@@ -150,6 +170,30 @@ def test_a_manifest_that_does_not_fit_the_schema_is_one_clear_error(tiny_dataset
     other = _copy_version(store, v, tmp_path, lambda m: m["rates"].pop("accepted"))
     with pytest.raises(StoreError, match=r"manifest.json does not fit its schema .*rates.accepted"):
         load_manifest(other, v)
+
+
+def test_a_damaged_manifest_or_views_document_is_a_clear_error_not_a_crash(tiny_dataset, tmp_path):
+    from api.app import create_app
+
+    store, v = tiny_dataset
+    other = _copy_version(store, v, tmp_path, lambda m: None)
+    (other.path(v) / VIEWS).write_text('{"curves": [], "examples": [], "extra": 1}')
+    with TestClient(create_app(other.home, max_running=0)) as client:
+        assert client.get(f"/datasets/{v}").status_code == 200
+        r = client.get(f"/datasets/{v}/views")
+        assert r.status_code == 409 and "views.json does not fit its schema" in r.json()["detail"]
+        assert client.get(f"/ui/datasets/{v}").status_code == 409
+    (other.path(v) / MANIFEST).write_text('{"format_version": 2, "trunc')
+    out = subprocess.run(
+        [sys.executable, "-m", "api.cli", "datasets", "show", v, "--home", str(other.home)],
+        capture_output=True,
+        text=True,
+    )
+    assert out.returncode == 2 and "manifest.json is unreadable" in out.stderr and "Traceback" not in out.stderr
+    out = subprocess.run(
+        [sys.executable, "-m", "api.cli", "datasets", "list", "--home", str(other.home)], capture_output=True, text=True
+    )
+    assert out.returncode == 0 and "manifest.json is unreadable" in out.stderr
 
 
 def test_a_changed_views_document_fails_verification(tiny_dataset, tmp_path):

@@ -12,7 +12,9 @@ import pytest
 import zarr
 
 from factory.store import Store
+from factory.tasks import get_task
 from schemas.job import JobSpec
+from schemas.manifest import data_identity, settings_of
 from workers.job import run_job
 from workers.shard import demo_seeds, shard_seed
 
@@ -230,6 +232,10 @@ def test_resume_reuses_finished_shards_even_with_gaps(one_worker, tmp_path):
     shards = tmp_path / "staging" / "job-resume" / "shards"
     shards.mkdir(parents=True)
     run_shard(spec.model_dump_json(), 1, str(shards))
+    # What an earlier run of this job leaves beside its shards: the identity they were made with.
+    task = get_task(spec.task)
+    identity = data_identity(spec, settings_of(task, spec.planner, spec.execution), task)
+    (shards.parent / "identity.json").write_text(json.dumps(identity))
     inode = shard_path(shards, 1).stat().st_ino
     seen = []
 

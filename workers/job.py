@@ -280,7 +280,7 @@ def build_manifest(
         execution=spec.execution,
         # The settings behind the data (with code_version: a change to them is visible here).
         config=settings,
-        data_identity_sha256=identity_sha256(data_identity(spec, settings)),
+        data_identity_sha256=identity_sha256(data_identity(spec, settings, task)),
         created_at=datetime.now(UTC).isoformat(timespec="seconds"),
         code_version=code_version(),
         packages=package_versions(),
@@ -335,18 +335,26 @@ def run_job(
 
     task = get_task(spec.task)
     settings = settings_of(task, spec.planner, spec.execution)
-    identity = data_identity(spec, settings)
+    identity = data_identity(spec, settings, task)
     store = Store(home)
     if clean:
         store.clean_staging(keep={job_id} if job_id else set())  # never the staging this job resumes
     job_id = job_id or new_job_id()
     staging = store.create_staging(job_id)
+    # Resume only shards made with the same spec, settings and task (a code change to a default
+    # would otherwise mix two kinds of demos in one version). Staging that is not this job's is
+    # left as it is: the job id may simply be the wrong one.
+    identity_file = staging.path / "identity.json"
+    stale = None
+    if identity_file.exists():
+        if json.loads(identity_file.read_text()) != identity:
+            stale = f"staging of job {job_id} was made with a different job spec, settings or task"
+    elif any(staging.shards.glob("shard-*.npz")):
+        stale = f"staging of job {job_id} has shards of unknown settings (no identity.json)"
+    if stale:
+        staging.release(remove=False)
+        raise StaleStaging(stale)
     try:
-        # Resume only shards made with the same spec and settings (a code change to a default
-        # would otherwise mix two kinds of demos in one version).
-        identity_file = staging.path / "identity.json"
-        if identity_file.exists() and json.loads(identity_file.read_text()) != identity:
-            raise StaleStaging(f"staging of job {job_id} was made with a different job spec or settings")
         atomic_write_json(identity_file, identity)
         staging.shards.mkdir(exist_ok=True)
         ensure_ray(store.home)
