@@ -13,7 +13,16 @@ from dataclasses import dataclass
 import mujoco
 import numpy as np
 
-from factory.scene import Cylinder, Scene, link_frames, matrix_to_quat_wxyz, relative, sphere_name, sphere_names
+from factory.scene import (
+    Cylinder,
+    Scene,
+    link_frames,
+    matrix_to_quat_wxyz,
+    relative,
+    rpy_to_matrix,
+    sphere_name,
+    sphere_names,
+)
 
 
 def _set_pose(element, T: np.ndarray) -> None:
@@ -112,7 +121,7 @@ def build_mujoco_spec(scene: Scene) -> mujoco.MjSpec:
             b.explicitinertial = True
             b.mass = link.inertial.mass
             b.ipos = list(link.inertial.com)
-            b.iquat = [1.0, 0.0, 0.0, 0.0]
+            b.iquat = matrix_to_quat_wxyz(rpy_to_matrix(link.inertial.axes_rpy)) if any(link.inertial.axes_rpy) else [1.0, 0.0, 0.0, 0.0]
             b.inertia = list(link.inertial.diag)
             for k, sph in enumerate(link.spheres):
                 g = b.add_geom()

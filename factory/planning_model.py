@@ -15,7 +15,7 @@ import numpy as np
 import pinocchio as pin
 
 from factory.errors import BadConfig
-from factory.scene import Scene, link_frames, relative, sphere_name
+from factory.scene import Inertial, Scene, link_frames, relative, sphere_name
 
 
 @dataclass(frozen=True)
@@ -75,16 +75,16 @@ class PlanningModel:
         return pin.difference(self.model, q0, q1)
 
 
-def _inertia(mass: float, com, diag) -> pin.Inertia:
-    """Spatial inertia about the link frame from mass, centre of mass and principal moments."""
-    return pin.Inertia(float(mass), np.asarray(com, float), np.diag(np.asarray(diag, float)))
+def _inertia(inertial: Inertial) -> pin.Inertia:
+    """Spatial inertia about the link frame from mass, centre of mass and the inertia tensor."""
+    return pin.Inertia(float(inertial.mass), np.asarray(inertial.com, float), inertial.tensor())
 
 
 def build_planning_model(scene: Scene) -> PlanningModel:
     """Compile `scene` into a Pinocchio model with sphere tables and candidate contact pairs."""
     model = pin.Model()
     obj = scene.obj
-    obj_inertia = _inertia(obj.mass, (0, 0, 0), obj.inertia_diag)
+    obj_inertia = _inertia(Inertial(obj.mass, (0.0, 0.0, 0.0), obj.inertia_diag))
     if obj.motion == "planar":
         place = pin.SE3(np.eye(3), np.array([0.0, 0.0, obj.plane_height]))
         jx = model.addJoint(0, pin.JointModelPX(), place, f"{obj.name}_x")
@@ -127,7 +127,7 @@ def build_planning_model(scene: Scene) -> PlanningModel:
             jid, T_j_link = carrier[link.name]
             X = pin.SE3(T_j_link[:3, :3], T_j_link[:3, 3])
             model.appendBodyToJoint(
-                jid, X.act(_inertia(link.inertial.mass, link.inertial.com, link.inertial.diag)), pin.SE3.Identity()
+                jid, X.act(_inertia(link.inertial)), pin.SE3.Identity()
             )
             for k, sph in enumerate(link.spheres):
                 sph_joint.append(jid)

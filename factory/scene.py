@@ -27,6 +27,18 @@ def rpy_to_matrix(rpy) -> np.ndarray:
     return rz @ ry @ rx
 
 
+def matrix_to_rpy(R: np.ndarray) -> tuple[float, float, float]:
+    """Roll-pitch-yaw angles of a rotation matrix (the inverse of rpy_to_matrix)."""
+    import warnings
+
+    import scipy.spatial.transform as tf
+
+    with warnings.catch_warnings():  # at pitch = +-pi/2 any split of roll and yaw is the same matrix
+        warnings.simplefilter("ignore", UserWarning)
+        r, p, y = tf.Rotation.from_matrix(R).as_euler("xyz")
+    return float(r), float(p), float(y)
+
+
 def matrix_to_quat_wxyz(R: np.ndarray) -> np.ndarray:
     """Unit quaternion (w, x, y, z) of a rotation matrix."""
     import scipy.spatial.transform as tf
@@ -52,11 +64,20 @@ class Pose:
 
 @dataclass(frozen=True)
 class Inertial:
-    """Mass, centre of mass (link frame) and principal inertia about it (aligned with the link)."""
+    """Mass, centre of mass (link frame) and principal inertia about it, along principal axes
+    that are the link's axes turned by `axes_rpy`."""
 
     mass: float
     com: tuple[float, float, float] = (0.0, 0.0, 0.0)
     diag: tuple[float, float, float] = (1e-4, 1e-4, 1e-4)
+    axes_rpy: tuple[float, float, float] = (0.0, 0.0, 0.0)
+
+    def tensor(self) -> np.ndarray:
+        """The 3x3 inertia about the centre of mass in the link frame."""
+        if not any(self.axes_rpy):
+            return np.diag(np.asarray(self.diag, float))
+        R = rpy_to_matrix(self.axes_rpy)
+        return R @ np.diag(np.asarray(self.diag, float)) @ R.T
 
 
 @dataclass(frozen=True)
@@ -107,17 +128,17 @@ class Robot:
         return [j for j in self.ordered_joints() if j.kind == "revolute"]
 
     def ordered_joints(self) -> list[Joint]:
-        """Joints sorted so that every parent link comes before its children."""
+        """Joints in their given order, except that a joint whose parent link is not placed yet
+        waits until it is (so a chain or a tree listed finger by finger keeps its order)."""
         order, known = [], {self.links[0].name}
         pending = list(self.joints)
         while pending:
-            ready = [j for j in pending if j.parent in known]
-            if not ready:
+            ready = next((j for j in pending if j.parent in known), None)
+            if ready is None:
                 raise BadConfig(f"robot {self.name}: joints {[j.name for j in pending]} are not connected")
-            for j in ready:
-                order.append(j)
-                known.add(j.child)
-                pending.remove(j)
+            order.append(ready)
+            known.add(ready.child)
+            pending.remove(ready)
         return order
 
     def link(self, name: str) -> Link:

@@ -1,0 +1,119 @@
+"""The AllegroHand scene: the Allegro right hand from example-robot-data, palm up, and a 6 cm cube
+resting on its palm under gravity, for both simulators.
+
+The hand's kinematics, limits, masses and inertias come from the URDF; its collision geometry is
+spheres that follow the URDF's collision boxes (radius 12 mm along the fingers and at the tips,
+as in the public sphere model of this hand, and one layer of 15 mm spheres whose tops make the
+palm's surface). The short knuckle links (under 2 cm) carry none: they sit below the palm surface
+and never reach the cube.
+"""
+
+from __future__ import annotations
+
+import math
+import sysconfig
+from pathlib import Path
+
+import numpy as np
+
+from factory.errors import FactoryError
+from factory.scene import Box, ContactParams, ObjectSpec, Pose, Scene, SimParams, Sphere
+from factory.urdf import Primitive, load_robot
+
+URDF = "allegro_hand_description/urdf/allegro_right_hand.urdf"
+FINGER_RADIUS = 0.012  # m
+PALM_RADIUS = 0.015  # m
+KNUCKLE_LENGTH = 0.02  # m: links shorter than this carry no spheres
+CUBE = 0.06  # m, side
+CUBE_MASS = 0.1  # kg
+KP = 100.0  # N m / rad, every finger joint (the public sphere model's gain)
+# The palm's normal is the URDF's +x and the fingers point along its +z: turning the hand by
+# -90 degrees about y puts the palm up (+x -> world +z) with the fingers along world -x.
+BASE = Pose((0.0, 0.0, 0.1), (0.0, -math.pi / 2, 0.0))
+
+
+class MissingModel(FactoryError, FileNotFoundError):
+    """The example-robot-data package (which ships the Allegro URDF) is not installed."""
+
+
+def urdf_path() -> Path:
+    """The Allegro right-hand URDF inside the installed example-robot-data package."""
+    for key in ("purelib", "platlib"):
+        p = Path(sysconfig.get_paths()[key]) / "cmeel.prefix" / "share" / "example-robot-data" / "robots" / URDF
+        if p.is_file():
+            return p
+    raise MissingModel("the Allegro hand URDF is not installed: pip install example-robot-data")
+
+
+def _line(a: float, b: float, r: float, spacing: float) -> np.ndarray:
+    """Centres from a + r to b - r, at most `spacing` apart (one in the middle if b - a < 2r)."""
+    if b - a <= 2 * r:
+        return np.array([(a + b) / 2])
+    n = int(math.ceil((b - a - 2 * r) / spacing)) + 1
+    return np.linspace(a + r, b - r, n)
+
+
+def hand_spheres(link: str, prim: Primitive | None) -> tuple[Sphere, ...]:
+    """Collision spheres of one hand link, from its URDF collision primitive."""
+    if prim is None:
+        return ()
+    c = np.asarray(prim.pose.xyz)
+    if any(abs(a) > 1e-12 for a in prim.pose.rpy):
+        raise FactoryError(f"{link}: rotated collision primitives are not supported")
+    if prim.kind == "sphere":
+        return (Sphere(tuple(c), prim.size[0]),)
+    if prim.kind != "box":
+        return ()
+    size = np.asarray(prim.size)
+    if link == "palm_link":  # one layer under the palm's surface (+x face), its tops on that face
+        x = c[0] + size[0] / 2 - PALM_RADIUS
+        ys = _line(c[1] - size[1] / 2, c[1] + size[1] / 2, PALM_RADIUS, 2 * PALM_RADIUS)
+        zs = _line(c[2] - size[2] / 2, c[2] + size[2] / 2, PALM_RADIUS, 2 * PALM_RADIUS)
+        return tuple(Sphere((float(x), float(y), float(z)), PALM_RADIUS) for y in ys for z in zs)
+    axis = 2  # every finger link's box runs along its z axis, the finger's direction
+    if size[axis] < KNUCKLE_LENGTH:
+        return ()
+    out = []
+    for t in _line(c[axis] - size[axis] / 2, c[axis] + size[axis] / 2, FINGER_RADIUS, 1.5 * FINGER_RADIUS):
+        p = c.copy()
+        p[axis] = t
+        out.append(Sphere((float(p[0]), float(p[1]), float(p[2])), FINGER_RADIUS))
+    return tuple(out)
+
+
+def palm_top(scene: Scene) -> float:
+    """World height of the palm's surface (the tops of the palm spheres)."""
+    hand = scene.robots[0]
+    T = hand.base.matrix() @ hand.link("palm_link").pose.matrix()
+    s = hand.link("palm_link").spheres[0]
+    return float((T @ np.array([*s.center, 1.0]))[2] + s.radius)
+
+
+def resting_cube_pose(scene: Scene) -> np.ndarray:
+    """The cube's pose resting on the palm centre, axis-aligned: [x, y, z, qx, qy, qz, qw]."""
+    hand = scene.robots[0]
+    T = hand.base.matrix() @ hand.link("palm_link").pose.matrix()
+    spheres = np.array([s.center for s in hand.link("palm_link").spheres])
+    centre = T @ np.array([*spheres.mean(axis=0), 1.0])
+    return np.array([centre[0], centre[1], palm_top(scene) + CUBE / 2, 0.0, 0.0, 0.0, 1.0])
+
+
+def open_pose(scene: Scene) -> np.ndarray:
+    """The open hand: every joint at zero, or at its nearest limit (the thumb's base)."""
+    lower, upper = scene.joint_limits()
+    return np.clip(np.zeros(scene.n_robot), lower, upper)
+
+
+def make_scene() -> Scene:
+    joints = [f"joint_{i}.0" for i in range(16)]
+    hand = load_robot(urdf_path(), "allegro", BASE, hand_spheres, {j: KP for j in joints}, friction=0.8)
+    cube = ObjectSpec("cube", Box((CUBE, CUBE, CUBE)), CUBE_MASS, (CUBE_MASS * CUBE**2 / 6,) * 3, 0.8, "free")
+    return Scene(
+        name="allegro_hand",
+        robots=(hand,),
+        obj=cube,
+        table=None,
+        contact=ContactParams(h=0.05, kappa=100.0, detection_tolerance=0.02, n_d=4, gravity=(0.0, 0.0, -9.8)),
+        self_collision=False,
+        sim=SimParams(timestep=0.002, impratio=10.0),
+    )

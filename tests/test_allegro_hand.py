@@ -1,0 +1,111 @@
+"""The AllegroHand scene: the URDF read into the scene, both simulators compiled from it agree,
+the cube rests on the open palm in both, and the contact model's B is right on the hand."""
+
+import numpy as np
+import pinocchio as pin
+import pytest
+
+from factory.contact import ContactModel
+from factory.mujoco_model import build_mujoco_world
+from factory.planning_model import sphere_positions
+from factory.scene import sphere_names
+from factory.tasks.allegro_hand import CUBE, make_scene, open_pose, palm_top, resting_cube_pose, urdf_path
+
+TIPS = [f"link_{k}.0_tip" for k in (3, 7, 11, 15)]
+NAMES = sphere_names(make_scene())
+
+
+@pytest.fixture(scope="module")
+def scene():
+    return make_scene()
+
+
+@pytest.fixture(scope="module")
+def cm(scene):
+    return ContactModel(scene)
+
+
+@pytest.fixture(scope="module")
+def world(scene):
+    return build_mujoco_world(scene)
+
+
+def _random_q(cm, rng):
+    return np.concatenate([resting_cube_pose(cm.scene), rng.uniform(cm.lower, cm.upper)])
+
+
+def test_the_scene_follows_the_urdf_at_random_joint_angles(scene, cm):
+    """Tip positions of the scene's planning model against Pinocchio's own reading of the URDF."""
+    ref = pin.buildModelFromUrdf(str(urdf_path()))
+    data = ref.createData()
+    base = scene.robots[0].base.matrix()
+    hand = scene.robots[0]
+    names = [j.name for j in hand.actuated()]
+    rng = np.random.default_rng(0)
+    for _ in range(20):
+        q = _random_q(cm, rng)
+        qr = np.zeros(ref.nq)
+        for name, value in zip(names, q[7:]):
+            qr[ref.joints[ref.getJointId(name)].idx_q] = value
+        pin.framesForwardKinematics(ref, data, qr)
+        P = sphere_positions(cm.pm, q)
+        for tip in TIPS:
+            k = [i for i, n in enumerate(NAMES) if n.startswith(f"allegro/{tip}/")][0]
+            want = base @ data.oMf[ref.getFrameId(tip)].homogeneous @ np.r_[hand.link(tip).spheres[0].center, 1.0]
+            np.testing.assert_allclose(P[k], want[:3], atol=1e-9)
+
+
+def test_both_simulators_place_every_sphere_alike(cm, world):
+    rng = np.random.default_rng(1)
+    for _ in range(20):
+        q = _random_q(cm, rng)
+        world.set_plan_state(q)
+        np.testing.assert_allclose(world.sphere_positions(), sphere_positions(cm.pm, q), atol=1e-6)
+        np.testing.assert_allclose(world.plan_state(), q, atol=1e-9)
+
+
+def test_the_hand_is_palm_up_with_the_cube_on_the_palm(scene, cm):
+    q = np.concatenate([resting_cube_pose(scene), open_pose(scene)])
+    P = sphere_positions(cm.pm, q)
+    palm = [i for i, n in enumerate(NAMES) if "/palm_link/" in n]
+    assert np.allclose(P[palm, 2], P[palm[0], 2])  # one flat layer: the palm faces straight up
+    assert q[2] - CUBE / 2 == pytest.approx(palm_top(scene))
+    assert len(cm.detect(q)) and cm.detect(q).phi.min() == pytest.approx(0.0, abs=1e-6)  # resting on the palm
+    from factory.contact.detection import clearance
+
+    to_cube, _ = clearance(cm.pm, q)
+    fingers = [i for i, n in enumerate(NAMES) if "/palm_link/" not in n]
+    assert to_cube[fingers].min() > 0.002  # the open fingers and thumb are clear of the cube
+
+
+def test_the_cube_rests_on_the_open_palm_in_both_simulators(scene, cm, world):
+    q0 = np.concatenate([resting_cube_pose(scene), open_pose(scene)])
+    q0[2] += 0.002  # dropped from 2 mm
+    world.set_plan_state(q0)
+    world.track(q0[7:], q0[7:], 1.0)
+    q = world.plan_state()
+    assert abs(q[2] - (palm_top(scene) + CUBE / 2)) < 2e-3 and np.linalg.norm(q[:2] - q0[:2]) < 3e-3
+    q = q0.copy()
+    for _ in range(20):  # one second of quasi-dynamic steps under gravity, fingers held open
+        q = cm.exact_step(q, q0[7:]).q_next
+    assert abs(q[2] - (palm_top(scene) + CUBE / 2)) < 2e-3 and np.linalg.norm(q[:2] - q0[:2]) < 3e-3
+    assert abs(np.linalg.norm(q[3:7]) - 1.0) < 1e-9
+
+
+def test_B_matches_finite_differences_on_the_hand(scene, cm):
+    """A grasp: the cube on the palm with every finger curled onto it; d/du of the tangent
+    displacement by central differences."""
+    q = np.concatenate([resting_cube_pose(scene), open_pose(scene)])
+    u = open_pose(scene)
+    u[[1, 2, 5, 6, 9, 10]] = 0.9  # index, middle and ring fingers curl over the cube
+    u[[12, 13]] = [1.2, 0.6]
+    q[7:] = u - 0.05
+    r = cm.smoothed_step(q, u)
+    assert len(cm.detect(q)) >= 3
+    eps = 1e-6
+    for j in (1, 5, 9, 13):
+        du = np.zeros(cm.n_robot)
+        du[j] = eps
+        fd = (cm.pm.difference(q, cm.smoothed_step(q, u + du).q_next)
+              - cm.pm.difference(q, cm.smoothed_step(q, u - du).q_next)) / (2 * eps)
+        np.testing.assert_allclose(r.B[:, j], fd, atol=2e-5 * max(1.0, np.abs(fd).max()))
