@@ -1,8 +1,9 @@
-"""Benchmark the contact model's hot path on IiwaBimanual in contact, on one core.
+"""Benchmark the contact model's hot path in contact, on one core: IiwaBimanual (default) or the
+Allegro hand holding its cube (`--task allegro_hand`).
 
 Prints the median time of the exact step (ProxSuite QP), of the smoothed step with B and c
-(barrier Newton), of contact detection alone, and MuJoCo steps per second during a push.
-Last line: one JSON object with the figures.
+(barrier Newton), of contact detection alone, and (IiwaBimanual) MuJoCo steps per second during
+a push. Last line: one JSON object with the figures.
 """
 
 from __future__ import annotations
@@ -60,7 +61,66 @@ def contact_states(cm, task, n=20):
     return states
 
 
+def hand_states(n=20):
+    """(cm, [(q, u)]): sampled four-finger grasps of the resting cube, each command squeezing
+    every flexion joint 0.05 rad further in."""
+    from factory.planning.hand_grasp import fingers_of, sample_hand_grasp
+    from factory.tasks.allegro_hand import FINGERS, make_scene, open_pose, resting_cube_pose
+
+    scene = make_scene()
+    cm = ContactModel(scene)
+    fingers = fingers_of(cm, FINGERS)
+    q0 = np.concatenate([resting_cube_pose(scene), open_pose(scene)])
+    rng = np.random.default_rng(0)
+    states = []
+    while len(states) < n:
+        q = sample_hand_grasp(cm, q0, fingers, rng)
+        if q is None:
+            continue
+        u = q[7:].copy()
+        for f in fingers:
+            u[list(f.joints[1:])] += 0.05
+        states.append((q, np.clip(u, cm.lower, cm.upper)))
+    return cm, states
+
+
+def hand_main() -> dict:
+    cm, states = hand_states()
+    n_contacts = [len(cm.detect(q)) for q, _ in states]
+    exact = [median_ms(lambda q=q, u=u: cm.exact_step(q, u), 30) for q, u in states]
+    smooth = [median_ms(lambda q=q, u=u: cm.smoothed_step(q, u), 30) for q, u in states]
+    detect = [median_ms(lambda q=q: cm.detect(q), 30) for q, _ in states]
+    newton = [cm.smoothed_step(q, u).iterations for q, u in states]
+    figures = {
+        "task": "allegro_hand",
+        "states": len(states),
+        "contacts_median": statistics.median(n_contacts),
+        "exact_step_ms": round(statistics.median(exact), 4),
+        "smoothed_step_ms": round(statistics.median(smooth), 4),
+        "detect_ms": round(statistics.median(detect), 4),
+        "newton_iterations_median": statistics.median(newton),
+    }
+    print(
+        f"Allegro hand, four-finger grasps of the cube on the palm: {len(states)} states, "
+        f"median {figures['contacts_median']} pairs within tolerance"
+    )
+    print(f"  exact step (ProxSuite QP)          {figures['exact_step_ms']:.3f} ms median")
+    print(
+        f"  smoothed step with B and c         {figures['smoothed_step_ms']:.3f} ms median "
+        f"({figures['newton_iterations_median']} Newton iterations)"
+    )
+    print(f"  contact detection + Jacobians      {figures['detect_ms']:.3f} ms median")
+    print(json.dumps(figures))
+    return figures
+
+
 def main() -> dict:
+    import argparse
+
+    p = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    p.add_argument("--task", choices=("iiwa_bimanual", "allegro_hand"), default="iiwa_bimanual")
+    if p.parse_args().task == "allegro_hand":
+        return hand_main()
     task = get_task("iiwa_bimanual")
     cm = ContactModel(task.scene)
     states = contact_states(cm, task)

@@ -121,7 +121,11 @@ def build_mujoco_spec(scene: Scene) -> mujoco.MjSpec:
             b.explicitinertial = True
             b.mass = link.inertial.mass
             b.ipos = list(link.inertial.com)
-            b.iquat = matrix_to_quat_wxyz(rpy_to_matrix(link.inertial.axes_rpy)) if any(link.inertial.axes_rpy) else [1.0, 0.0, 0.0, 0.0]
+            b.iquat = (
+                matrix_to_quat_wxyz(rpy_to_matrix(link.inertial.axes_rpy))
+                if any(link.inertial.axes_rpy)
+                else [1.0, 0.0, 0.0, 0.0]
+            )
             b.inertia = list(link.inertial.diag)
             for k, sph in enumerate(link.spheres):
                 g = b.add_geom()

@@ -126,9 +126,7 @@ def build_planning_model(scene: Scene) -> PlanningModel:
         for link in robot.links:
             jid, T_j_link = carrier[link.name]
             X = pin.SE3(T_j_link[:3, :3], T_j_link[:3, 3])
-            model.appendBodyToJoint(
-                jid, X.act(_inertia(link.inertial)), pin.SE3.Identity()
-            )
+            model.appendBodyToJoint(jid, X.act(_inertia(link.inertial)), pin.SE3.Identity())
             for k, sph in enumerate(link.spheres):
                 sph_joint.append(jid)
                 sph_local.append(T_j_link[:3, :3] @ np.asarray(sph.center, float) + T_j_link[:3, 3])

@@ -41,6 +41,20 @@ def _floats(text: str | None, n: int, default: float = 0.0) -> tuple[float, ...]
     return values
 
 
+def _vec3(values) -> tuple[float, float, float]:
+    a, b, c = (float(x) for x in values)
+    return a, b, c
+
+
+def _link_of(joint: ET.Element, role: str) -> str:
+    """The `link` attribute of a joint's <parent> or <child>."""
+    el = joint.find(role)
+    name = None if el is None else el.get("link")
+    if name is None:
+        raise BadConfig(f"joint {joint.get('name')} has no <{role} link=...>")
+    return name
+
+
 def _origin(el: ET.Element | None) -> np.ndarray:
     T = np.eye(4)
     if el is not None:
@@ -59,7 +73,7 @@ def _inertial(link: ET.Element) -> Inertial:
     origin = el.find("origin")
     if origin is not None and any(abs(a) > 1e-12 for a in _floats(origin.get("rpy"), 3)):
         raise BadConfig(f"link {link.get('name')}: rotated inertia frames are not supported")
-    com = _floats(origin.get("xyz"), 3) if origin is not None else (0.0, 0.0, 0.0)
+    com = _vec3(_floats(origin.get("xyz"), 3)) if origin is not None else (0.0, 0.0, 0.0)
     mass_el, inertia = el.find("mass"), el.find("inertia")
     if mass_el is None or inertia is None:
         raise BadConfig(f"link {link.get('name')}: <inertial> needs <mass> and <inertia>")
@@ -67,8 +81,9 @@ def _inertial(link: ET.Element) -> Inertial:
     g = {k: float(inertia.get(k, "0")) for k in ("ixx", "iyy", "izz", "ixy", "ixz", "iyz")}
     rpy = (0.0, 0.0, 0.0)
     if any(abs(g[k]) > 1e-15 for k in ("ixy", "ixz", "iyz")):  # principal axes by eigen-decomposition
-        tensor = np.array([[g["ixx"], g["ixy"], g["ixz"]], [g["ixy"], g["iyy"], g["iyz"]],
-                           [g["ixz"], g["iyz"], g["izz"]]])
+        tensor = np.array(
+            [[g["ixx"], g["ixy"], g["ixz"]], [g["ixy"], g["iyy"], g["iyz"]], [g["ixz"], g["iyz"], g["izz"]]]
+        )
         d, V = np.linalg.eigh(tensor)
         if np.linalg.det(V) < 0:
             V[:, 0] = -V[:, 0]
@@ -88,7 +103,7 @@ def _primitive(link: ET.Element) -> Primitive | None:
     geo = col.find("geometry")
     assert geo is not None
     T = _origin(col.find("origin"))
-    pose = Pose(tuple(T[:3, 3]), matrix_to_rpy(T[:3, :3]))
+    pose = Pose(_vec3(T[:3, 3]), matrix_to_rpy(T[:3, :3]))
     for kind, attr, n in (("box", "size", 3), ("sphere", "radius", 1), ("cylinder", "radius", 1)):
         el = geo.find(kind)
         if el is not None:
@@ -99,24 +114,25 @@ def _primitive(link: ET.Element) -> Primitive | None:
     return None
 
 
-def load_robot(path: str | Path, name: str, base: Pose, spheres: SphereFn, kp: dict[str, float],
-               friction: float = 0.5) -> Robot:
+def load_robot(
+    path: str | Path, name: str, base: Pose, spheres: SphereFn, kp: dict[str, float], friction: float = 0.5
+) -> Robot:
     """The robot of a fixed-base URDF; `kp` maps each revolute joint to its stiffness."""
     root = ET.parse(path).getroot()
-    links = {el.get("name"): el for el in root.findall("link")}
+    links = {el.get("name", ""): el for el in root.findall("link")}
     joints = root.findall("joint")
-    children = {j.find("child").get("link") for j in joints}  # type: ignore[union-attr]
+    children = {_link_of(j, "child") for j in joints}
     roots = [n for n in links if n not in children]
     if len(roots) != 1:
         raise BadConfig(f"{path}: expected one root link, found {roots}")
     T_model = {roots[0]: np.eye(4)}
     pending, out_joints = list(joints), []
     while pending:  # in the URDF's order, each joint once its parent link is placed
-        j = next((j for j in pending if j.find("parent").get("link") in T_model), None)  # type: ignore[union-attr]
+        j = next((j for j in pending if _link_of(j, "parent") in T_model), None)
         if j is None:
             raise BadConfig(f"{path}: joints {[j.get('name') for j in pending]} are not connected")
         pending.remove(j)
-        parent, child = j.find("parent").get("link"), j.find("child").get("link")  # type: ignore[union-attr]
+        parent, child = _link_of(j, "parent"), _link_of(j, "child")
         T_model[child] = T_model[parent] @ _origin(j.find("origin"))
         kind = j.get("type")
         if kind == "fixed":
@@ -129,15 +145,23 @@ def load_robot(path: str | Path, name: str, base: Pose, spheres: SphereFn, kp: d
         lim = j.find("limit")
         if lim is None:
             raise BadConfig(f"{path}: joint {j.get('name')} has no <limit>")
-        out_joints.append(Joint(
-            j.get("name", ""), parent, child, "revolute", tuple(float(x) for x in axis / np.linalg.norm(axis)),
-            float(lim.get("lower", "0")), float(lim.get("upper", "0")), kp=kp[j.get("name", "")],
-            effort=float(lim.get("effort", "0")),
-        ))
+        out_joints.append(
+            Joint(
+                j.get("name", ""),
+                parent,
+                child,
+                "revolute",
+                _vec3(axis / np.linalg.norm(axis)),
+                float(lim.get("lower", "0")),
+                float(lim.get("upper", "0")),
+                kp=kp[j.get("name", "")],
+                effort=float(lim.get("effort", "0")),
+            )
+        )
     out_links = []
     for lname in [roots[0], *[j.child for j in out_joints]]:
         T = T_model[lname]
         el = links[lname]
         sph = tuple(Sphere(s.center, s.radius, friction) for s in spheres(lname, _primitive(el)))
-        out_links.append(Link(lname, Pose(tuple(T[:3, 3]), matrix_to_rpy(T[:3, :3])), _inertial(el), sph))
+        out_links.append(Link(lname, Pose(_vec3(T[:3, 3]), matrix_to_rpy(T[:3, :3])), _inertial(el), sph))
     return Robot(name, base, tuple(out_links), tuple(out_joints))

@@ -106,6 +106,50 @@ def test_B_matches_finite_differences_on_the_hand(scene, cm):
     for j in (1, 5, 9, 13):
         du = np.zeros(cm.n_robot)
         du[j] = eps
-        fd = (cm.pm.difference(q, cm.smoothed_step(q, u + du).q_next)
-              - cm.pm.difference(q, cm.smoothed_step(q, u - du).q_next)) / (2 * eps)
+        fd = (
+            cm.pm.difference(q, cm.smoothed_step(q, u + du).q_next)
+            - cm.pm.difference(q, cm.smoothed_step(q, u - du).q_next)
+        ) / (2 * eps)
         np.testing.assert_allclose(r.B[:, j], fd, atol=2e-5 * max(1.0, np.abs(fd).max()))
+
+
+def test_a_grasp_sample_touches_the_cube_with_every_finger_and_nothing_collides(scene, cm):
+    from factory.contact.detection import clearance
+    from factory.planning.hand_grasp import HandGraspConfig, fingers_of, sample_hand_grasp
+    from factory.tasks.allegro_hand import FINGERS
+
+    fingers = fingers_of(cm, FINGERS)
+    assert [len(f.joints) for f in fingers] == [4, 4, 4, 4] and all(f.spheres for f in fingers)
+    q0 = np.concatenate([resting_cube_pose(scene), open_pose(scene)])
+    cfg = HandGraspConfig()
+    rng = np.random.default_rng(5)
+    grasps = [g for g in (sample_hand_grasp(cm, q0, fingers[1:], rng, cfg) for _ in range(10)) if g is not None]
+    assert len(grasps) >= 5
+    for g in grasps:
+        to_cube, _ = clearance(cm.pm, g)
+        for f in fingers[1:]:
+            assert cfg.min_gap <= to_cube[list(f.spheres)].min() <= cfg.max_gap  # within contact tolerance
+        assert to_cube.min() >= -1e-9  # no sphere inside the cube
+        P = sphere_positions(cm.pm, g)
+        r = cm.pm.spheres.radius
+        for a in fingers:
+            for b in fingers:
+                if a.name < b.name:
+                    ia, ib = list(a.spheres), list(b.spheres)
+                    d = np.linalg.norm(P[ia][:, None] - P[ib][None], axis=-1) - r[ia][:, None] - r[ib][None]
+                    assert d.min() > 0, (a.name, b.name)  # fingers clear of one another
+        assert np.all(g[7:] >= cm.lower) and np.all(g[7:] <= cm.upper)
+        assert np.array_equal(g[7:][list(fingers[0].joints)], q0[7:][list(fingers[0].joints)])  # index left open
+
+
+def test_bad_hand_input_is_refused_clearly(cm, scene):
+    from factory.contact import InvalidInput
+
+    q = np.concatenate([resting_cube_pose(scene), open_pose(scene)])
+    q[3:7] = [0.0, 0.0, 0.0, 2.0]
+    with pytest.raises(InvalidInput, match="quaternion"):
+        cm.detect(q)
+    q = np.concatenate([resting_cube_pose(scene), open_pose(scene)])
+    q[7 + 12] = 0.0  # the thumb's base below its lower limit
+    with pytest.raises(InvalidInput, match="joint_12.0"):
+        cm.detect(q)

@@ -95,9 +95,15 @@ def barrier_newton(
         inv_s = 1.0 / s
         g = kq * v - kb - C.T @ inv_s
         W = C * inv_s[:, None]
-        L, info = dpotrf(W.T @ W + Kq, lower=1, clean=1)
+        H = W.T @ W + Kq
+        L, info = dpotrf(H, lower=1, clean=1)
         if info != 0:
-            raise SolverError("barrier Hessian is not positive definite")
+            # A contact that starts at a gap of ~1e-17 (an object placed exactly on a surface)
+            # gives 1/s^2 terms 30 orders above Kq, and rounding loses definiteness; a jitter
+            # relative to the Hessian's scale restores it without changing any other step.
+            L, info = dpotrf(H + (1e-12 * np.trace(H) / n) * np.eye(n), lower=1, clean=1)
+            if info != 0:
+                raise SolverError("barrier Hessian is not positive definite")
         dv = -dpotrs(L, g, lower=1)[0]
         decrement = -(g @ dv)
         if 0.5 * decrement < tol:

@@ -3,7 +3,7 @@ resting on its palm under gravity, for both simulators.
 
 The hand's kinematics, limits, masses and inertias come from the URDF; its collision geometry is
 spheres that follow the URDF's collision boxes (radius 12 mm along the fingers and at the tips,
-as in the public sphere model of this hand, and one layer of 15 mm spheres whose tops make the
+as in the public sphere model of this hand, and one layer of 25 mm spheres whose tops make the
 palm's surface). The short knuckle links (under 2 cm) carry none: they sit below the palm surface
 and never reach the cube.
 """
@@ -22,7 +22,7 @@ from factory.urdf import Primitive, load_robot
 
 URDF = "allegro_hand_description/urdf/allegro_right_hand.urdf"
 FINGER_RADIUS = 0.012  # m
-PALM_RADIUS = 0.015  # m
+PALM_RADIUS = 0.025  # m
 KNUCKLE_LENGTH = 0.02  # m: links shorter than this carry no spheres
 CUBE = 0.06  # m, side
 CUBE_MASS = 0.1  # kg
@@ -30,6 +30,16 @@ KP = 100.0  # N m / rad, every finger joint (the public sphere model's gain)
 # The palm's normal is the URDF's +x and the fingers point along its +z: turning the hand by
 # -90 degrees about y puts the palm up (+x -> world +z) with the fingers along world -x.
 BASE = Pose((0.0, 0.0, 0.1), (0.0, -math.pi / 2, 0.0))
+
+
+# Joint groups of the four fingers, in the URDF's order; each group's first joint turns the finger
+# sideways (abduction), the thumb's first joint swings it under the palm.
+FINGERS = {
+    "index": ("joint_0.0", "joint_1.0", "joint_2.0", "joint_3.0"),
+    "middle": ("joint_4.0", "joint_5.0", "joint_6.0", "joint_7.0"),
+    "ring": ("joint_8.0", "joint_9.0", "joint_10.0", "joint_11.0"),
+    "thumb": ("joint_12.0", "joint_13.0", "joint_14.0", "joint_15.0"),
+}
 
 
 class MissingModel(FactoryError, FileNotFoundError):
@@ -113,7 +123,7 @@ def make_scene() -> Scene:
         robots=(hand,),
         obj=cube,
         table=None,
-        contact=ContactParams(h=0.05, kappa=100.0, detection_tolerance=0.02, n_d=4, gravity=(0.0, 0.0, -9.8)),
+        contact=ContactParams(h=0.05, kappa=100.0, detection_tolerance=0.01, n_d=4, gravity=(0.0, 0.0, -9.8)),
         self_collision=False,
         sim=SimParams(timestep=0.002, impratio=10.0),
     )
