@@ -140,6 +140,19 @@ def build_mujoco_spec(scene: Scene) -> mujoco.MjSpec:
                 g.conaffinity = (robot_bits & ~bit) | obj_bit
                 g.mass = 0.0
                 g.rgba = [0.95, 0.45, 0.1, 1.0] if ri == 0 else [0.3, 0.8, 0.3, 1.0]
+            for k, box in enumerate(link.boxes):
+                g = b.add_geom()
+                g.name = f"{robot.name}/{link.name}/box{k}"
+                g.type = mujoco.mjtGeom.mjGEOM_BOX
+                g.size = [s / 2 for s in box.size]
+                g.pos = list(box.center)
+                g.friction = [box.friction, 0.005, 0.0001]
+                g.condim = 3
+                g.solref = list(scene.sim.solref)
+                g.contype = bit
+                g.conaffinity = (robot_bits & ~bit) | obj_bit
+                g.mass = 0.0
+                g.rgba = [0.35, 0.35, 0.4, 1.0]
     return spec
 
 

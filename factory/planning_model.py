@@ -30,6 +30,18 @@ class SphereTable:
     names: tuple[str, ...]
 
 
+@dataclass(frozen=True)
+class BoxTable:
+    """All robot collision boxes as arrays (K entries); each box's frame is its joint's frame
+    rotated by `rotation` and moved to `center`."""
+
+    joint: np.ndarray  # Pinocchio joint id carrying each box
+    rotation: np.ndarray  # (K, 3, 3) box axes in that joint's frame
+    center: np.ndarray  # (K, 3)
+    half: np.ndarray  # (K, 3) half side lengths
+    friction: np.ndarray  # (K,)
+
+
 @dataclass
 class PlanningModel:
     """The Pinocchio model of a scene plus what the contact model needs to query it fast."""
@@ -46,6 +58,9 @@ class PlanningModel:
     obj_slot: int  # index of the object joint in `moving_joints`
     robot_pairs: np.ndarray  # (P, 2) sphere index pairs that may touch each other
     support_mask: np.ndarray  # (J, nv) 1 where a velocity coordinate moves moving joint J
+    boxes: BoxTable | None = None  # robot boxes, met by the object's contact points
+    box_slot: np.ndarray | None = None  # (K,) index of each box's joint in `moving_joints`
+    obj_points: np.ndarray | None = None  # (N, 3) the object's contact points in its frame
 
     @property
     def nq(self) -> int:
@@ -99,6 +114,7 @@ def build_planning_model(scene: Scene) -> PlanningModel:
     model.appendBodyToJoint(obj_joint, obj_inertia, pin.SE3.Identity())
 
     sph_joint, sph_local, sph_r, sph_mu, sph_robot, sph_names = [], [], [], [], [], []
+    box_joint, box_rot, box_center, box_half, box_mu = [], [], [], [], []
     for ri, robot in enumerate(scene.robots):
         T_model = link_frames(robot)
         root = robot.links[0].name
@@ -134,6 +150,12 @@ def build_planning_model(scene: Scene) -> PlanningModel:
                 sph_mu.append(sph.friction)
                 sph_robot.append(ri)
                 sph_names.append(sphere_name(robot, link, k))
+            for box in link.boxes:
+                box_joint.append(jid)
+                box_rot.append(T_j_link[:3, :3])
+                box_center.append(T_j_link[:3, :3] @ np.asarray(box.center, float) + T_j_link[:3, 3])
+                box_half.append(0.5 * np.asarray(box.size, float))
+                box_mu.append(box.friction)
 
     spheres = SphereTable(
         joint=np.array(sph_joint, dtype=int),
@@ -143,7 +165,18 @@ def build_planning_model(scene: Scene) -> PlanningModel:
         robot=np.array(sph_robot, dtype=int),
         names=tuple(sph_names),
     )
-    moving = sorted(set(spheres.joint.tolist()) | {obj_joint})
+    boxes = None
+    if box_joint:
+        if not obj.contact_points:
+            raise BadConfig(f"scene {scene.name}: robot boxes need the object's contact_points")
+        boxes = BoxTable(
+            np.array(box_joint, dtype=int),
+            np.array(box_rot),
+            np.array(box_center),
+            np.array(box_half),
+            np.array(box_mu),
+        )
+    moving = sorted(set(spheres.joint.tolist()) | set(box_joint) | {obj_joint})
     slot_of = {j: i for i, j in enumerate(moving)}
     # World-fixed spheres (joint 0) get a slot too; its Jacobian is zero.
     pairs = []
@@ -174,6 +207,9 @@ def build_planning_model(scene: Scene) -> PlanningModel:
         obj_slot=slot_of[obj_joint],
         robot_pairs=np.array(pairs, dtype=int).reshape(-1, 2),
         support_mask=mask,
+        boxes=boxes,
+        box_slot=None if boxes is None else np.array([slot_of[j] for j in boxes.joint], dtype=int),
+        obj_points=None if boxes is None else np.array(obj.contact_points, dtype=float).reshape(-1, 3),
     )
 
 

@@ -90,13 +90,26 @@ class Sphere:
 
 
 @dataclass(frozen=True)
+class BoxGeom:
+    """A collision box fixed to a link, axis-aligned in the link frame: centre and full sides.
+
+    The contact model meets it with the object's `contact_points` (point-box distances), so a
+    flat face under a box-shaped object gives one contact per corner, not one for the face."""
+
+    center: tuple[float, float, float]
+    size: tuple[float, float, float]
+    friction: float = 0.5
+
+
+@dataclass(frozen=True)
 class Link:
-    """A rigid link: its pose in the model frame at q = 0, inertia and collision spheres."""
+    """A rigid link: its pose in the model frame at q = 0, inertia, collision spheres and boxes."""
 
     name: str
     pose: Pose
     inertial: Inertial
     spheres: tuple[Sphere, ...] = ()
+    boxes: tuple[BoxGeom, ...] = ()
 
 
 @dataclass(frozen=True)
@@ -181,6 +194,8 @@ class ObjectSpec:
     # undamped (measured: damping it too makes the executed yaw fall further behind the plan).
     damping: float = 0.0
     rotational_damping: float = 0.0  # N m s/rad on the object's rotation, in MuJoCo only
+    # Points in the object frame (a box's corners) that the contact model meets with robot boxes.
+    contact_points: tuple[tuple[float, float, float], ...] = ()
 
 
 @dataclass(frozen=True)

@@ -17,7 +17,7 @@ from pathlib import Path
 import numpy as np
 
 from factory.errors import BadConfig
-from factory.scene import Inertial, Joint, Link, Pose, Robot, Sphere, matrix_to_rpy, rpy_to_matrix
+from factory.scene import BoxGeom, Inertial, Joint, Link, Pose, Robot, Sphere, matrix_to_rpy, rpy_to_matrix
 
 
 @dataclass(frozen=True)
@@ -30,6 +30,11 @@ class Primitive:
 
 
 SphereFn = Callable[[str, Primitive | None], tuple[Sphere, ...]]
+BoxFn = Callable[[str, Primitive | None], tuple[BoxGeom, ...]]
+
+
+def no_boxes(link: str, prim: Primitive | None) -> tuple[BoxGeom, ...]:
+    return ()
 
 
 def _floats(text: str | None, n: int, default: float = 0.0) -> tuple[float, ...]:
@@ -115,9 +120,16 @@ def _primitive(link: ET.Element) -> Primitive | None:
 
 
 def load_robot(
-    path: str | Path, name: str, base: Pose, spheres: SphereFn, kp: dict[str, float], friction: float = 0.5
+    path: str | Path,
+    name: str,
+    base: Pose,
+    spheres: SphereFn,
+    kp: dict[str, float],
+    friction: float = 0.5,
+    boxes: BoxFn = no_boxes,
 ) -> Robot:
-    """The robot of a fixed-base URDF; `kp` maps each revolute joint to its stiffness."""
+    """The robot of a fixed-base URDF; `kp` maps each revolute joint to its stiffness; `spheres`
+    and `boxes` give each link its collision geometry."""
     root = ET.parse(path).getroot()
     links = {el.get("name", ""): el for el in root.findall("link")}
     joints = root.findall("joint")
@@ -162,6 +174,8 @@ def load_robot(
     for lname in [roots[0], *[j.child for j in out_joints]]:
         T = T_model[lname]
         el = links[lname]
-        sph = tuple(Sphere(s.center, s.radius, friction) for s in spheres(lname, _primitive(el)))
-        out_links.append(Link(lname, Pose(_vec3(T[:3, 3]), matrix_to_rpy(T[:3, :3])), _inertial(el), sph))
+        prim = _primitive(el)
+        sph = tuple(Sphere(s.center, s.radius, friction) for s in spheres(lname, prim))
+        bxs = tuple(BoxGeom(b.center, b.size, friction) for b in boxes(lname, prim))
+        out_links.append(Link(lname, Pose(_vec3(T[:3, 3]), matrix_to_rpy(T[:3, :3])), _inertial(el), sph, bxs))
     return Robot(name, base, tuple(out_links), tuple(out_joints))

@@ -66,16 +66,16 @@ def test_both_simulators_place_every_sphere_alike(cm, world):
 
 def test_the_hand_is_palm_up_with_the_cube_on_the_palm(scene, cm):
     q = np.concatenate([resting_cube_pose(scene), open_pose(scene)])
-    P = sphere_positions(cm.pm, q)
-    palm = [i for i, n in enumerate(NAMES) if "/palm_link/" in n]
-    assert np.allclose(P[palm, 2], P[palm[0], 2])  # one flat layer: the palm faces straight up
-    assert q[2] - CUBE / 2 == pytest.approx(palm_top(scene))
-    assert len(cm.detect(q)) and cm.detect(q).phi.min() == pytest.approx(0.0, abs=1e-6)  # resting on the palm
     from factory.contact.detection import clearance
 
+    assert q[2] - CUBE / 2 == pytest.approx(palm_top(scene))
+    c = cm.detect(q)
+    # The cube's bottom face on the palm box: its four lower corners touch, with upward normals.
+    touching = c.phi < 1e-9
+    assert touching.sum() == 4 and np.allclose(c.phi[touching], 0.0, atol=1e-12)
+    assert np.allclose(c.normal[touching], [0.0, 0.0, -1.0])  # from the cube's corner toward the palm
     to_cube, _ = clearance(cm.pm, q)
-    fingers = [i for i, n in enumerate(NAMES) if "/palm_link/" not in n]
-    assert to_cube[fingers].min() > 0.002  # the open fingers and thumb are clear of the cube
+    assert to_cube.min() > 0.002  # the open fingers and thumb are clear of the cube
 
 
 def test_the_cube_rests_on_the_open_palm_in_both_simulators(scene, cm, world):
@@ -153,3 +153,15 @@ def test_bad_hand_input_is_refused_clearly(cm, scene):
     q[7 + 12] = 0.0  # the thumb's base below its lower limit
     with pytest.raises(InvalidInput, match="joint_12.0"):
         cm.detect(q)
+
+
+def test_the_smoothed_model_holds_the_cube_on_the_palm(scene, cm):
+    """Two seconds of smoothed steps with the hand open: the cube floats a few millimetres on the
+    barrier's force at a distance and stays on the palm."""
+    q = np.concatenate([resting_cube_pose(scene), open_pose(scene)])
+    u = q[7:].copy()
+    for _ in range(40):
+        q = cm.smoothed_step(q, u).q_next
+        q[7:] = np.clip(q[7:], cm.lower, cm.upper)  # the compliant joints may lean past a limit
+    rest = resting_cube_pose(scene)
+    assert 0.0 < q[2] - rest[2] < 0.005 and np.linalg.norm(q[:2] - rest[:2]) < 0.01

@@ -6,7 +6,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from factory.contact.geometry import cross, sphere_shape, sphere_sphere
+from factory.contact.geometry import cross, point_box_local, sphere_shape, sphere_sphere
 from factory.planning_model import PlanningModel, kinematics, sphere_positions
 
 
@@ -73,7 +73,7 @@ def detect(pm: PlanningModel, q: np.ndarray, tolerance: float) -> Contacts:
     b = np.concatenate([np.full(len(keep_o), -1), ib])
     slot_b = np.concatenate([np.full(len(keep_o), o), slot[ib]])
     mu_b = np.concatenate([np.full(len(keep_o), pm.scene.obj.friction), sp.friction[ib]])
-    return Contacts(
+    c = Contacts(
         phi=np.concatenate([phi_o[keep_o], phi_r]),
         normal=np.concatenate([n_o[keep_o], n_r]),
         p_a=np.concatenate([pa_o[keep_o], pa_r]),
@@ -82,6 +82,48 @@ def detect(pm: PlanningModel, q: np.ndarray, tolerance: float) -> Contacts:
         a=a,
         b=b,
         J_ab=np.concatenate([J[slot[a]], J[slot_b]], axis=1),
+    )
+    return c if pm.boxes is None else _with_box_contacts(pm, c, T, J, tolerance)
+
+
+def box_points(pm: PlanningModel, T: np.ndarray):
+    """Signed distance (K, N), outward box normal (K, N, 3) and closest box point (K, N, 3), world
+    frame, of every object contact point to every robot box; also the points (N, 3)."""
+    assert pm.boxes is not None and pm.box_slot is not None and pm.obj_points is not None
+    bx = pm.boxes
+    To = T[pm.obj_slot]
+    pts = pm.obj_points @ To[:3, :3].T + To[:3, 3]
+    Tj = T[pm.box_slot]
+    R = np.einsum("kij,kjl->kil", Tj[:, :3, :3], bx.rotation)  # box axes in the world
+    t = np.einsum("kij,kj->ki", Tj[:, :3, :3], bx.center) + Tj[:, :3, 3]
+    K, N = len(t), len(pts)
+    phi, n, closest = np.empty((K, N)), np.empty((K, N, 3)), np.empty((K, N, 3))
+    for k in range(K):
+        local = (pts - t[k]) @ R[k]
+        phi[k], n_l, c_l = point_box_local(local, bx.half[k])
+        n[k], closest[k] = n_l @ R[k].T, c_l @ R[k].T + t[k]
+    return phi, n, closest, pts
+
+
+def _with_box_contacts(pm: PlanningModel, c: Contacts, T: np.ndarray, J: np.ndarray, tolerance: float) -> Contacts:
+    """`c` plus a contact for every (robot box, object point) pair within the tolerance; the box
+    is body A, the object body B, and pair (k, i) is numbered S + k N + i after the spheres."""
+    assert pm.boxes is not None and pm.box_slot is not None and pm.obj_points is not None
+    phi, n, closest, pts = box_points(pm, T)
+    k, i = np.nonzero(phi < tolerance)
+    if not len(k):
+        return c
+    N = len(pts)
+    S = len(pm.spheres.radius)
+    return Contacts(
+        phi=np.concatenate([c.phi, phi[k, i]]),
+        normal=np.concatenate([c.normal, -n[k, i]]),  # from the object's point toward the box
+        p_a=np.concatenate([c.p_a, closest[k, i]]),
+        p_b=np.concatenate([c.p_b, pts[i]]),
+        mu=np.concatenate([c.mu, combine_friction(pm.boxes.friction[k], pm.scene.obj.friction)]),
+        a=np.concatenate([c.a, S + k * N + i]),
+        b=np.concatenate([c.b, np.full(len(k), -1)]),
+        J_ab=np.concatenate([c.J_ab, np.concatenate([J[pm.box_slot[k]], J[np.full(len(k), pm.obj_slot)]], axis=1)]),
     )
 
 

@@ -1,11 +1,12 @@
 """The AllegroHand scene: the Allegro right hand from example-robot-data, palm up, and a 6 cm cube
 resting on its palm under gravity, for both simulators.
 
-The hand's kinematics, limits, masses and inertias come from the URDF; its collision geometry is
-spheres that follow the URDF's collision boxes (radius 12 mm along the fingers and at the tips,
-as in the public sphere model of this hand, and one layer of 25 mm spheres whose tops make the
-palm's surface). The short knuckle links (under 2 cm) carry none: they sit below the palm surface
-and never reach the cube.
+The hand's kinematics, limits, masses and inertias come from the URDF. Its collision geometry
+follows the URDF's collision primitives: 12 mm spheres along the fingers and at the tips (as in
+the public sphere model of this hand) and the palm's box. The contact model meets the palm box
+with the cube's eight corners, so the cube's face rests on four contacts, not one. The short
+knuckle links (under 2 cm) carry no spheres: they sit below the palm surface and never reach the
+cube.
 """
 
 from __future__ import annotations
@@ -17,15 +18,14 @@ from pathlib import Path
 import numpy as np
 
 from factory.errors import FactoryError
-from factory.scene import Box, ContactParams, ObjectSpec, Pose, Scene, SimParams, Sphere
+from factory.scene import Box, BoxGeom, ContactParams, ObjectSpec, Pose, Scene, SimParams, Sphere
 from factory.urdf import Primitive, load_robot
 
 URDF = "allegro_hand_description/urdf/allegro_right_hand.urdf"
 FINGER_RADIUS = 0.012  # m
-PALM_RADIUS = 0.025  # m
 KNUCKLE_LENGTH = 0.02  # m: links shorter than this carry no spheres
 CUBE = 0.06  # m, side
-CUBE_MASS = 0.1  # kg
+CUBE_MASS = 0.5  # kg, as the public cube model of this task
 KP = 100.0  # N m / rad, every finger joint (the public sphere model's gain)
 # The palm's normal is the URDF's +x and the fingers point along its +z: turning the hand by
 # -90 degrees about y puts the palm up (+x -> world +z) with the fingers along world -x.
@@ -75,11 +75,8 @@ def hand_spheres(link: str, prim: Primitive | None) -> tuple[Sphere, ...]:
     if prim.kind != "box":
         return ()
     size = np.asarray(prim.size)
-    if link == "palm_link":  # one layer under the palm's surface (+x face), its tops on that face
-        x = c[0] + size[0] / 2 - PALM_RADIUS
-        ys = _line(c[1] - size[1] / 2, c[1] + size[1] / 2, PALM_RADIUS, 2 * PALM_RADIUS)
-        zs = _line(c[2] - size[2] / 2, c[2] + size[2] / 2, PALM_RADIUS, 2 * PALM_RADIUS)
-        return tuple(Sphere((float(x), float(y), float(z)), PALM_RADIUS) for y in ys for z in zs)
+    if link == "palm_link":  # the palm is its URDF box (hand_boxes)
+        return ()
     axis = 2  # every finger link's box runs along its z axis, the finger's direction
     if size[axis] < KNUCKLE_LENGTH:
         return ()
@@ -91,21 +88,31 @@ def hand_spheres(link: str, prim: Primitive | None) -> tuple[Sphere, ...]:
     return tuple(out)
 
 
-def palm_top(scene: Scene) -> float:
-    """World height of the palm's surface (the tops of the palm spheres)."""
+def hand_boxes(link: str, prim: Primitive | None) -> tuple[BoxGeom, ...]:
+    """The palm's collision box (the URDF's); the fingers have spheres only."""
+    if link != "palm_link" or prim is None or prim.kind != "box":
+        return ()
+    return (BoxGeom(prim.pose.xyz, (prim.size[0], prim.size[1], prim.size[2])),)
+
+
+def _palm_face(scene: Scene) -> np.ndarray:
+    """World position of the centre of the palm's surface (its box's +x face)."""
     hand = scene.robots[0]
-    T = hand.base.matrix() @ hand.link("palm_link").pose.matrix()
-    s = hand.link("palm_link").spheres[0]
-    return float((T @ np.array([*s.center, 1.0]))[2] + s.radius)
+    palm = hand.link("palm_link")
+    box = palm.boxes[0]
+    T = hand.base.matrix() @ palm.pose.matrix()
+    return (T @ np.array([box.center[0] + box.size[0] / 2, box.center[1], box.center[2], 1.0]))[:3]
+
+
+def palm_top(scene: Scene) -> float:
+    """World height of the palm's surface."""
+    return float(_palm_face(scene)[2])
 
 
 def resting_cube_pose(scene: Scene) -> np.ndarray:
     """The cube's pose resting on the palm centre, axis-aligned: [x, y, z, qx, qy, qz, qw]."""
-    hand = scene.robots[0]
-    T = hand.base.matrix() @ hand.link("palm_link").pose.matrix()
-    spheres = np.array([s.center for s in hand.link("palm_link").spheres])
-    centre = T @ np.array([*spheres.mean(axis=0), 1.0])
-    return np.array([centre[0], centre[1], palm_top(scene) + CUBE / 2, 0.0, 0.0, 0.0, 1.0])
+    c = _palm_face(scene)
+    return np.array([c[0], c[1], c[2] + CUBE / 2, 0.0, 0.0, 0.0, 1.0])
 
 
 def open_pose(scene: Scene) -> np.ndarray:
@@ -116,14 +123,23 @@ def open_pose(scene: Scene) -> np.ndarray:
 
 def make_scene() -> Scene:
     joints = [f"joint_{i}.0" for i in range(16)]
-    hand = load_robot(urdf_path(), "allegro", BASE, hand_spheres, {j: KP for j in joints}, friction=0.8)
-    cube = ObjectSpec("cube", Box((CUBE, CUBE, CUBE)), CUBE_MASS, (CUBE_MASS * CUBE**2 / 6,) * 3, 0.8, "free")
+    hand = load_robot(
+        urdf_path(), "allegro", BASE, hand_spheres, {j: KP for j in joints}, friction=0.8, boxes=hand_boxes
+    )
+    half = CUBE / 2
+    corners = tuple((sx * half, sy * half, sz * half) for sx in (-1, 1) for sy in (-1, 1) for sz in (-1, 1))
+    cube = ObjectSpec(
+        "cube", Box((CUBE, CUBE, CUBE)), CUBE_MASS, (CUBE_MASS * CUBE**2 / 6,) * 3, 0.8, "free", contact_points=corners
+    )
     return Scene(
         name="allegro_hand",
         robots=(hand,),
         obj=cube,
         table=None,
-        contact=ContactParams(h=0.05, kappa=100.0, detection_tolerance=0.01, n_d=4, gravity=(0.0, 0.0, -9.8)),
+        # kappa: at 100 (the IiwaBimanual value) the barrier impulses of the four corners under the
+        # cube balance its weight only 16 cm above the palm, far past the tolerance, so it falls;
+        # at 1000 it floats 3 mm (docs/contact_model.md, "The AllegroHand scene").
+        contact=ContactParams(h=0.05, kappa=1000.0, detection_tolerance=0.01, n_d=4, gravity=(0.0, 0.0, -9.8)),
         self_collision=False,
         sim=SimParams(timestep=0.002, impratio=10.0),
     )
