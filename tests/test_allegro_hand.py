@@ -128,7 +128,7 @@ def test_a_grasp_sample_touches_the_cube_with_every_finger_and_nothing_collides(
     for g in grasps:
         to_cube, _ = clearance(cm.pm, g)
         for f in fingers[1:]:
-            assert cfg.min_gap <= to_cube[list(f.spheres)].min() <= cfg.max_gap  # within contact tolerance
+            assert cfg.min_gap <= to_cube[list(f.contact)].min() <= cfg.max_gap  # fingertip within tolerance
         assert to_cube.min() >= -1e-9  # no sphere inside the cube
         P = sphere_positions(cm.pm, g)
         r = cm.pm.spheres.radius

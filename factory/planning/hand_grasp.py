@@ -45,12 +45,14 @@ class HandGraspConfig:
 
 @dataclass(frozen=True)
 class Finger:
-    """A finger: its joints (indices into the robot block) and its spheres (indices into the
-    planner's sphere list); the first joint is its abduction joint."""
+    """A finger: its joints (indices into the robot block), its spheres (indices into the
+    planner's sphere list) and, among them, the spheres that make a grasp's contact: those of its
+    last two links and the tip (a thumb touching with its base is not a grasp)."""
 
     name: str
     joints: tuple[int, ...]
     spheres: tuple[int, ...]
+    contact: tuple[int, ...]
 
 
 def fingers_of(cm: ContactModel, groups: dict[str, tuple[str, ...]]) -> list[Finger]:
@@ -72,16 +74,22 @@ def fingers_of(cm: ContactModel, groups: dict[str, tuple[str, ...]]) -> list[Fin
                 owner[j.child] = owner[j.parent]
                 changed = True
     spheres = sphere_names(scene)
+    by_name = {j.name: j for j in robot.joints}
     out = []
     for fname, joints in groups.items():
         idx = tuple(names.index(j) for j in joints)
         sph = tuple(i for i, s in enumerate(spheres) if owner.get(s.split("/")[1]) == fname)
-        out.append(Finger(fname, idx, sph))
+        distal = {by_name[j].child for j in joints[-2:]}
+        distal |= {j.child for j in robot.joints if j.kind == "fixed" and j.parent in distal}
+        contact = tuple(i for i in sph if spheres[i].split("/")[1] in distal)
+        out.append(Finger(fname, idx, sph, contact))
     return out
 
 
-def _finger_gap(cm: ContactModel, q: np.ndarray, finger: Finger) -> float:
-    return float(clearance(cm.pm, q)[0][list(finger.spheres)].min())
+def _finger_gaps(cm: ContactModel, q: np.ndarray, finger: Finger) -> tuple[float, float]:
+    """Distance to the object of the finger's nearest contact sphere, and of its nearest sphere."""
+    d = clearance(cm.pm, q)[0]
+    return float(d[list(finger.contact)].min()), float(d[list(finger.spheres)].min())
 
 
 def _fingers_clear(cm: ContactModel, q: np.ndarray, a: Finger, placed: list[Finger], margin: float) -> bool:
@@ -109,15 +117,16 @@ def close_finger(
         x[n_o + j] = start + t * (target - start)
         return x
 
-    if _finger_gap(cm, at(0.0), finger) <= cfg.gap or _finger_gap(cm, at(1.0), finger) > cfg.gap:
+    if min(_finger_gaps(cm, at(0.0), finger)) <= cfg.gap or min(_finger_gaps(cm, at(1.0), finger)) > cfg.gap:
         return None
     lo, hi = 0.0, 1.0
-    for _ in range(cfg.bisection_steps):
+    for _ in range(cfg.bisection_steps):  # the first point where any of the finger's spheres closes in
         mid = (lo + hi) / 2
-        lo, hi = (mid, hi) if _finger_gap(cm, at(mid), finger) > cfg.gap else (lo, mid)
+        lo, hi = (mid, hi) if min(_finger_gaps(cm, at(mid), finger)) > cfg.gap else (lo, mid)
     x = at(hi)
-    gap = _finger_gap(cm, x, finger)
-    return x if cfg.min_gap <= gap <= cfg.max_gap else None
+    tip, nearest = _finger_gaps(cm, x, finger)
+    # A grasp only if the contact spheres are the ones that arrived (not a knuckle or the base).
+    return x if cfg.min_gap <= tip <= cfg.max_gap and nearest >= cfg.min_gap else None
 
 
 def sample_hand_grasp(

@@ -1,12 +1,11 @@
 """The AllegroHand scene: the Allegro right hand from example-robot-data, palm up, and a 6 cm cube
 resting on its palm under gravity, for both simulators.
 
-The hand's kinematics, limits, masses and inertias come from the URDF. Its collision geometry
-follows the URDF's collision primitives: 12 mm spheres along the fingers and at the tips (as in
-the public sphere model of this hand) and the palm's box. The contact model meets the palm box
-with the cube's eight corners, so the cube's face rests on four contacts, not one. The short
-knuckle links (under 2 cm) carry no spheres: they sit below the palm surface and never reach the
-cube.
+The hand's kinematics, limits, masses and inertias come from the URDF. Its collision geometry is
+the public sphere model of this hand (13 mm spheres on the proximal and middle links of each
+finger and on the thumb's last two links, the URDF's 12 mm tip spheres) and the palm's URDF box.
+The contact model meets the palm box with the cube's eight corners, so the cube's face rests on
+four contacts, not one.
 """
 
 from __future__ import annotations
@@ -22,8 +21,6 @@ from factory.scene import Box, BoxGeom, ContactParams, ObjectSpec, Pose, Scene, 
 from factory.urdf import Primitive, load_robot
 
 URDF = "allegro_hand_description/urdf/allegro_right_hand.urdf"
-FINGER_RADIUS = 0.012  # m
-KNUCKLE_LENGTH = 0.02  # m: links shorter than this carry no spheres
 CUBE = 0.06  # m, side
 CUBE_MASS = 0.5  # kg, as the public cube model of this task
 KP = 100.0  # N m / rad, every finger joint (the public sphere model's gain)
@@ -55,37 +52,25 @@ def urdf_path() -> Path:
     raise MissingModel("the Allegro hand URDF is not installed: pip install example-robot-data")
 
 
-def _line(a: float, b: float, r: float, spacing: float) -> np.ndarray:
-    """Centres from a + r to b - r, at most `spacing` apart (one in the middle if b - a < 2r)."""
-    if b - a <= 2 * r:
-        return np.array([(a + b) / 2])
-    n = int(math.ceil((b - a - 2 * r) / spacing)) + 1
-    return np.linspace(a + r, b - r, n)
+# The public sphere model of this hand: (height along the link's z, radius) of each sphere on a
+# link; the distal links carry only the URDF's tip sphere (12 mm), and the thumb has none on its
+# two base links.
+_FINGER_SPHERES = {"proximal": ((0.008, 0.013), (0.034, 0.013)), "middle": ((0.012, 0.013), (0.038, 0.013))}
+SPHERES = {
+    **{f"link_{k + 1}.0": _FINGER_SPHERES["proximal"] for k in (0, 4, 8)},
+    **{f"link_{k + 2}.0": _FINGER_SPHERES["middle"] for k in (0, 4, 8)},
+    "link_14.0": ((0.0257, 0.013),),
+    "link_15.0": ((0.016, 0.013),),
+}
 
 
 def hand_spheres(link: str, prim: Primitive | None) -> tuple[Sphere, ...]:
-    """Collision spheres of one hand link, from its URDF collision primitive."""
-    if prim is None:
-        return ()
-    c = np.asarray(prim.pose.xyz)
-    if any(abs(a) > 1e-12 for a in prim.pose.rpy):
-        raise FactoryError(f"{link}: rotated collision primitives are not supported")
-    if prim.kind == "sphere":
-        return (Sphere(tuple(c), prim.size[0]),)
-    if prim.kind != "box":
-        return ()
-    size = np.asarray(prim.size)
-    if link == "palm_link":  # the palm is its URDF box (hand_boxes)
-        return ()
-    axis = 2  # every finger link's box runs along its z axis, the finger's direction
-    if size[axis] < KNUCKLE_LENGTH:
-        return ()
-    out = []
-    for t in _line(c[axis] - size[axis] / 2, c[axis] + size[axis] / 2, FINGER_RADIUS, 1.5 * FINGER_RADIUS):
-        p = c.copy()
-        p[axis] = t
-        out.append(Sphere((float(p[0]), float(p[1]), float(p[2])), FINGER_RADIUS))
-    return tuple(out)
+    """Collision spheres of one hand link: the public sphere model's, and the URDF's tip spheres."""
+    if link in SPHERES:
+        return tuple(Sphere((0.0, 0.0, z), r) for z, r in SPHERES[link])
+    if link.endswith("_tip") and prim is not None and prim.kind == "sphere":
+        return (Sphere(prim.pose.xyz, prim.size[0]),)
+    return ()
 
 
 def hand_boxes(link: str, prim: Primitive | None) -> tuple[BoxGeom, ...]:
