@@ -61,6 +61,21 @@ def contact_states(cm, task, n=20):
     return states
 
 
+def step_figures(cm, states, repeats: int) -> dict:
+    """Median times of the exact step, the smoothed step and detection over the states."""
+    exact = [median_ms(lambda q=q, u=u: cm.exact_step(q, u), repeats) for q, u in states]
+    smooth = [median_ms(lambda q=q, u=u: cm.smoothed_step(q, u), repeats) for q, u in states]
+    detect = [median_ms(lambda q=q: cm.detect(q), repeats) for q, _ in states]
+    return {
+        "states": len(states),
+        "contacts_median": statistics.median([len(cm.detect(q)) for q, _ in states]),
+        "exact_step_ms": round(statistics.median(exact), 4),
+        "smoothed_step_ms": round(statistics.median(smooth), 4),
+        "detect_ms": round(statistics.median(detect), 4),
+        "newton_iterations_median": statistics.median([cm.smoothed_step(q, u).iterations for q, u in states]),
+    }
+
+
 def hand_states(n=20):
     """(cm, [(q, u)]): sampled four-finger grasps of the resting cube, each command squeezing
     every flexion joint 0.05 rad further in."""
@@ -86,20 +101,7 @@ def hand_states(n=20):
 
 def hand_main() -> dict:
     cm, states = hand_states()
-    n_contacts = [len(cm.detect(q)) for q, _ in states]
-    exact = [median_ms(lambda q=q, u=u: cm.exact_step(q, u), 30) for q, u in states]
-    smooth = [median_ms(lambda q=q, u=u: cm.smoothed_step(q, u), 30) for q, u in states]
-    detect = [median_ms(lambda q=q: cm.detect(q), 30) for q, _ in states]
-    newton = [cm.smoothed_step(q, u).iterations for q, u in states]
-    figures = {
-        "task": "allegro_hand",
-        "states": len(states),
-        "contacts_median": statistics.median(n_contacts),
-        "exact_step_ms": round(statistics.median(exact), 4),
-        "smoothed_step_ms": round(statistics.median(smooth), 4),
-        "detect_ms": round(statistics.median(detect), 4),
-        "newton_iterations_median": statistics.median(newton),
-    }
+    figures = {"task": "allegro_hand", **step_figures(cm, states, 30)}
     print(
         f"Allegro hand, four-finger grasps of the cube on the palm: {len(states)} states, "
         f"median {figures['contacts_median']} pairs within tolerance"
@@ -124,11 +126,7 @@ def main() -> dict:
     task = get_task("iiwa_bimanual")
     cm = ContactModel(task.scene)
     states = contact_states(cm, task)
-    n_contacts = [len(cm.detect(q)) for q, _ in states]
-    exact = [median_ms(lambda q=q, u=u: cm.exact_step(q, u), 50) for q, u in states]
-    smooth = [median_ms(lambda q=q, u=u: cm.smoothed_step(q, u), 50) for q, u in states]
-    detect = [median_ms(lambda q=q: cm.detect(q), 50) for q, _ in states]
-    newton = [cm.smoothed_step(q, u).iterations for q, u in states]
+    steps = step_figures(cm, states, 50)
 
     world = build_mujoco_world(task.scene)
     q0 = push_start(task, 0)
@@ -145,12 +143,7 @@ def main() -> dict:
 
     figures = {
         "task": "iiwa_bimanual",
-        "states": len(states),
-        "contacts_median": statistics.median(n_contacts),
-        "exact_step_ms": round(statistics.median(exact), 4),
-        "smoothed_step_ms": round(statistics.median(smooth), 4),
-        "detect_ms": round(statistics.median(detect), 4),
-        "newton_iterations_median": statistics.median(newton),
+        **steps,
         "mujoco_steps_per_s": round(mj_rate),
         "mujoco_timestep_s": world.model.opt.timestep,
     }

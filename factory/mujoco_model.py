@@ -30,6 +30,20 @@ def _set_pose(element, T: np.ndarray) -> None:
     element.quat = matrix_to_quat_wxyz(T[:3, :3])
 
 
+def _robot_geom(body, bit: int, others: int, scene: Scene, name: str, kind, size, pos, friction: float, rgba) -> None:
+    """A collision geom of robot `bit`: it touches the object and other robots (`others`), never
+    its own robot."""
+    g = body.add_geom()
+    g.name, g.type, g.size, g.pos = name, kind, size, pos
+    g.friction = [friction, 0.005, 0.0001]
+    g.condim = 3
+    g.solref = list(scene.sim.solref)
+    g.contype = bit
+    g.conaffinity = others & ~bit
+    g.mass = 0.0
+    g.rgba = rgba
+
+
 def build_mujoco_spec(scene: Scene) -> mujoco.MjSpec:
     """An MjSpec of the scene (compile it with `.compile()`)."""
     spec = mujoco.MjSpec()
@@ -127,32 +141,35 @@ def build_mujoco_spec(scene: Scene) -> mujoco.MjSpec:
                 else [1.0, 0.0, 0.0, 0.0]
             )
             b.inertia = list(link.inertial.diag)
+
+            colour = [0.95, 0.45, 0.1, 1.0] if ri == 0 else [0.3, 0.8, 0.3, 1.0]
+            others = robot_bits | obj_bit
             for k, sph in enumerate(link.spheres):
-                g = b.add_geom()
-                g.name = sphere_name(robot, link, k)
-                g.type = mujoco.mjtGeom.mjGEOM_SPHERE
-                g.size = [sph.radius, 0.0, 0.0]
-                g.pos = list(sph.center)
-                g.friction = [sph.friction, 0.005, 0.0001]
-                g.condim = 3
-                g.solref = list(scene.sim.solref)
-                g.contype = bit
-                g.conaffinity = (robot_bits & ~bit) | obj_bit
-                g.mass = 0.0
-                g.rgba = [0.95, 0.45, 0.1, 1.0] if ri == 0 else [0.3, 0.8, 0.3, 1.0]
+                _robot_geom(
+                    b,
+                    bit,
+                    others,
+                    scene,
+                    sphere_name(robot, link, k),
+                    mujoco.mjtGeom.mjGEOM_SPHERE,
+                    [sph.radius, 0.0, 0.0],
+                    list(sph.center),
+                    sph.friction,
+                    colour,
+                )
             for k, box in enumerate(link.boxes):
-                g = b.add_geom()
-                g.name = f"{robot.name}/{link.name}/box{k}"
-                g.type = mujoco.mjtGeom.mjGEOM_BOX
-                g.size = [s / 2 for s in box.size]
-                g.pos = list(box.center)
-                g.friction = [box.friction, 0.005, 0.0001]
-                g.condim = 3
-                g.solref = list(scene.sim.solref)
-                g.contype = bit
-                g.conaffinity = (robot_bits & ~bit) | obj_bit
-                g.mass = 0.0
-                g.rgba = [0.35, 0.35, 0.4, 1.0]
+                _robot_geom(
+                    b,
+                    bit,
+                    others,
+                    scene,
+                    f"{robot.name}/{link.name}/box{k}",
+                    mujoco.mjtGeom.mjGEOM_BOX,
+                    [s / 2 for s in box.size],
+                    list(box.center),
+                    box.friction,
+                    [0.35, 0.35, 0.4, 1.0],
+                )
     return spec
 
 
