@@ -165,3 +165,41 @@ def test_the_smoothed_model_holds_the_cube_on_the_palm(scene, cm):
         q[7:] = np.clip(q[7:], cm.lower, cm.upper)  # the compliant joints may lean past a limit
     rest = resting_cube_pose(scene)
     assert 0.0 < q[2] - rest[2] < 0.005 and np.linalg.norm(q[:2] - rest[:2]) < 0.01
+
+
+def test_a_sideways_finger_sweep_turns_the_cube_the_same_way_in_both_simulators(scene, cm, world):
+    """From sampled four-finger grasps, squeeze, then sweep the index or ring finger sideways
+    (its abduction joint, 0.02 rad a step for 15 steps). Wherever the planner's exact model turns
+    the cube by more than 0.02 rad, MuJoCo, tracking the same commands, turns it the same way."""
+    from factory.planning.hand_grasp import fingers_of, sample_hand_grasp
+    from factory.se3 import yaw
+    from factory.tasks.allegro_hand import FINGERS
+
+    fingers = fingers_of(cm, FINGERS)
+    rng = np.random.default_rng(3)
+    q0 = np.concatenate([resting_cube_pose(scene), open_pose(scene)])
+    turned = 0
+    for _ in range(6):
+        g = None
+        while g is None:
+            g = sample_hand_grasp(cm, q0, fingers, rng)
+        for joint in (0, 8):  # the index's and the ring finger's abduction
+            u = g[7:].copy()
+            for f in fingers:
+                u[list(f.joints[1:])] += 0.05
+            cmds = [g[7:].copy(), u.copy()]
+            q = cm.exact_step(g, u).q_next
+            for _ in range(15):
+                u = np.clip(u + 0.02 * (np.arange(cm.n_robot) == joint), cm.lower, cm.upper)
+                cmds.append(u)
+                q = cm.exact_step(q, u).q_next
+                q[7:] = np.clip(q[7:], cm.lower, cm.upper)
+            world.set_plan_state(g)
+            for a, b in zip(cmds[:-1], cmds[1:]):
+                world.track(a, b, 0.05)
+            world.track(cmds[-1], cmds[-1], 0.3)
+            plan_yaw, mujoco_yaw = yaw(q[:7]), yaw(world.plan_state()[:7])
+            if abs(plan_yaw) > 0.02:
+                turned += 1
+                assert np.sign(mujoco_yaw) == np.sign(plan_yaw), (plan_yaw, mujoco_yaw)
+    assert turned >= 3

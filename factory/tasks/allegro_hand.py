@@ -124,7 +124,12 @@ def make_scene() -> Scene:
         # kappa: at 100 (the IiwaBimanual value) the barrier impulses of the four corners under the
         # cube balance its weight only 16 cm above the palm, far past the tolerance, so it falls;
         # at 1000 it floats 3 mm (docs/contact_model.md, "The AllegroHand scene").
-        contact=ContactParams(h=0.05, kappa=1000.0, detection_tolerance=0.01, n_d=4, gravity=(0.0, 0.0, -9.8)),
+        # mass_scale: at the IiwaBimanual value (5) the cube's regularised mass is so small that a
+        # finger closing on it flings it 4 cm in one step; at 0.01 a curling finger moves it 4 mm
+        # (MuJoCo: 2 mm; docs/contact_model.md, "The AllegroHand scene").
+        contact=ContactParams(
+            h=0.05, kappa=1000.0, detection_tolerance=0.01, n_d=4, mass_scale=0.01, gravity=(0.0, 0.0, -9.8)
+        ),
         self_collision=False,
         sim=SimParams(timestep=0.002, impratio=10.0),
     )
