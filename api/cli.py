@@ -42,11 +42,19 @@ def _cmd_push(args) -> int:
 def _cmd_plan(args) -> int:
     from factory.demo import make_demo
     from factory.render import plot_top_view, write_frames, write_video
-    from factory.tasks import get_task
-
-    task = get_task(args.task)
     from factory.rollout import RolloutConfig
+    from factory.tasks import TASKS, UnsupportedPair, check_pair, get_task
 
+    planners = TASKS.get(args.task).planners
+    if args.planner is None:
+        if not planners:
+            return _usage_error("plan", f"task {args.task} has no planner yet")
+        args.planner = planners[0]
+    try:
+        check_pair(args.task, args.planner)
+    except UnsupportedPair as e:
+        return _usage_error("plan", f"--planner: {e}")
+    task = get_task(args.task)
     demo = make_demo(task, args.planner, args.seed, rollout_cfg=RolloutConfig(execution=args.execution))
     s = demo.summary(task)
     if not args.json:
@@ -254,7 +262,9 @@ def build_parser() -> argparse.ArgumentParser:
 
     plan = sub.add_parser("plan", help="plan one demo and execute it in MuJoCo")
     plan.add_argument("--task", choices=TASKS.names(), default="iiwa_bimanual")
-    plan.add_argument("--planner", choices=PLANNERS.names(), default="greedy")
+    plan.add_argument(
+        "--planner", choices=PLANNERS.names(), default=None, help="default: the task's first planner (greedy, rrt)"
+    )
     plan.add_argument("--seed", type=int, default=0)
     plan.add_argument(
         "--execution",
@@ -271,7 +281,9 @@ def build_parser() -> argparse.ArgumentParser:
     home_help = "dataset home folder (default $FACTORY_HOME, else ./factory-data)"
     gen = sub.add_parser("generate", help="generate N accepted demos on Ray workers and publish the next version")
     gen.add_argument("--task", default="iiwa_bimanual", help=f"one of: {', '.join(TASKS.names())}")
-    gen.add_argument("--planner", default="greedy", help=f"one of: {', '.join(PLANNERS.names())}")
+    gen.add_argument(
+        "--planner", default=None, help=f"one of: {', '.join(PLANNERS.names())} (default: the task's first planner)"
+    )
     gen.add_argument("--num-demos", type=int, required=True, help="accepted demos to publish")
     gen.add_argument("--seed", type=int, default=0)
     gen.add_argument("--execution", default=None, help=f"one of: {', '.join(EXECUTION_MODES)} (default closed-loop)")

@@ -64,7 +64,7 @@ def _one(args):
     for seg in plan.segments:
         if seg.kind != CONTACT:
             continue
-        ep = execute_segment(world, seg, task.data_dt, cfg, SETTLE_STEPS, cm, task)
+        ep = execute_segment(world, seg, task.data_dt, cfg, task, SETTLE_STEPS, cm)
         idx = knot_samples(Chunk(seg, None), task.data_dt, cfg, world.n_obj_q)
         row = {"steps": seg.num_steps}
         for k in HORIZONS:  # executed against planned at the same time (the plan interpolated)

@@ -1,7 +1,10 @@
 """Planner benchmark: plan + execute one demo per seed for each planner and print the figures.
 
-    python bench/planners.py [--seeds 50] [--first-seed 0] [--planners greedy,rrt] [--workers 2] [--rrt-nodes 6000]
-                             [--execution open-loop|closed-loop]
+    python bench/planners.py [--task iiwa_bimanual] [--seeds 50] [--first-seed 0] [--planners greedy,rrt]
+                             [--workers 2] [--rrt-nodes N] [--execution open-loop|closed-loop]
+
+`--planners` defaults to the task's planners and `--rrt-nodes` to the task's Contact-RRT budget
+(6000 on IiwaBimanual, 10000 on AllegroHand-Yaw).
 
 Each demo runs in one process (one core); `--workers` only runs several seeds side by side. The
 last line is one JSON object keyed by planner.
@@ -24,27 +27,26 @@ os.environ.setdefault("OMP_NUM_THREADS", "1")
 
 
 def _one(args):
-    planner, seed, rrt_nodes, execution = args
+    task_name, planner, seed, rrt_nodes, execution = args
+    from dataclasses import replace
+
     from factory.demo import make_demo
     from factory.planning.plan import CONTACT
-    from factory.planning.rrt import RRTConfig
+    from factory.planning.registry import planner_config
     from factory.rollout import RolloutConfig
     from factory.tasks import get_task
 
-    task = get_task("iiwa_bimanual")
+    task = get_task(task_name)
+    cfg = planner_config(task, planner)
+    if planner == "rrt" and rrt_nodes:
+        cfg = replace(cfg, max_nodes=rrt_nodes)
     t0 = time.perf_counter()
-    d = make_demo(
-        task,
-        planner,
-        seed,
-        planner_cfg=RRTConfig(max_nodes=rrt_nodes) if planner == "rrt" else None,
-        rollout_cfg=RolloutConfig(execution=execution),
-    )
+    d = make_demo(task, planner, seed, planner_cfg=cfg, rollout_cfg=RolloutConfig(execution=execution))
     wall = time.perf_counter() - t0
     s = d.summary(task)
     # Progress per contact segment with the paper's weighted distance D (planned states).
     prog = [
-        task.progress_distance(seg.q[0][:3]) - task.progress_distance(seg.q[-1][:3])
+        task.progress_distance(seg.q[0][: task.pose_size]) - task.progress_distance(seg.q[-1][: task.pose_size])
         for seg in d.plan.segments
         if seg.kind == CONTACT
     ]
@@ -61,14 +63,18 @@ def main(argv=None) -> int:
     p = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     p.add_argument("--seeds", type=int, default=50)
     p.add_argument("--first-seed", type=int, default=0, help="seeds are first-seed .. first-seed + seeds - 1")
-    p.add_argument("--planners", default="greedy,rrt")
+    p.add_argument("--task", default="iiwa_bimanual")
+    p.add_argument("--planners", default=None, help="comma-separated (default: the task's planners)")
     p.add_argument("--workers", type=int, default=2)
     p.add_argument("--execution", choices=("open-loop", "closed-loop"), default="closed-loop")
-    p.add_argument("--rrt-nodes", type=int, default=6000, help="Contact-RRT node budget")
+    p.add_argument("--rrt-nodes", type=int, default=None, help="Contact-RRT node budget (default: the task's)")
     a = p.parse_args(argv)
+    from factory.tasks import TASKS
+
+    planners = a.planners.split(",") if a.planners else list(TASKS.get(a.task).planners)
     out = {}
-    for planner in a.planners.split(","):
-        jobs = [(planner, s, a.rrt_nodes, a.execution) for s in range(a.first_seed, a.first_seed + a.seeds)]
+    for planner in planners:
+        jobs = [(a.task, planner, s, a.rrt_nodes, a.execution) for s in range(a.first_seed, a.first_seed + a.seeds)]
         with ProcessPoolExecutor(a.workers) as ex:
             rows = list(ex.map(_one, jobs))
         for r in rows:

@@ -3,7 +3,7 @@
 from __future__ import annotations
 
 import time
-from dataclasses import asdict, dataclass
+from dataclasses import asdict, dataclass, replace
 
 import numpy as np
 
@@ -12,7 +12,7 @@ from factory.errors import FactoryError
 from factory.mujoco_model import MujocoWorld, build_mujoco_world
 from factory.planning.collision import min_clearance
 from factory.planning.plan import Plan
-from factory.planning.registry import PLANNERS
+from factory.planning.registry import PLANNERS, planner_config
 from factory.rollout import Rollout, RolloutConfig, rollout_plan
 from factory.tasks import Task
 
@@ -51,9 +51,11 @@ class DemoResult:
     rollout: Rollout
     plan_seconds: float
     rollout_seconds: float
+    goal: np.ndarray  # the demo's goal (the task's, or drawn for it)
 
     def summary(self, task: Task) -> dict:
-        pe, oe = task.pose_errors(self.plan.final_q[:3])
+        task = replace(task, goal=self.goal)
+        pe, oe = task.pose_errors(self.plan.final_q[: task.pose_size])
         r = self.rollout
         return {
             "task": task.name,
@@ -75,6 +77,7 @@ class DemoResult:
             "plan_iterations": self.plan.iterations,
             "plan_seconds": round(self.plan_seconds, 4),
             "rollout_seconds": round(self.rollout_seconds, 4),
+            "goal": [float(x) for x in self.goal],
         }
 
 
@@ -82,7 +85,7 @@ def demo_config(task: Task, planner: str, planner_cfg=None, rollout_cfg: Rollout
     """Every setting that shapes a demo besides its seed: planner, execution and both simulators."""
     scene = task.scene
     return {
-        "planner": asdict(PLANNERS.get(planner).config(planner_cfg)),
+        "planner": asdict(planner_config(task, planner, planner_cfg)),
         "rollout": asdict(rollout_cfg),
         "contact_model": asdict(scene.contact),
         "mujoco": {
@@ -109,14 +112,17 @@ def make_demo(
     """Plan and execute one demo with `planner`'s settings `planner_cfg` (its defaults when None);
     everything random is drawn from `seed`."""
     entry = PLANNERS.get(planner)
-    cfg = entry.config(planner_cfg)
+    cfg = planner_config(task, planner, planner_cfg)
     cm = cm or ContactModel(task.scene)
     world = world or build_mujoco_world(task.scene)
     rng = np.random.default_rng(seed)
     start = start_state(cm, task, rng) if q0 is None else np.asarray(q0, float)
+    goal = task.sample_goal(rng)
+    if goal is not task.goal:  # a task that draws each demo's goal: plan and judge against it
+        task = replace(task, goal=goal)
     t0 = time.perf_counter()
     plan = entry.plan(cm, task, start, rng, cfg)
     t1 = time.perf_counter()
     ro = rollout_plan(task, world, plan, rollout_cfg, cm)
     t2 = time.perf_counter()
-    return DemoResult(planner, seed, plan, ro, t1 - t0, t2 - t1)
+    return DemoResult(planner, seed, plan, ro, t1 - t0, t2 - t1, goal)

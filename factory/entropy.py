@@ -177,10 +177,13 @@ def entropy_report(
     distance,
     grid: Grid,
     h_a: int,
+    planar=None,
 ) -> dict:
     """The three measures over every demo of a dataset in the published layout.
 
     A demo's trajectory is its chunks concatenated in order; segments and regrasps as in `demo_events`.
+    `planar` maps a demo's object poses to (x, y, continuous yaw), what the velocity measures read
+    (Task.planar; None: the poses are (x, y, yaw) already); `distance` reads the poses themselves.
     """
     pose = np.asarray(object_pose, dtype=float)
     lin = np.zeros(grid.shape + (LINEAR_BINS,), dtype=np.int64)
@@ -189,7 +192,8 @@ def entropy_report(
     events = np.zeros(REGRASP_INTERVALS, dtype=np.int64)
     demos = demo_events(episode_ends, episode_demo, episode_contact_end)
     for d in demos:
-        l_, a_ = velocity_counts(pose[d.start : d.end], h_a, grid)
+        span = pose[d.start : d.end]
+        l_, a_ = velocity_counts(span if planar is None else planar(span), h_a, grid)
         lin += l_
         ang += a_
         progress += segment_progress(pose, d.segments, distance)

@@ -25,8 +25,8 @@ from factory.contact import ContactModel
 from factory.demo import start_state
 from factory.errors import FactoryError
 from factory.mujoco_model import build_mujoco_world
+from factory.se3 import unwrap_near
 from factory.tasks import get_task
-from factory.tasks.base import unwrap_near
 
 TEST_BOX = (0.3, 0.6)  # m, side lengths of the evaluation start region (x, y)
 # s per episode: the greedy demos of the seed-31 dataset take 68 s (median) and 106 s (longest),

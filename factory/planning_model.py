@@ -89,6 +89,24 @@ class PlanningModel:
             return q1 - q0
         return pin.difference(self.model, q0, q1)
 
+    def object_difference(self, a: np.ndarray, b: np.ndarray) -> np.ndarray:
+        """The object's tangent vector d (the coordinates of B's object rows) with a (+) d = b."""
+        if self.scene.obj.motion == "planar":
+            return b - a
+        return _SE3.difference(np.asarray(a, float), np.asarray(b, float))
+
+    def object_position_rows(self, a: np.ndarray) -> np.ndarray:
+        """P with (world position of a (+) d) ~ position of a + P d to first order: the object's
+        bounded coordinates (x, y of the planar object; x, y, z of a free one)."""
+        if self.scene.obj.motion == "planar":
+            return np.eye(2, 3)
+        x, y, z, w = np.asarray(a, float)[3:7]
+        R = pin.Quaternion(w, x, y, z).normalized().toRotationMatrix()
+        return np.hstack([R, np.zeros((3, 3))])
+
+
+_SE3 = pin.liegroups.SE3()  # a free object's configuration space, as Pinocchio's free flyer
+
 
 def _inertia(inertial: Inertial) -> pin.Inertia:
     """Spatial inertia about the link frame from mass, centre of mass and the inertia tensor."""

@@ -31,8 +31,9 @@ def _frames(task: Task, ro: Rollout | Recorded, width: int, height: int, stride:
 
     world = build_mujoco_world(task.scene)
     cam = mujoco.MjvCamera()
-    cam.lookat[:] = [0.55, 0.0, 0.3]
-    cam.distance, cam.elevation, cam.azimuth = 2.6, -60.0, 180.0
+    view = task.camera
+    cam.lookat[:] = view.lookat
+    cam.distance, cam.elevation, cam.azimuth = view.distance, view.elevation, view.azimuth
     with mujoco.Renderer(world.model, height, width) as r:
         for e in ro.episodes:
             for pose, joints in zip(e.object_pose[::stride], e.robot_q[::stride]):

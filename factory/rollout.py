@@ -21,7 +21,6 @@ from factory.mujoco_model import MujocoWorld, object_tilt
 from factory.planning.plan import CONTACT, TRANSIT, Plan, Segment
 from factory.planning.plan_contact import PlanContactConfig, plan_contact
 from factory.tasks import Task
-from factory.tasks.base import unwrap_near
 
 EXECUTION_MODES = ("open-loop", "closed-loop")
 
@@ -122,9 +121,9 @@ def execute_segment(
     seg: Segment,
     dt: float,
     cfg: RolloutConfig,
+    task: Task,
     settle_steps: int = 5,
     cm: ContactModel | None = None,
-    task: Task | None = None,
 ) -> Episode:
     """One contact segment alone from its planned start, its last command then held for
     `settle_steps` planner steps (min_step each) so that its end is judged once the arms have
@@ -132,7 +131,7 @@ def execute_segment(
     hold = Segment(
         TRANSIT, np.repeat(seg.q[-1:], settle_steps + 1, axis=0), np.repeat(seg.u[-1:], settle_steps, axis=0)
     )
-    return execute_chunk(world, Chunk(seg, hold), dt, cfg, cm, task)
+    return execute_chunk(world, Chunk(seg, hold), dt, cfg, task, cm)
 
 
 def execute_chunk(
@@ -140,18 +139,16 @@ def execute_chunk(
     chunk: Chunk,
     dt: float,
     cfg: RolloutConfig,
+    task: Task,
     cm: ContactModel | None = None,
-    task: Task | None = None,
 ) -> Episode:
     """Reset to the chunk's planned start and track its commands, sampling every dt.
 
-    Closed-loop execution needs the planner's contact model `cm` and `task`.
+    Closed-loop execution needs the planner's contact model `cm`.
     """
     if cfg.execution == "closed-loop" and chunk.contact is not None:
-        if cm is None or task is None:
-            raise BadConfig("closed-loop execution needs the contact model and the task")
-        if world.scene.obj.motion != "planar":
-            raise BadConfig("closed-loop execution supports planar objects (x, y, yaw) only")
+        if cm is None:
+            raise BadConfig("closed-loop execution needs the contact model")
         return _execute_closed_loop(world, chunk, dt, cfg, cm, task)
     q, u, k_contact = chunk.steps()
     n_o = world.n_obj_q
@@ -169,13 +166,11 @@ def execute_chunk(
         world.track(prev, cmd[i], dt)
         prev = cmd[i]
     contact_end = int(np.searchsorted(grid, t[k_contact] - 1e-9))
-    return _episode(np.array(states), cmd, contact_end, plan_q, q[0], n_o, tilt)
+    return _episode(task, np.array(states), cmd, contact_end, plan_q, q[0], n_o, tilt)
 
 
-def _episode(states, cmd, contact_end, plan_q, q0, n_o, tilt) -> Episode:
-    yaw = np.unwrap(states[:, 2])
-    yaw += 2 * np.pi * np.round((q0[2] - yaw[0]) / (2 * np.pi))  # continue the plan's unwrapped yaw
-    obj = np.column_stack([states[:, :2], yaw])
+def _episode(task: Task, states, cmd, contact_end, plan_q, q0, n_o, tilt) -> Episode:
+    obj = task.continue_trajectory(states[:, :n_o], q0[:n_o])  # on the plan's branch (unwrapped yaw)
     return Episode(obj, states[:, n_o:], np.asarray(cmd), contact_end, plan_q[:, :n_o], plan_q[:, n_o:], tilt)
 
 
@@ -206,7 +201,7 @@ def _execute_closed_loop(
 
     for k in range(seg.num_steps):
         u_plan = seg.u[k]
-        step = plan_contact(cm, task, _executed_q(world, cm, seg.q[k]), seg.q[k + 1][:n_o], u_plan, TRACKING)
+        step = plan_contact(cm, task, _executed_q(world, cm, task, seg.q[k]), seg.q[k + 1][:n_o], u_plan, TRACKING)
         u = u_plan if step is None else step.u
         dur = max(cfg.min_step, float(np.max(np.abs(u - prev))) / cfg.v_contact)
         run(u, max(1, int(np.ceil(dur / dt - 1e-9))), seg.q[k], seg.q[k + 1])
@@ -215,7 +210,7 @@ def _execute_closed_loop(
         # that improves, so an execution that fell short of the plan still finishes the task.
         target = seg.q[-1][:n_o]
         for _ in range(cfg.finish_steps):
-            step = plan_contact(cm, task, _executed_q(world, cm, seg.q[-1]), target, prev, FINISHING)
+            step = plan_contact(cm, task, _executed_q(world, cm, task, seg.q[-1]), target, prev, FINISHING)
             if step is None or step.approach:
                 break
             dur = max(cfg.min_step, float(np.max(np.abs(step.u - prev))) / cfg.v_contact)
@@ -232,27 +227,27 @@ def _execute_closed_loop(
     tilt = max(tilt, object_tilt(world))
     cmds.append(prev)
     world.track(prev, prev, dt)
-    return _episode(np.array(states), np.array(cmds), contact_end, np.array(plan_q), seg.q[0], n_o, tilt)
+    return _episode(task, np.array(states), np.array(cmds), contact_end, np.array(plan_q), seg.q[0], n_o, tilt)
 
 
-def _executed_q(world: MujocoWorld, cm: ContactModel, q_plan: np.ndarray) -> np.ndarray:
+def _executed_q(world: MujocoWorld, cm: ContactModel, task: Task, q_plan: np.ndarray) -> np.ndarray:
     """The executed state as a planner configuration: yaw on the plan's unwrapped branch, joints
     clipped into their limits (contact can push a joint a hair past one)."""
     q = world.plan_state()
-    q[2] = unwrap_near(q[2], q_plan[2])
     n_o = world.n_obj_q
+    q[:n_o] = task.continue_pose(q[:n_o], q_plan[:n_o])
     q[n_o:] = np.clip(q[n_o:], cm.lower, cm.upper)
     return q
 
 
 # Finishing steps aim at a fixed pose from wherever execution left the object: PlanContact's own
 # acceptance test (a real improvement of the weighted error) decides when to stop.
-FINISHING = PlanContactConfig(trust_region=0.04, min_trust_region=0.005, squeeze_weight=0.0, weights=(1.0, 1.0, 1.0))
+FINISHING = PlanContactConfig(trust_region=0.04, min_trust_region=0.005, squeeze_weight=0.0, weights=(1.0,))
 # PlanContact as a tracking controller: a tighter trust region than planning since the command
 # only corrects the plan's own, and no squeeze penalty: in MuJoCo the joints lag their commands,
 # so u - q_a is large while the arms move and penalising it would hold the push back.
 TRACKING = PlanContactConfig(
-    trust_region=0.04, min_trust_region=0.005, min_improvement=0.0, squeeze_weight=0.0, weights=(1.0, 1.0, 1.0)
+    trust_region=0.04, min_trust_region=0.005, min_improvement=0.0, squeeze_weight=0.0, weights=(1.0,)
 )
 
 
@@ -278,16 +273,16 @@ def rollout_plan(
     """Execute every chunk of `plan` and judge the result (closed loop uses `cm`, built if not given)."""
     if cfg.execution == "closed-loop" and cm is None:
         cm = ContactModel(task.scene)
-    episodes = tuple(execute_chunk(world, c, task.data_dt, cfg, cm, task) for c in chunk_plan(plan))
+    episodes = tuple(execute_chunk(world, c, task.data_dt, cfg, task, cm) for c in chunk_plan(plan))
     reason = ""
     for i, e in enumerate(episodes):
         inside = [task.within_bounds(p) for p in e.object_pose]
         if not all(inside):
             reason = f"chunk {i}: the object left the pose bounds at sample {inside.index(False)}"
             break
-        if e.max_tilt > cfg.max_tilt:
+        if task.upright and e.max_tilt > cfg.max_tilt:
             reason = f"chunk {i}: the object tipped over ({e.max_tilt:.2f} rad)"
             break
-    final = episodes[-1].object_pose[-1] if episodes else plan.q0[:3]
+    final = episodes[-1].object_pose[-1] if episodes else plan.q0[: world.n_obj_q]
     dp, dr = task.pose_errors(final)
     return Rollout(episodes, not reason, reason, task.is_success(final), dp, dr)

@@ -10,7 +10,17 @@ import numpy as np
 from scipy.spatial.transform import Rotation
 
 from factory.errors import FactoryError
-from factory.tasks.base import wrap_angle
+
+
+def wrap_angle(a):
+    """Angle(s) wrapped to [-pi, pi) (the one yaw wrap of the code base)."""
+    return (np.asarray(a) + np.pi) % (2 * np.pi) - np.pi
+
+
+def unwrap_near(a, ref):
+    """The angle equal to `a` modulo 2 pi that lies within pi of `ref` (continues an unwrapped yaw)."""
+    return ref + wrap_angle(np.asarray(a) - ref)
+
 
 ROTATION_WEIGHT = 0.2  # D = |p_goal - p| + 0.2 |log(R' R_goal)| (the paper's progress distance)
 UNIT_TOLERANCE = 1e-6
@@ -89,3 +99,7 @@ def easy_goal(position, rng: np.random.Generator, max_yaw: float = np.pi / 4) ->
 def hard_goal(position, rng: np.random.Generator) -> np.ndarray:
     """A uniformly random orientation (AllegroHand-Hard)."""
     return with_rotation(position, Rotation.random(rng=rng))
+
+
+# The per-demo goal samplers of the AllegroHand tasks, by name: (goal position, rng) -> pose.
+GOAL_SAMPLERS = {"easy": easy_goal, "hard": hard_goal}

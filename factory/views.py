@@ -52,8 +52,9 @@ def dataset_views(
             examples.append(
                 {
                     "demo": i,
-                    "executed": np.round(pose[d.start : d.end][t], 4).tolist(),
-                    "planned": np.round(ppose[d.start : d.end][t], 4).tolist(),
+                    # Top views: (x, y, yaw) whatever the object's pose space.
+                    "executed": np.round(task.planar(pose[d.start : d.end])[t], 4).tolist(),
+                    "planned": np.round(task.planar(ppose[d.start : d.end])[t], 4).tolist(),
                     "segment_starts": [round((a - d.start) / n, 4) for a, _ in d.segments],
                 }
             )

@@ -8,12 +8,12 @@ import uuid
 from enum import StrEnum
 from typing import Annotated, Literal
 
-from pydantic import AfterValidator, BaseModel, ConfigDict, Field
+from pydantic import AfterValidator, BaseModel, ConfigDict, Field, ValidationInfo, field_validator, model_validator
 
 from factory.planning.registry import PLANNERS
 from factory.registry import Registry
 from factory.rollout import EXECUTION_MODES
-from factory.tasks import TASKS
+from factory.tasks import TASKS, check_pair
 
 MAX_DEMOS = 100_000
 MAX_WORKERS = 256
@@ -60,7 +60,7 @@ class JobSpec(BaseModel):
     model_config = ConfigDict(extra="forbid", frozen=True)
 
     task: TaskName = "iiwa_bimanual"
-    planner: PlannerName = "greedy"
+    planner: PlannerName = Field(default="greedy", validate_default=True)
     execution: ExecutionMode = Field(
         default="closed-loop", description="how plans are executed in MuJoCo (part of the data's identity)"
     )
@@ -77,6 +77,24 @@ class JobSpec(BaseModel):
     )
     name: str | None = Field(default=None, max_length=64, pattern=r"^[A-Za-z0-9][A-Za-z0-9_.-]*$")
     notes: str | None = Field(default=None, max_length=2000)
+
+    @model_validator(mode="before")
+    @classmethod
+    def _default_planner(cls, data):
+        """No planner given: the task's first (greedy for IiwaBimanual, rrt for AllegroHand-Yaw)."""
+        if isinstance(data, dict) and data.get("planner") is None and data.get("task") in TASKS:
+            planners = TASKS.get(data["task"]).planners
+            if planners:
+                data = {**data, "planner": planners[0]}
+        return data
+
+    @field_validator("planner")
+    @classmethod
+    def _plans_the_task(cls, planner: str, info: ValidationInfo) -> str:
+        task = info.data.get("task")
+        if task is not None:  # (an unknown task has its own error)
+            check_pair(task, planner)
+        return planner
 
     @property
     def max_attempts(self) -> int:

@@ -94,6 +94,7 @@ class DemoRecord(_Frozen):
     num_episodes: int
     plan_seconds: float
     rollout_seconds: float
+    goal: list[float] | None = None  # the demo's goal pose (tasks that draw one per demo differ here)
 
 
 class Generation(_Frozen):

@@ -70,9 +70,10 @@ def test_the_hand_is_palm_up_with_the_cube_on_the_palm(scene, cm):
 
     assert q[2] - CUBE / 2 == pytest.approx(palm_top(scene))
     c = cm.detect(q)
-    # The cube's bottom face on the palm box: its four lower corners touch, with upward normals.
+    # The cube's bottom face on the palm box: its 3 x 3 surface points (corners, edge midpoints,
+    # centre) touch, with upward normals.
     touching = c.phi < 1e-9
-    assert touching.sum() == 4 and np.allclose(c.phi[touching], 0.0, atol=1e-12)
+    assert touching.sum() == 9 and np.allclose(c.phi[touching], 0.0, atol=1e-12)
     assert np.allclose(c.normal[touching], [0.0, 0.0, -1.0])  # from the cube's corner toward the palm
     to_cube, _ = clearance(cm.pm, q)
     assert to_cube.min() > 0.002  # the open fingers and thumb are clear of the cube
@@ -164,7 +165,8 @@ def test_the_smoothed_model_holds_the_cube_on_the_palm(scene, cm):
         q = cm.smoothed_step(q, u).q_next
         q[7:] = np.clip(q[7:], cm.lower, cm.upper)  # the compliant joints may lean past a limit
     rest = resting_cube_pose(scene)
-    assert 0.0 < q[2] - rest[2] < 0.005 and np.linalg.norm(q[:2] - rest[:2]) < 0.01
+    # (7 mm with the nine surface points under the cube; under the contact tolerance, 1 cm)
+    assert 0.0 < q[2] - rest[2] < 0.01 and np.linalg.norm(q[:2] - rest[:2]) < 0.01
 
 
 def test_a_sideways_finger_sweep_turns_the_cube_the_same_way_in_both_simulators(scene, cm, world):

@@ -95,6 +95,12 @@ def _continues(last: np.ndarray, first: np.ndarray, n_obj: int, tol: RunToleranc
 def load_version(store: Store, version: str) -> tuple[Episodes, Manifest, str]:
     """Verify a version's hashes, then load its arrays; returns (episodes, manifest, manifest sha256)."""
     manifest = load_manifest(store, version)  # refuses an unreadable format before any array is read
+    if len(manifest.goal) != 3:
+        # The policy's goal conditioning, relabelling tolerances and evaluation read (x, y, yaw).
+        raise DatasetRefused(
+            f"dataset {version} is a {manifest.task} dataset with SE(3) object poses; the trainer "
+            "supports planar-object tasks (x, y, yaw) only so far"
+        )
     problems = store.verify(version)
     if problems:
         raise DatasetRefused(f"dataset {version} failed verification ({len(problems)} problems, first: {problems[0]})")

@@ -250,6 +250,7 @@ def _assemble(spec: JobSpec, staging, taken: list[dict]) -> tuple[dict, dict, di
     extra = {
         "demo_seed": np.array([s["demo_seed"] for s in taken], np.int64),
         "demo_attempt": np.array([s["attempt"] for s in taken], np.int64),
+        "demo_goal": np.array([s["goal"] for s in taken], np.float64),
     }
     return data, meta, plan, extra
 
@@ -258,7 +259,7 @@ def build_manifest(
     spec: JobSpec, task, settings: DemoSettings, data, meta, plan, extra, taken, attempted, job_id, wall_s
 ) -> ManifestBody:
     """Everything a reader needs to trust and use the version, except what the store adds."""
-    grid = Grid.covering(task.pose_lb, task.pose_ub)
+    grid = Grid.covering(task.pose_lb, task.pose_ub, task.entropy_cell_size)
     ent = entropy_report(
         data["object_pose"],
         meta["episode_ends"],
@@ -267,6 +268,7 @@ def build_manifest(
         task.progress_distance,
         grid,
         task.action_horizon,
+        task.planar,
     )
     n_att = len(attempted)
     fields = {f"data/{k}": field_stats(v) for k, v in data.items()}
@@ -299,7 +301,7 @@ def build_manifest(
         h_o=task.obs_horizon,
         h_a=task.action_horizon,
         goal=[float(x) for x in task.goal],
-        state="[object_pose (x, y, yaw unwrapped), robot_q]; action = commanded robot_q at the next step",
+        state=f"[object_pose ({task.pose_layout}), robot_q]; action = commanded robot_q at the next step",
         fields=fields,
         entropy=ent,
         rates={

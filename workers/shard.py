@@ -112,7 +112,7 @@ def run_shard(spec_json: str, shard: int, shards_dir: str, failpoint: str | None
             ends.append(n)
             attempt_of.append(attempt)
     out = {
-        k: (np.concatenate(v) if v else np.zeros((0, 3 if "pose" in k else cm.n_robot))).astype(np.float32)
+        k: (np.concatenate(v) if v else np.zeros((0, task.pose_size if "pose" in k else cm.n_robot))).astype(np.float32)
         for k, v in arrays.items()
     }
     out.update(

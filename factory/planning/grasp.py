@@ -71,6 +71,12 @@ class Grasp:
     q: np.ndarray  # (n_robot,) the grasp
     far: np.ndarray  # (n_robot,) first joints at their sweep start, distal joints as drawn
     near: np.ndarray  # (n_robot,) first joints at the swept contact angle, second joints still open
+    # The object's pose when the grasp closes, where it differs from the pose it was released at
+    # (a hand lets go and the cube settles on the palm first); None: held still.
+    q_obj: np.ndarray | None = None
+
+    def object_pose(self, released: np.ndarray) -> np.ndarray:
+        return released if self.q_obj is None else self.q_obj
 
 
 def sample_arm(

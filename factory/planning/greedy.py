@@ -15,10 +15,11 @@ import numpy as np
 
 from factory.contact import ContactModel
 from factory.errors import BadConfig, require_positive
-from factory.planning.grasp import GraspConfig, sample_grasp
+from factory.planning.grasp import GraspConfig
 from factory.planning.plan import CONTACT, TRANSIT, Plan, Segment
 from factory.planning.plan_contact import PlanContactConfig, object_error, padded_limits, plan_contact
-from factory.planning.transit import TransitConfig, plan_transit
+from factory.planning.regrasp import regrasp_of
+from factory.planning.transit import TransitConfig
 from factory.tasks import Task
 
 
@@ -139,6 +140,7 @@ def greedy_search(
 ) -> Plan:
     """Plan from q0 (object pose + robot joints) to the task's goal."""
     n_o = cm.pm.n_obj_q
+    rg = regrasp_of(task)
     q = np.asarray(q0, float)
     segments: list[Segment] = []
     grasps = calls = 0
@@ -150,28 +152,28 @@ def greedy_search(
             break
         # Sample a few grasps, push from each as far as PlanContact goes and keep the one that
         # brings the object closest to the goal (still greedy: every push aims at the goal).
-        err_now = object_error(task, cfg.contact, q[:n_o], task.goal)
+        err_now = object_error(cm, task, cfg.contact, q[:n_o], task.goal)
         candidates: list = []
         for _ in range(cfg.grasp_candidates):
             if grasps >= cfg.max_grasps:
                 break
             grasps += 1
-            grasp = sample_grasp(cm, task, q[:n_o], rng, cfg.grasp)
+            grasp = rg.sample(cm, task, q, rng, cfg)
             if grasp is None:
                 why["no_grasp"] += 1
                 continue
-            push, end = push_segment(cm, task, np.concatenate([q[:n_o], grasp.q]), task.goal, cfg)
+            push, end = push_segment(cm, task, np.concatenate([grasp.object_pose(q[:n_o]), grasp.q]), task.goal, cfg)
             calls += 0 if push is None else push.num_steps + 1
             if push is None:
                 why["no_push"] += 1
                 continue  # a grasp that cannot move the object toward the goal is not used
-            gain = err_now - object_error(task, cfg.contact, push.q[-1][:n_o], task.goal)
+            gain = err_now - object_error(cm, task, cfg.contact, push.q[-1][:n_o], task.goal)
             candidates.append((gain, len(candidates), grasp, push, end))
         if not candidates:
             continue
         chosen = None
         for _, _, grasp, push, end in sorted(candidates, key=lambda c: (-c[0], c[1])):
-            path = plan_transit(cm, task, q[:n_o], q[n_o:], grasp, rng, cfg.transit)
+            path = rg.transit(cm, task, grasp.object_pose(q[:n_o]), q[n_o:], grasp, rng, cfg)
             if path is not None:
                 chosen = path, push, end
                 break
@@ -189,7 +191,8 @@ def greedy_search(
             continue
         path, push, end = chosen
         stuck = 0
-        segments += [transit_segment(q, path, n_o), push]
+        released = np.concatenate([push.q[0][:n_o], q[n_o:]])  # (the object as it settles, if it does)
+        segments += [transit_segment(released, path, n_o), push]
         ends.append(end)
         q = push.q[-1]
     return Plan(

@@ -13,6 +13,7 @@ the object and the others open.
 
 from __future__ import annotations
 
+from collections.abc import Mapping
 from dataclasses import dataclass
 
 import numpy as np
@@ -55,7 +56,7 @@ class Finger:
     contact: tuple[int, ...]
 
 
-def fingers_of(cm: ContactModel, groups: dict[str, tuple[str, ...]]) -> list[Finger]:
+def fingers_of(cm: ContactModel, groups: Mapping[str, tuple[str, ...]]) -> list[Finger]:
     """Fingers from joint-name groups: `{"index": ("joint_0.0", ...), ...}`; a sphere belongs to
     the finger whose joints move its link."""
     scene = cm.scene

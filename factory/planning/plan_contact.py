@@ -41,12 +41,12 @@ class PlanContactConfig:
     trust_region: float = 0.08  # rad, |du|_inf at the first try
     min_trust_region: float = 0.01  # give up below this
     regularization: float = 1e-2  # rho
-    # W on the object coordinates (m, m, rad). Position weighs 10x: with the paper's unweighted loss
-    # the yaw error (pi at the start) dominates, the cylinder drifts to the pose bounds and grasps
-    # stop reaching it (measured on 8 seeds: 3 of 8 plans reach the goal at W = 1, 8 of 8 at 10).
-    weights: tuple[float, ...] = (10.0, 10.0, 1.0)
+    # W on the object's tangent coordinates; None: the task's `contact_weights`; one number: the
+    # same weight on every coordinate.
+    weights: tuple[float, ...] | None = None
     limit_padding: float = 0.05  # fraction of each joint range kept free at both ends
     bounds_margin: float = 0.03  # m kept between predicted object positions and the pose bounds
+    keep_margin: bool = False  # the forward step's positions too (else: inside the bounds themselves)
     min_improvement: float = 1e-4  # required decrease of the weighted error
     forward_kappa: float | None = None  # None: exact step; else a barrier step with this kappa
     kappa: float | None = None  # smoothing of B; None: the scene's contact parameters
@@ -81,9 +81,14 @@ def padded_limits(cm: ContactModel, padding: float) -> tuple[np.ndarray, np.ndar
     return cm.lower + padding * span, cm.upper - padding * span
 
 
-def object_error(task: Task, cfg: PlanContactConfig, q_obj: np.ndarray, q_des: np.ndarray) -> float:
-    """Weighted distance between object poses (yaw is compared unwrapped, as planned)."""
-    return float(np.linalg.norm(np.asarray(cfg.weights) * (q_obj - q_des)))
+def contact_weights(task: Task, cfg: PlanContactConfig) -> np.ndarray:
+    """W of PlanContact's loss on the object's tangent coordinates."""
+    return np.asarray(task.contact_weights if cfg.weights is None else cfg.weights, dtype=float)
+
+
+def object_error(cm: ContactModel, task: Task, cfg: PlanContactConfig, q_obj: np.ndarray, q_des: np.ndarray) -> float:
+    """Weighted tangent distance between object poses (a planar yaw is compared unwrapped, as planned)."""
+    return float(np.linalg.norm(contact_weights(task, cfg) * cm.pm.object_difference(q_des, q_obj)))
 
 
 @dataclass(frozen=True)
@@ -127,26 +132,29 @@ def plan_contact(
             lin = linearize(cm, q, u_bar, cfg)
         except SolverError:  # a state the contact QP cannot resolve: no step from here
             return None
-    Bo = lin.B[:n_o]
+    n_v = cm.pm.n_obj_v
+    Bo = lin.B[:n_v]
     base = lin.base
-    W = np.asarray(cfg.weights)
+    W = contact_weights(task, cfg)
     WB = W[:, None] * Bo
+    P = cm.pm.object_position_rows(base)  # bounded position coordinates of the prediction
+    n_p = len(P)
     # The squeeze term: u - q_a is the spring offset that makes the contact force; penalising it
     # keeps forces small, and a quasi-static plan held by large balanced forces squirts the
     # cylinder out in MuJoCo when the balance shifts (measured: most rejected demos).
     q_a = q[n_o:]
     H = 2.0 * (WB.T @ WB + (cfg.regularization + cfg.squeeze_weight) * np.eye(cm.n_robot))
-    g = 2.0 * (WB.T @ (W * (base - q_des)) + cfg.squeeze_weight * (u_bar - q_a))
+    g = 2.0 * (WB.T @ (W * -cm.pm.object_difference(base, q_des)) + cfg.squeeze_weight * (u_bar - q_a))
     lo, hi = padded_limits(cm, cfg.limit_padding)
     # Predicted object xy stays inside the bounds less a margin (or at least no further out).
-    lb_xy = np.minimum(task.pose_lb[:2] + cfg.bounds_margin, base[:2])
-    ub_xy = np.maximum(task.pose_ub[:2] - cfg.bounds_margin, base[:2])
-    C = np.vstack([np.eye(cm.n_robot), Bo[:2]])
+    lb_xy = np.minimum(task.pose_lb[:n_p] + cfg.bounds_margin, base[:n_p])
+    ub_xy = np.maximum(task.pose_ub[:n_p] - cfg.bounds_margin, base[:n_p])
+    C = np.vstack([np.eye(cm.n_robot), P @ Bo])
     if cfg.impulse_rows and len(lin.z):
         # CTR-like rows: the linearised barrier impulses stay >= 0, so the linear model cannot
         # "pull" the object by retreating from a far contact (a barrier artefact).
         C = np.vstack([C, lin.dz_du])
-    err0 = object_error(task, cfg, q[:n_o], q_des)
+    err0 = object_error(cm, task, cfg, q[:n_o], q_des)
 
     def evaluate(u):
         """The candidate step from command u, or None if it is not admissible."""
@@ -156,15 +164,18 @@ def plan_contact(
         except SolverError:  # a jammed, deeply overlapping step: not a candidate
             return None
         robot_ok = bool(np.all((q_next[n_o:] >= cm.lower) & (q_next[n_o:] <= cm.upper)))
-        if not (robot_ok and _inside_or_not_further(task, q[:2], q_next[:2])):
+        margin = cfg.bounds_margin if cfg.keep_margin else 0.0
+        if not (robot_ok and _inside_or_not_further(task, q[:n_p], q_next[:n_p], margin)):
             return None
-        return u, q_next, object_error(task, cfg, q_next[:n_o], q_des)
+        if task.support_points and supports(cm, q_next, task.support_gap) < task.support_points:
+            return None
+        return u, q_next, object_error(cm, task, cfg, q_next[:n_o], q_des)
 
     best, best_s = None, cfg.trust_region
     s = cfg.trust_region
     while s >= cfg.min_trust_region - 1e-12:
-        lower = np.concatenate([np.maximum(-s, lo - u_bar), lb_xy - base[:2]])
-        upper = np.concatenate([np.minimum(s, hi - u_bar), ub_xy - base[:2]])
+        lower = np.concatenate([np.maximum(-s, lo - u_bar), lb_xy - base[:n_p]])
+        upper = np.concatenate([np.minimum(s, hi - u_bar), ub_xy - base[:n_p]])
         lower[: cm.n_robot] = np.minimum(lower[: cm.n_robot], upper[: cm.n_robot])  # u_bar beyond padding
         if len(C) > len(lower):
             lower = np.concatenate([lower, -lin.z])
@@ -200,6 +211,8 @@ def _approach_step(
     (measured: the most common way a segment stalled).
     """
     n_o = cm.pm.n_obj_q
+    if task.grasp_sweeps is None:
+        return None  # a task without sweep directions (a hand) has no approach move
     u = u_bar.copy()
     moved = False
     for robot, sl in enumerate(robot_slices(cm)):
@@ -207,7 +220,6 @@ def _approach_step(
         if object_clearance(cm, q_try, robot) <= cfg.approach_gap:
             continue
         j = sl.start
-        assert task.grasp_sweeps is not None
         direction = np.sign(task.grasp_sweeps[j, 1] - task.grasp_sweeps[j, 0])
 
         def clear(d, j=j, direction=direction, robot=robot):  # called only in this iteration
@@ -237,10 +249,20 @@ def _approach_step(
     return ContactStep(u, q_next, err0, cfg.trust_region, approach=True)
 
 
-def _inside_or_not_further(task: Task, xy: np.ndarray, xy_next: np.ndarray) -> bool:
-    """The next object position is inside the pose bounds, or no further outside than now."""
+def supports(cm: ContactModel, q: np.ndarray, gap: float) -> int:
+    """How many of the object's contact points lie within `gap` of a robot box beneath them."""
+    if cm.pm.boxes is None:
+        return 0
+    c = cm.detect(q)
+    return int(np.sum((c.phi < gap) & (c.normal[:, 2] < -0.7) & (c.b == -1) & (c.a >= len(cm.pm.spheres.radius))))
+
+
+def _inside_or_not_further(task: Task, xy: np.ndarray, xy_next: np.ndarray, margin: float = 0.0) -> bool:
+    """The next object position is inside the pose bounds (shrunk by `margin`), or no further
+    outside than now."""
+    n = len(xy)
 
     def excess(p):
-        return np.maximum(task.pose_lb[:2] - p, 0.0) + np.maximum(p - task.pose_ub[:2], 0.0)
+        return np.maximum(task.pose_lb[:n] + margin - p, 0.0) + np.maximum(p - task.pose_ub[:n] + margin, 0.0)
 
     return bool(np.all(excess(xy_next) <= excess(xy) + 1e-9))

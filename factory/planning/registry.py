@@ -49,3 +49,10 @@ PLANNERS.register(
 PLANNERS.register(
     "rrt", PlannerEntry(contact_rrt, RRTConfig, "Contact-RRT: a tree over sampled subgoals (high entropy)")
 )
+
+
+def planner_config(task: Task, planner: str, cfg: Any = None) -> Any:
+    """The settings `planner` runs with on `task`: `cfg` if given, else the task's own settings for
+    it (Task.planner_settings), else the registry's defaults."""
+    entry = PLANNERS.get(planner)
+    return entry.config(cfg if cfg is not None else task.planner_settings.get(planner))

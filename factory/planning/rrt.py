@@ -11,14 +11,16 @@ from __future__ import annotations
 from dataclasses import dataclass, field
 
 import numpy as np
+from scipy.spatial.transform import Rotation
 
 from factory.contact import ContactModel, SolverError
 from factory.errors import BadConfig, require_fraction, require_positive
-from factory.planning.grasp import GraspConfig, sample_grasp
+from factory.planning.grasp import GraspConfig
 from factory.planning.greedy import reached, transit_segment
 from factory.planning.plan import CONTACT, Plan, Segment
 from factory.planning.plan_contact import Linearization, PlanContactConfig, linearize, plan_contact
-from factory.planning.transit import TransitConfig, plan_transit
+from factory.planning.regrasp import regrasp_of
+from factory.planning.transit import TransitConfig
 from factory.tasks import Task
 
 
@@ -31,23 +33,31 @@ class RRTConfig:
     p_goal: float = 0.2
     regularization: float = 1e-3
     goal_fraction: float = 1.0  # the tree stops when a node meets this fraction of the success thresholds
+    # PlanContact steps per extension toward one subgoal, each a node (1: the reference's extension).
+    extend_steps: int = 1
+    # The node a regrasp starts from: "random" (uniform over the tree, as the paper says) or
+    # "nearest" (the node nearest a sampled subgoal, as the reference code does).
+    grasp_parent: str = "random"
     refine_steps: int = 15  # then PlanContact steps toward the goal itself from that node ...
     refine_fraction: float = 0.25  # ... until within this fraction (the greedy planner's target)
+    refine_unreached: bool = False  # also refine from the closest node when the budget runs out
     # The reference RRT steers toward subgoals with the plain least-squares loss (W = 1) and no
     # squeeze penalty (with it, 3000 nodes reached the goal on 0 of 4 seeds; without, 2 of 4), and
     # one QP step per extension (the first trust region that improves): the
     # reference's extension, and each tree node costs one step.
     contact: PlanContactConfig = field(
-        default_factory=lambda: PlanContactConfig(weights=(1.0, 1.0, 1.0), squeeze_weight=0.0, selection="first")
+        default_factory=lambda: PlanContactConfig(weights=(1.0,), squeeze_weight=0.0, selection="first")
     )
     grasp: GraspConfig = field(default_factory=GraspConfig)
     transit: TransitConfig = field(default_factory=TransitConfig)
 
     def __post_init__(self):
-        require_positive(self, "max_nodes", "goal_fraction", "refine_fraction")
+        require_positive(self, "max_nodes", "goal_fraction", "refine_fraction", "extend_steps")
         require_fraction(self, "p_grasp", "p_goal")
         if self.p_grasp + self.p_goal > 1:
             raise BadConfig(f"RRTConfig needs p_grasp + p_goal <= 1, got {self.p_grasp} + {self.p_goal}")
+        if self.grasp_parent not in ("random", "nearest"):
+            raise BadConfig(f"RRTConfig.grasp_parent must be 'random' or 'nearest', got {self.grasp_parent!r}")
         if self.regularization < 0 or self.refine_steps < 0:
             raise BadConfig("RRTConfig.regularization and refine_steps must be non-negative")
 
@@ -55,15 +65,17 @@ class RRTConfig:
 class Tree:
     """Nodes with parents, edge kinds and commands, and stacked metric data for nearest queries."""
 
-    def __init__(self, n_obj: int, capacity: int, regularization: float):
+    def __init__(self, n_obj: int, capacity: int, regularization: float, n_obj_v: int | None = None):
         self.q: list[np.ndarray] = []
         self.u_bar: list[np.ndarray] = []
         self.lin: list = []
         self.parent: list[int] = []
         self.edge_u: list = []
         self.grasps: dict[int, tuple] = {}  # node -> (Grasp, checked waypoints), for regrasp nodes
+        n_v = n_obj if n_obj_v is None else n_obj_v
+        self.free = n_v != n_obj  # a free object: poses [x, y, z, quaternion], tangents of 6
         self.base = np.zeros((capacity, n_obj))
-        self.sigma_inv = np.zeros((capacity, n_obj, n_obj))
+        self.sigma_inv = np.zeros((capacity, n_v, n_v))
         self.reg = regularization
 
     def __len__(self) -> int:
@@ -76,15 +88,16 @@ class Tree:
         self.lin.append(lin)
         self.parent.append(parent)
         self.edge_u.append(edge_u)  # None marks a regrasp edge
-        Bo = lin.B[: len(lin.base)]
+        n_v = self.sigma_inv.shape[1]
+        Bo = lin.B[:n_v]
         self.base[k] = lin.base
-        self.sigma_inv[k] = np.linalg.inv(Bo @ Bo.T + self.reg * np.eye(len(lin.base)))
+        self.sigma_inv[k] = np.linalg.inv(Bo @ Bo.T + self.reg * np.eye(n_v))
         return k
 
     def distances(self, s: np.ndarray) -> np.ndarray:
         """Mahalanobis distance of subgoal s from every node's one-step reachable set."""
         n = len(self.q)
-        d = s[None, :] - self.base[:n]
+        d = local_differences(self.base[:n], s) if self.free else s[None, :] - self.base[:n]
         return np.einsum("ni,nij,nj->n", d, self.sigma_inv[:n], d)
 
     def nearest(self, s: np.ndarray) -> int:
@@ -98,54 +111,76 @@ class Tree:
         return out[::-1]
 
 
+def local_differences(base: np.ndarray, s: np.ndarray) -> np.ndarray:
+    """Tangent vectors from free-object poses `base` (n, 7) to the pose s, in each pose's frame:
+    [R' (p_s - p), log(R' R_s)]. This is the first-order (R3 x SO3) form of the SE(3) logarithm
+    that B's rows use; it is batched, and as a nearest-node metric the difference does not matter.
+    """
+    R = Rotation.from_quat(base[:, 3:7])
+    return np.hstack([R.inv().apply(s[:3] - base[:, :3]), (R.inv() * Rotation.from_quat(s[3:7])).as_rotvec()])
+
+
 def contact_rrt(
     cm: ContactModel, task: Task, q0: np.ndarray, rng: np.random.Generator, cfg: RRTConfig = RRTConfig()
 ) -> Plan:
     """Grow the tree from q0 until a node reaches the goal or the node budget is spent."""
     n_o = cm.pm.n_obj_q
     q0 = np.asarray(q0, float)
-    tree = Tree(n_o, cfg.max_nodes + cfg.refine_steps + 1, cfg.regularization)
+    rg = regrasp_of(task)
+    tree = Tree(n_o, cfg.max_nodes + cfg.refine_steps + 1, cfg.regularization, cm.pm.n_obj_v)
     tree.add(q0, q0[n_o:], linearize(cm, q0, q0[n_o:], cfg.contact), -1, None)
     goal_node = None
     while len(tree) < cfg.max_nodes and goal_node is None:
         if rng.random() < cfg.p_grasp:
-            i = int(rng.integers(len(tree)))
+            i = int(rng.integers(len(tree))) if cfg.grasp_parent == "random" else tree.nearest(_subgoal(task, rng, cfg))
             q_obj = tree.q[i][:n_o]
-            grasp = sample_grasp(cm, task, q_obj, rng, cfg.grasp)
+            grasp = rg.sample(cm, task, tree.q[i], rng, cfg)
             if grasp is None:
                 continue
+            q_obj = grasp.object_pose(q_obj)
             q_new = np.concatenate([q_obj, grasp.q])
             lin = _linearize_or_none(cm, q_new, grasp.q, cfg.contact)
             if lin is None:
                 continue
             # The paper assumes every new grasp is reachable with the object held still; check it
             # now (measured: otherwise 3 of 10 reached trees could not be turned into a plan).
-            way = plan_transit(cm, task, q_obj, tree.q[i][n_o:], grasp, rng, cfg.transit)
+            way = rg.transit(cm, task, q_obj, tree.q[i][n_o:], grasp, rng, cfg)
             if way is None:
                 continue
             k = tree.add(q_new, grasp.q, lin, i, None)
             tree.grasps[k] = (grasp, way)
         else:
-            assert task.subgoal_lb is not None and task.subgoal_ub is not None, f"task {task.name} has no subgoal box"
-            sub = task.goal if rng.random() < cfg.p_goal else rng.uniform(task.subgoal_lb, task.subgoal_ub)
-            i = tree.nearest(sub)
-            step = plan_contact(cm, task, tree.q[i], sub, tree.u_bar[i], cfg.contact, lin=tree.lin[i])
-            if step is None:
-                continue
-            lin = _linearize_or_none(cm, step.q_next, step.u, cfg.contact)
-            if lin is None:
-                continue
-            k = tree.add(step.q_next, step.u, lin, i, step.u)
+            sub = _subgoal(task, rng, cfg)
+            k = tree.nearest(sub)
+            for _ in range(cfg.extend_steps):
+                step = plan_contact(cm, task, tree.q[k], sub, tree.u_bar[k], cfg.contact, lin=tree.lin[k])
+                if step is None:
+                    break
+                lin = _linearize_or_none(cm, step.q_next, step.u, cfg.contact)
+                if lin is None:
+                    break
+                k = tree.add(step.q_next, step.u, lin, k, step.u)
+                if reached(task, tree.q[k][:n_o], cfg.goal_fraction):
+                    goal_node = k
+                if goal_node is not None or len(tree) >= cfg.max_nodes:
+                    break
+            continue
         if reached(task, tree.q[k][:n_o], cfg.goal_fraction):
             goal_node = k
     if goal_node is None:  # the closest node by the task's distance still gives a partial plan
         goal_node = int(np.argmin([task.progress_distance(q[:n_o]) for q in tree.q]))
+        if cfg.refine_unreached:
+            goal_node = _refine(cm, task, tree, goal_node, cfg)
     else:
         goal_node = _refine(cm, task, tree, goal_node, cfg)
-    segments = extract_segments(cm, task, tree, tree.path_to(goal_node), rng, cfg.transit)
+    segments = extract_segments(cm, task, tree, tree.path_to(goal_node), rng, cfg)
     # A reached goal is judged by the tree's criterion; the refinement only tightens it.
     ok = reached(task, tree.q[goal_node][:n_o], cfg.goal_fraction)
     return Plan("rrt", q0, tuple(segments), ok, len(tree), {"nodes": len(tree)})
+
+
+def _subgoal(task: Task, rng: np.random.Generator, cfg: RRTConfig) -> np.ndarray:
+    return task.goal if rng.random() < cfg.p_goal else task.sample_subgoal(rng)
 
 
 def _refine(cm: ContactModel, task: Task, tree: Tree, k: int, cfg: RRTConfig) -> int:
@@ -173,7 +208,7 @@ def _linearize_or_none(cm, q, u_bar, cfg) -> Linearization | None:
 
 
 def extract_segments(
-    cm: ContactModel, task: Task, tree: Tree, path: list[int], rng: np.random.Generator, transit_cfg: TransitConfig
+    cm: ContactModel, task: Task, tree: Tree, path: list[int], rng: np.random.Generator, cfg: RRTConfig
 ) -> list[Segment]:
     """Split a root-to-goal path into contact segments and transits (repeated regrasps trimmed)."""
     n_o = cm.pm.n_obj_q
@@ -192,11 +227,12 @@ def extract_segments(
             # Trim repeated regrasps: straight to the last grasp if a transit gets there, else
             # through the checked transits of the chain.
             last = chain[-1][0]
-            way = plan_transit(cm, task, q[:n_o], q[n_o:], last, rng, transit_cfg) if len(chain) > 1 else None
+            settled = last.object_pose(q[:n_o])
+            way = regrasp_of(task).transit(cm, task, settled, q[n_o:], last, rng, cfg) if len(chain) > 1 else None
             if way is None:
                 way = [chain[0][1][0]] + [p for _, w in chain for p in w[1:]]
-            segments.append(transit_segment(q, way, n_o))
-            q = np.concatenate([q[:n_o], last.q])
+            segments.append(transit_segment(np.concatenate([settled, q[n_o:]]), way, n_o))
+            q = np.concatenate([settled, last.q])
             run_q, run_u, chain = [q], [], []
         run_q.append(tree.q[k])
         run_u.append(tree.edge_u[k])

@@ -10,6 +10,7 @@ from __future__ import annotations
 from collections.abc import Callable
 from dataclasses import dataclass
 
+from factory.errors import FactoryError
 from factory.registry import Registry
 from factory.tasks.base import Task
 
@@ -18,6 +19,7 @@ from factory.tasks.base import Task
 class TaskEntry:
     build: Callable[[], Task]
     summary: str
+    planners: tuple[str, ...]  # the planners that plan this task, by registry name
 
 
 TASKS: Registry[TaskEntry] = Registry("task")
@@ -30,8 +32,54 @@ def _iiwa_bimanual() -> Task:
 
 
 TASKS.register(
-    "iiwa_bimanual", TaskEntry(_iiwa_bimanual, "two 3-link arms rotate a cylinder by 180 degrees on a table")
+    "iiwa_bimanual",
+    TaskEntry(_iiwa_bimanual, "two 3-link arms rotate a cylinder by 180 degrees on a table", ("greedy", "rrt")),
 )
+
+
+def _allegro(name: str, goal_sampler: str | None = None) -> Callable[[], Task]:
+    def build() -> Task:
+        from factory.tasks.allegro_hand import make_task
+
+        return make_task(name, goal_sampler)
+
+    return build
+
+
+TASKS.register(
+    "allegro_hand_yaw",
+    TaskEntry(
+        _allegro("allegro_hand_yaw"),
+        "a 16-joint Allegro hand turns a 6 cm cube on its palm by 180 degrees",
+        ("greedy", "rrt"),
+    ),
+)
+TASKS.register(
+    "allegro_hand_easy",
+    TaskEntry(
+        _allegro("allegro_hand_easy", "easy"),
+        "the Allegro hand turns the cube to a canonical orientation within 45 degrees of yaw (goal per demo)",
+        (),  # the roadmap planner over the 24 canonical orientations is yet to come
+    ),
+)
+TASKS.register(
+    "allegro_hand_hard",
+    TaskEntry(
+        _allegro("allegro_hand_hard", "hard"), "the Allegro hand turns the cube to a uniformly random orientation", ()
+    ),
+)
+
+
+class UnsupportedPair(FactoryError, ValueError):
+    """A planner that does not plan the task asked for."""
+
+
+def check_pair(task: str, planner: str) -> None:
+    """UnsupportedPair unless `planner` plans `task` (both registered names)."""
+    entry = TASKS.get(task)
+    if planner not in entry.planners:
+        known = ", ".join(entry.planners) if entry.planners else "none yet"
+        raise UnsupportedPair(f"planner {planner!r} does not plan task {task!r}; planners for {task}: {known}")
 
 
 def get_task(name: str) -> Task:

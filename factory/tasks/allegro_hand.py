@@ -16,8 +16,10 @@ from pathlib import Path
 
 import numpy as np
 
+from factory import se3
 from factory.errors import FactoryError
 from factory.scene import Box, BoxGeom, ContactParams, ObjectSpec, Pose, Scene, SimParams, Sphere
+from factory.tasks.base import Camera, FreeObjectTask
 from factory.urdf import Primitive, load_robot
 
 URDF = "allegro_hand_description/urdf/allegro_right_hand.urdf"
@@ -112,7 +114,16 @@ def make_scene() -> Scene:
         urdf_path(), "allegro", BASE, hand_spheres, {j: KP for j in joints}, friction=0.8, boxes=hand_boxes
     )
     half = CUBE / 2
-    corners = tuple((sx * half, sy * half, sz * half) for sx in (-1, 1) for sy in (-1, 1) for sz in (-1, 1))
+    # The corners, the edge midpoints and the face centres (the 3 x 3 x 3 grid on the surface):
+    # with corners only, a cube that overhangs the palm's edge loses its support there and tips
+    # off it in the model (a face lying across the edge is held by the points on that face).
+    corners = tuple(
+        (sx * half, sy * half, sz * half)
+        for sx in (-1, 0, 1)
+        for sy in (-1, 0, 1)
+        for sz in (-1, 0, 1)
+        if (sx, sy, sz) != (0, 0, 0)
+    )
     cube = ObjectSpec(
         "cube", Box((CUBE, CUBE, CUBE)), CUBE_MASS, (CUBE_MASS * CUBE**2 / 6,) * 3, 0.8, "free", contact_points=corners
     )
@@ -132,4 +143,115 @@ def make_scene() -> Scene:
         ),
         self_collision=False,
         sim=SimParams(timestep=0.002, impratio=10.0),
+    )
+
+
+# The paper's success thresholds for every AllegroHand task.
+SUCCESS_POSITION = 0.03  # m
+SUCCESS_ORIENTATION = 0.4  # rad
+
+
+def _regrasp(scene: Scene):
+    from factory.planning.hand_grasp import HandGraspConfig
+    from factory.planning.regrasp import FingerRegrasp
+
+    # Thumb opposite index and middle is the grasp the sampler makes most reliably (80 %, against
+    # 61 % with all four; docs/contact_model.md); the four-finger set adds the ring finger's push.
+    # 60 closed poses per finger, not 12: once the cube has moved 1 cm off the palm's centre,
+    # 12 tries found a three-finger grasp 2 times in 20 and 60 tries 10 (14 ms a sample).
+    return FingerRegrasp(
+        groups=FINGERS,
+        finger_sets=(("index", "middle", "thumb"), ("index", "middle", "ring", "thumb")),
+        open=tuple(float(x) for x in open_pose(scene)),
+        grasp=HandGraspConfig(tries=60),
+    )
+
+
+def rrt_settings():
+    """Contact-RRT on the hand (measured in docs/planning_and_execution.md, "AllegroHand-Yaw"):
+    - several PlanContact steps per extension (a fresh grasp needs a few squeezing steps before
+      the cube turns; one step per node grew 0.3 rad of yaw in 1000 nodes, eight grew 1.6 rad
+      in 3000);
+    - a larger trust region than on the arms (0.15 rad; the reference uses 0.2 with h = 0.1);
+    - regrasps from the node nearest a sampled subgoal (the tree's frontier, as the reference
+      code does), not from a uniformly drawn node;
+    - the plain least-squares loss (W = 1): weighting position or tilt (W up to 20 on position,
+      2 on roll and pitch) or narrowing the subgoals to a flat cube at the resting place kept the
+      tree within 1 rad of yaw (measured on seed 1, 4000 nodes): on this hand a turn of the cube
+      comes with some tilt and drift.
+    """
+    from factory.planning.plan_contact import PlanContactConfig
+    from factory.planning.rrt import RRTConfig
+
+    return RRTConfig(
+        max_nodes=10000,
+        extend_steps=8,
+        grasp_parent="nearest",
+        refine_unreached=True,
+        contact=PlanContactConfig(
+            weights=(1.0,), squeeze_weight=0.0, selection="first", trust_region=0.15, keep_margin=True
+        ),
+    )
+
+
+def greedy_settings():
+    """Greedy Search on the hand (measured in docs/planning_and_execution.md, "AllegroHand-Yaw"):
+    a larger grasp budget than on the arms (300, not 120: most sampled grasps cannot turn the cube
+    toward the goal from where it lies), planning until within half the success thresholds (a
+    quarter, as on the arms, cost many more segments for the last 0.1 rad), and forward steps that
+    keep the cube 3 cm inside its bounds (`keep_margin`), i.e. within 1 cm of the palm's centre,
+    where the fingers can still grasp it."""
+    from factory.planning.greedy import GreedyConfig
+    from factory.planning.plan_contact import PlanContactConfig
+
+    return GreedyConfig(max_grasps=300, goal_fraction=0.5, contact=PlanContactConfig(keep_margin=True))
+
+
+def make_task(name: str = "allegro_hand_yaw", goal_sampler: str | None = None) -> FreeObjectTask:
+    """An AllegroHand task: the cube starts resting on the palm (within a 1 cm box, +-0.1 rad of
+    yaw); `allegro_hand_yaw` turns it by 180 degrees about the vertical in place. The easy and hard
+    variants draw each demo's goal with `goal_sampler` (factory.se3)."""
+    scene = make_scene()
+    rest = resting_cube_pose(scene)
+    top = palm_top(scene)
+    # The cube's centre may move 4.5 cm from the palm's centre in execution; PlanContact keeps its
+    # predictions 3 cm further in (bounds_margin), so plans keep it within 1.5 cm. Further out
+    # along x the cube overhangs the palm (9.5 cm long), and the model, which meets the palm with
+    # the cube's corners only, lets an overhanging cube tip off the edge once the fingers let go
+    # (measured: at 2 cm most regrasps found no resting cube). 1 cm below the palm is off the hand.
+    pos_lb = np.array([rest[0] - 0.04, rest[1] - 0.04, top - 0.01])
+    pos_ub = np.array([rest[0] + 0.04, rest[1] + 0.04, top + 0.12])
+    return FreeObjectTask(
+        name=name,
+        scene=scene,
+        goal=se3.yaw_goal(rest, np.pi),
+        pose_lb=pos_lb,
+        pose_ub=pos_ub,
+        init_center=rest[:2].copy(),
+        init_size=np.array([0.01, 0.01]),
+        init_yaw=0.1,
+        success_position=SUCCESS_POSITION,
+        success_orientation=SUCCESS_ORIENTATION,
+        data_dt=0.05,
+        # The paper's AllegroHand horizons: h_o = 10 observed states, h_a = 40 actions.
+        action_horizon=40,
+        obs_horizon=10,
+        park=open_pose(scene),
+        # Subgoals as the reference RRT's: the cube near its resting place, roll and pitch within
+        # 0.1 rad, yaw from just below 0 to just past the goal's 180 degrees.
+        subgoal_lb=np.array([rest[0] - 0.01, rest[1] - 0.01, rest[2] - 0.005, -0.1, -0.1, -0.1]),
+        subgoal_ub=np.array([rest[0] + 0.01, rest[1] + 0.01, rest[2] + 0.01, 0.1, 0.1, np.pi + 0.1]),
+        regrasp=_regrasp(scene),
+        planner_settings={"greedy": greedy_settings(), "rrt": rrt_settings()},
+        init_pose=rest,
+        goal_sampler=goal_sampler,
+        entropy_cell_size=0.01,
+        upright=False,  # any face of the cube may end up down; leaving the palm is what fails
+        support_points=2,  # the cube stays on the palm: a face or at least an edge on it
+        camera=Camera(
+            lookat=(float(rest[0]) - 0.02, float(rest[1]), float(rest[2])),
+            distance=0.45,
+            elevation=-50.0,
+            azimuth=200.0,
+        ),
     )

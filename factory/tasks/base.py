@@ -2,21 +2,24 @@
 
 from __future__ import annotations
 
-from dataclasses import dataclass
+from dataclasses import dataclass, field
 
 import numpy as np
 
+from factory import se3
+from factory.errors import BadConfig
 from factory.scene import Scene
+from factory.se3 import unwrap_near, wrap_angle
 
 
-def wrap_angle(a):
-    """Angle(s) wrapped to [-pi, pi) (the one yaw wrap of the code base)."""
-    return (np.asarray(a) + np.pi) % (2 * np.pi) - np.pi
+@dataclass(frozen=True)
+class Camera:
+    """Where the offscreen renderer looks from (MuJoCo's free camera)."""
 
-
-def unwrap_near(a, ref):
-    """The angle equal to `a` modulo 2 pi that lies within pi of `ref` (continues an unwrapped yaw)."""
-    return ref + wrap_angle(np.asarray(a) - ref)
+    lookat: tuple[float, float, float] = (0.55, 0.0, 0.3)
+    distance: float = 2.6
+    elevation: float = -60.0
+    azimuth: float = 180.0
 
 
 @dataclass(frozen=True)
@@ -43,6 +46,59 @@ class Task:
     park: np.ndarray | None = None  # (n_robot,)
     subgoal_lb: np.ndarray | None = None  # object-pose box that Contact-RRT samples subgoals in
     subgoal_ub: np.ndarray | None = None
+    # PlanContact's weights on the object's tangent coordinates (m, m, rad for the planar object).
+    # Position weighs 10x: with the paper's unweighted loss the yaw error (pi at the start)
+    # dominates, the cylinder drifts to the pose bounds and grasps stop reaching it (measured on
+    # 8 seeds: 3 of 8 greedy plans reach the goal at W = 1, 8 of 8 at 10).
+    contact_weights: tuple[float, ...] = (10.0, 10.0, 1.0)
+    # How a planner regrasps: a factory.planning.regrasp strategy (None: the arms' sweep sampler
+    # and transit planner, configured by the planner's own settings).
+    regrasp: object | None = None
+    # The task's own settings for a planner (planner name -> its settings dataclass), used where
+    # a job gives none; a planner not named here runs with its registry defaults.
+    planner_settings: dict[str, object] = field(default_factory=dict)
+    entropy_cell_size: float = 0.05  # m, side of the xy cells of the velocity entropy
+    pose_layout: str = "x, y, yaw unwrapped"  # the columns of an object pose, as the manifest states them
+    camera: Camera = field(default_factory=Camera)
+    upright: bool = True  # the object must stay upright (RolloutConfig.max_tilt): a cylinder, not a cube
+    # Planned states must keep at least this many of the object's contact points within
+    # `support_gap` of a robot box below it (the palm); 0: no such rule. The quasi-dynamic model
+    # lets an unsupported object sink only slowly (its regularised mass is large next to its
+    # weight), so without the rule a plan may turn the cube in the air where MuJoCo drops it.
+    support_points: int = 0
+    support_gap: float = 0.003  # m
+
+    @property
+    def pose_size(self) -> int:
+        """Numbers in an object pose (3 here: x, y, yaw)."""
+        return len(self.goal)
+
+    def planar(self, poses) -> np.ndarray:
+        """(x, y, yaw) of a trajectory of object poses, yaw continuous: what the entropy measures
+        and the dashboard's top views read."""
+        return np.asarray(poses, dtype=float)[..., :3]
+
+    def continue_pose(self, pose, ref) -> np.ndarray:
+        """`pose` written on the same branch as `ref` (here: the yaw within pi of ref's)."""
+        q = np.array(pose, dtype=float)
+        q[2] = unwrap_near(q[2], ref[2])
+        return q
+
+    def continue_trajectory(self, poses, ref) -> np.ndarray:
+        """A sampled trajectory of poses made continuous and started on `ref`'s branch."""
+        poses = np.asarray(poses, dtype=float)
+        yaw = np.unwrap(poses[:, 2])
+        yaw += 2 * np.pi * np.round((ref[2] - yaw[0]) / (2 * np.pi))
+        return np.column_stack([poses[:, :2], yaw])
+
+    def sample_goal(self, rng: np.random.Generator) -> np.ndarray:
+        """This demo's goal: the task's fixed goal (nothing is drawn)."""
+        return self.goal
+
+    def sample_subgoal(self, rng: np.random.Generator) -> np.ndarray:
+        """A Contact-RRT subgoal: uniform in the subgoal box."""
+        assert self.subgoal_lb is not None and self.subgoal_ub is not None, f"task {self.name} has no subgoal box"
+        return rng.uniform(self.subgoal_lb, self.subgoal_ub)
 
     def progress_distance(self, pose) -> float:
         """The paper's weighted distance to the goal, D = |p_goal - p| + 0.2 |log(R' R_goal)|."""
@@ -69,3 +125,72 @@ class Task:
         size = self.init_size if size is None else np.asarray(size, dtype=float)
         xy = self.init_center + (rng.random(2) - 0.5) * size
         return np.array([xy[0], xy[1], self.init_yaw])
+
+
+@dataclass(frozen=True)
+class FreeObjectTask(Task):
+    """A task on an object free in SE(3): poses are [x, y, z, qx, qy, qz, qw] (factory.se3).
+
+    pose_lb / pose_ub bound the position (x, y, z); the initial pose is the resting pose
+    `init_pose` moved by a uniform offset in the xy box `init_size` and turned about the vertical
+    by a uniform angle within +-init_yaw; subgoals have positions uniform in
+    [subgoal_lb, subgoal_ub][:3] and roll, pitch, yaw (extrinsic xyz) uniform in [...][3:6].
+    """
+
+    init_pose: np.ndarray | None = None
+    # The paper's D = |dp| + 0.2 |dr| puts 1 rad on a par with 0.2 m: position weighs 5x.
+    contact_weights: tuple[float, ...] = (5.0, 5.0, 5.0, 1.0, 1.0, 1.0)
+    goal_sampler: str | None = None  # a name in factory.se3.GOAL_SAMPLERS; None: the fixed goal
+    pose_layout: str = "x, y, z, qx, qy, qz, qw; quaternion sign continuous along a demo"
+
+    def __post_init__(self):
+        se3.check_pose(self.goal)
+        if self.goal_sampler is not None and self.goal_sampler not in se3.GOAL_SAMPLERS:
+            raise BadConfig(f"unknown goal sampler {self.goal_sampler!r}; known: {', '.join(se3.GOAL_SAMPLERS)}")
+
+    def sample_goal(self, rng: np.random.Generator) -> np.ndarray:
+        """The fixed goal, or one drawn by the task's goal sampler at the goal's position."""
+        if self.goal_sampler is None:
+            return self.goal
+        return se3.GOAL_SAMPLERS[self.goal_sampler](self.goal[:3], rng)
+
+    def pose_errors(self, pose) -> tuple[float, float]:
+        return se3.pose_errors(pose, self.goal)
+
+    def within_bounds(self, pose) -> bool:
+        p = np.asarray(pose, dtype=float)[:3]
+        return bool(np.all(p >= self.pose_lb[:3]) and np.all(p <= self.pose_ub[:3]))
+
+    def sample_object_pose(self, rng: np.random.Generator, size=None) -> np.ndarray:
+        assert self.init_pose is not None, f"task {self.name} has no initial pose"
+        size = self.init_size if size is None else np.asarray(size, dtype=float)
+        base = se3.check_pose(self.init_pose)
+        xy = base[:2] + (rng.random(2) - 0.5) * size
+        turn = rng.uniform(-self.init_yaw, self.init_yaw) if self.init_yaw > 0 else 0.0
+        return se3.yaw_goal(np.array([xy[0], xy[1], *base[2:]]), turn)
+
+    def planar(self, poses) -> np.ndarray:
+        p = np.asarray(poses, dtype=float).reshape(-1, 7)
+        view = np.array([se3.planar_view(x) for x in p])
+        if len(view):
+            view[:, 2] = np.unwrap(view[:, 2])
+        return view.reshape(np.shape(poses)[:-1] + (3,))
+
+    def continue_pose(self, pose, ref) -> np.ndarray:
+        """The quaternion's sign chosen on ref's side (q and -q are the same rotation)."""
+        q = np.array(pose, dtype=float)
+        if float(q[3:7] @ np.asarray(ref, dtype=float)[3:7]) < 0:
+            q[3:7] = -q[3:7]
+        return q
+
+    def continue_trajectory(self, poses, ref) -> np.ndarray:
+        out = np.array(poses, dtype=float)
+        prev = np.asarray(ref, dtype=float)
+        for i in range(len(out)):
+            out[i] = prev = self.continue_pose(out[i], prev)
+        return out
+
+    def sample_subgoal(self, rng: np.random.Generator) -> np.ndarray:
+        assert self.subgoal_lb is not None and self.subgoal_ub is not None, f"task {self.name} has no subgoal box"
+        x = rng.uniform(self.subgoal_lb, self.subgoal_ub)
+        return se3.with_rotation(x[:3], se3.Rotation.from_euler("xyz", x[3:6]))

@@ -1,0 +1,206 @@
+"""How a planner regrasps: a grasp sampler and a transit planner, chosen by the task.
+
+A task names its strategy in `Task.regrasp`; the planners (Contact-RRT, Greedy Search) call it
+and never look at the task's name:
+- `ArmRegrasp` (the default, IiwaBimanual): the arms' sweep sampler (`planning.grasp`) and
+  transit planner (`planning.transit`), configured by the planner's own `grasp` and `transit`
+  settings, as before this module existed.
+- `FingerRegrasp` (AllegroHand): fingers close along sampled synergies (`planning.hand_grasp`);
+  a transit opens the hand and closes it on the new grasp, on straight joint-space lines checked
+  against the object. It regrasps only where the object rests without the fingers (on the palm):
+  a transit lets go of the object, so a pose that the fingers hold up is no place to do it.
+"""
+
+from __future__ import annotations
+
+from collections.abc import Mapping
+from dataclasses import dataclass, field
+from typing import Any, Protocol
+
+import numpy as np
+
+from factory.contact import ContactModel, SolverError
+from factory.contact.detection import clearance
+from factory.errors import BadConfig, require_positive
+from factory.planning.grasp import Grasp, sample_grasp
+from factory.planning.hand_grasp import Finger, HandGraspConfig, fingers_of, sample_hand_grasp
+from factory.planning.plan_contact import supports
+from factory.planning.transit import plan_transit
+from factory.tasks.base import Task
+
+
+class Regrasp(Protocol):
+    def sample(
+        self, cm: ContactModel, task: Task, q: np.ndarray, rng: np.random.Generator, planner_cfg: Any
+    ) -> Grasp | None:
+        """A new grasp of the object at q's pose (None when the sampler fails)."""
+        ...
+
+    def transit(
+        self,
+        cm: ContactModel,
+        task: Task,
+        q_obj: np.ndarray,
+        q_from: np.ndarray,
+        grasp: Grasp,
+        rng: np.random.Generator,
+        planner_cfg: Any,
+    ) -> list[np.ndarray] | None:
+        """Collision-free robot waypoints from q_from to grasp.q with the object held still."""
+        ...
+
+
+@dataclass(frozen=True)
+class ArmRegrasp:
+    """The arms' sampler and transit planner with the planner's `grasp` and `transit` settings."""
+
+    def sample(self, cm, task, q, rng, planner_cfg) -> Grasp | None:
+        return sample_grasp(cm, task, q[: cm.pm.n_obj_q], rng, planner_cfg.grasp)
+
+    def transit(self, cm, task, q_obj, q_from, grasp, rng, planner_cfg) -> list[np.ndarray] | None:
+        return plan_transit(cm, task, q_obj, q_from, grasp, rng, planner_cfg.transit)
+
+
+@dataclass(frozen=True)
+class FingerTransitConfig:
+    margin: float = 0.004  # m between finger spheres and the object away from a transit's ends
+    approach: float = 0.25  # rad (max-norm) around each end where only non-penetration is asked
+    resolution: float = 0.02  # rad between collision checks on a line
+
+    def __post_init__(self):
+        require_positive(self, "resolution")
+        if self.margin < 0 or self.approach < 0:
+            raise BadConfig("FingerTransitConfig.margin and approach must be non-negative")
+
+
+@dataclass(frozen=True)
+class FingerRegrasp:
+    """Grasps of `finger_sets` (one set drawn uniformly per sample) from the open hand `open`."""
+
+    groups: Mapping[str, tuple[str, ...]]  # finger name -> its joint names, in the URDF's order
+    finger_sets: tuple[tuple[str, ...], ...]
+    open: tuple[float, ...]  # the open hand's joints
+    grasp: HandGraspConfig = field(default_factory=HandGraspConfig)
+    transit_cfg: FingerTransitConfig = field(default_factory=FingerTransitConfig)
+    rest_points: int = 3  # a face on the palm: at least three of its corners ...
+    rest_gap: float = 0.003  # m: ... this close to it
+    # The regularised mass while the object settles (ContactParams.mass_scale): gravity moves it
+    # 5 mm a step, within the contact tolerance (1 cm), so it cannot step through the palm.
+    settle_mass_scale: float = 0.1
+    settle_steps: int = 40
+
+    def __post_init__(self):
+        for s in self.finger_sets:
+            missing = set(s) - set(self.groups)
+            if missing or not s:
+                raise BadConfig(f"FingerRegrasp: finger set {s} names unknown fingers {sorted(missing)}")
+
+    def fingers(self, cm: ContactModel, names: tuple[str, ...]) -> list[Finger]:
+        by_name = {f.name: f for f in fingers_of(cm, self.groups)}
+        return [by_name[n] for n in names]
+
+    def rests(self, cm: ContactModel, q_obj: np.ndarray) -> bool:
+        """Whether the object lies on the palm, a face down (`rest_points` of its contact points
+        within `rest_gap` of it), clear of the open hand's fingers. The quasi-dynamic step cannot
+        tell: an unsupported cube sinks only slowly in it (see Task.support_points)."""
+        q = np.concatenate([q_obj, self.open])
+        if clearance(cm.pm, q)[0].min() < 0:
+            return False
+        return supports(cm, q, self.rest_gap) >= self.rest_points
+
+    def settle(self, cm: ContactModel, q_obj: np.ndarray) -> np.ndarray | None:
+        """Where the object comes to rest once the hand opens: exact steps with the open hand
+        under a heavier regularised mass (`settle_mass_scale`), so that gravity, which the
+        planner's own setting lets act only slowly, brings it down onto the palm; None if it does
+        not come to rest there within `settle_steps`."""
+        n_o = cm.pm.n_obj_q
+        if self.rests(cm, q_obj):
+            return np.asarray(q_obj, dtype=float)
+        heavy = _settling_model(cm, self.settle_mass_scale)
+        open_ = np.asarray(self.open, dtype=float)
+        q = np.concatenate([q_obj, open_])
+        if clearance(cm.pm, q)[0].min() < 0:
+            return None  # the open hand itself would be inside the object
+        for _ in range(self.settle_steps):
+            try:
+                q_next = heavy.exact_step(q, open_).q_next
+            except SolverError:
+                return None
+            moved = np.linalg.norm(cm.pm.object_difference(q[:n_o], q_next[:n_o]))
+            q = np.concatenate([q_next[:n_o], open_])  # the open fingers hold their command
+            if moved < 1e-5:
+                break
+        return q[:n_o].copy() if self.rests(cm, q[:n_o]) else None
+
+    def sample(self, cm, task, q, rng, planner_cfg) -> Grasp | None:
+        n_o = cm.pm.n_obj_q
+        names = self.finger_sets[int(rng.integers(len(self.finger_sets)))]
+        q_obj = self.settle(cm, q[:n_o])
+        if q_obj is None:
+            return None
+        x = sample_hand_grasp(cm, np.concatenate([q_obj, self.open]), self.fingers(cm, names), rng, self.grasp)
+        if x is None:
+            return None
+        open_ = np.asarray(self.open, dtype=float)
+        return Grasp(x[n_o:], open_, open_, q_obj)
+
+    def transit(self, cm, task, q_obj, q_from, grasp, rng, planner_cfg) -> list[np.ndarray] | None:
+        """Open the hand, then close it on the grasp (the sampler's own lines); or, first, move
+        the distal joints open before the rest when the straight opening would drag a finger."""
+        open_ = np.asarray(self.open, dtype=float)
+        q_from = np.asarray(q_from, dtype=float)
+        lifted = q_from.copy()
+        for name in self.groups:
+            f = self.fingers(cm, (name,))[0]
+            distal = list(f.joints[-2:])
+            lifted[distal] = open_[distal]
+        for path in ([q_from, open_, grasp.q], [q_from, lifted, open_, grasp.q]):
+            if self._free(cm, q_obj, path):
+                return [p.copy() for p in _dedupe(path)]
+        return None
+
+    def _free(self, cm: ContactModel, q_obj: np.ndarray, path: list[np.ndarray]) -> bool:
+        cfg = self.transit_cfg
+        start, goal = path[0], path[-1]
+
+        def gap(x):
+            return float(clearance(cm.pm, np.concatenate([q_obj, x]))[0].min())
+
+        floor = min(0.0, gap(start), gap(goal)) - 1e-4
+        for a, b in zip(path[:-1], path[1:]):
+            n = max(1, int(np.ceil(np.max(np.abs(b - a)) / cfg.resolution)))
+            for k in range(n + 1):
+                x = a + (b - a) * (k / n)
+                near = min(np.max(np.abs(x - start)), np.max(np.abs(x - goal))) < cfg.approach
+                if gap(x) < (floor if near else cfg.margin):
+                    return False
+        return True
+
+
+_SETTLING: dict[tuple[int, float], tuple[ContactModel, ContactModel]] = {}
+
+
+def _settling_model(cm: ContactModel, mass_scale: float) -> ContactModel:
+    """`cm` with another mass_scale, built once per model (building one costs a Pinocchio model);
+    the entry keeps `cm` itself, so a later model that reuses its id is not mistaken for it."""
+    key = (id(cm), mass_scale)
+    hit = _SETTLING.get(key)
+    if hit is None or hit[0] is not cm:
+        hit = _SETTLING[key] = (cm, cm.with_params(mass_scale=mass_scale))
+    return hit[1]
+
+
+def _dedupe(path: list[np.ndarray]) -> list[np.ndarray]:
+    out = [path[0]]
+    for p in path[1:]:
+        if np.max(np.abs(p - out[-1])) > 1e-12:
+            out.append(p)
+    return out
+
+
+ARMS = ArmRegrasp()
+
+
+def regrasp_of(task: Task) -> Regrasp:
+    """The task's regrasp strategy (the arms' when it names none)."""
+    return ARMS if task.regrasp is None else task.regrasp  # type: ignore[return-value]
