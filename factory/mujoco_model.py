@@ -98,6 +98,22 @@ def build_mujoco_spec(scene: Scene) -> mujoco.MjSpec:
     g.solref = list(scene.sim.solref)
     g.contype, g.conaffinity = obj_bit, robot_bits | table_bit
     g.rgba = [0.2, 0.5, 0.9, 1.0]
+    if not isinstance(obj.shape, Cylinder):
+        # A cube looks the same after a quarter turn: a plate on its +x face (yellow) and one on
+        # its +z face (red) show its orientation in videos. Visual only: no contacts, and the body's
+        # inertia is explicit, so they change nothing in the simulation.
+        half = [s / 2 for s in obj.shape.size]
+        for axis, rgba in ((0, [1.0, 0.85, 0.1, 1.0]), (2, [0.9, 0.15, 0.1, 1.0])):
+            m = body.add_geom()
+            m.name = f"{obj.name}_marker{axis}"
+            m.type = mujoco.mjtGeom.mjGEOM_BOX
+            size = [0.3 * h for h in half]
+            size[axis] = 0.001
+            pos = [0.0, 0.0, 0.0]
+            pos[axis] = half[axis] + 0.001
+            m.size, m.pos = size, pos
+            m.contype = m.conaffinity = 0
+            m.rgba = rgba
 
     for ri, robot in enumerate(scene.robots):
         bit = 1 << ri

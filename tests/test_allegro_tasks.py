@@ -153,7 +153,11 @@ def test_the_se3_layout_round_trips_through_the_store(task, tmp_path):
     from factory.tasks.allegro_hand import rrt_settings
 
     demo = make_demo(
-        task, "rrt", 5, planner_cfg=replace(rrt_settings(), max_nodes=300), rollout_cfg=RolloutConfig(execution="open-loop")
+        task,
+        "rrt",
+        5,
+        planner_cfg=replace(rrt_settings(), max_nodes=300),
+        rollout_cfg=RolloutConfig(execution="open-loop"),
     )
     eps = demo.rollout.episodes
     pose = np.concatenate([e.object_pose for e in eps]).astype(np.float32)
