@@ -254,7 +254,8 @@ def build_parser() -> argparse.ArgumentParser:
     p = Parser(prog="factory", description="contact-factory: planner-made demonstrations")
     sub = p.add_subparsers(dest="command", required=True, parser_class=Parser)
     push = sub.add_parser("push", help="run a scripted push in the planning model and MuJoCo side by side")
-    push.add_argument("--task", choices=TASKS.names(), default="iiwa_bimanual")
+    # The scripted push sweeps an IiwaBimanual arm joint; the other tasks have no such script.
+    push.add_argument("--task", choices=("iiwa_bimanual",), default="iiwa_bimanual")
     push.add_argument("--seed", type=int, default=0)
     push.add_argument("--steps", type=int, default=15)
     push.add_argument("--json", action="store_true", help="print only the JSON summary")

@@ -106,6 +106,7 @@ class DatasetList(BaseModel):
 class CatalogEntry(BaseModel):
     name: str
     summary: str
+    planners: list[str] | None = None  # a task's: the planners that plan it (the first is a job's default)
 
 
 class Catalog(BaseModel):
@@ -120,7 +121,9 @@ class Catalog(BaseModel):
         from factory.tasks import TASKS
 
         return cls(
-            tasks=[CatalogEntry(name=n, summary=TASKS.get(n).summary) for n in TASKS],
+            tasks=[
+                CatalogEntry(name=n, summary=TASKS.get(n).summary, planners=list(TASKS.get(n).planners)) for n in TASKS
+            ],
             planners=[CatalogEntry(name=n, summary=PLANNERS.get(n).summary) for n in PLANNERS],
         )
 

@@ -30,7 +30,7 @@ GOLDEN = Path(__file__).parent / "data" / "golden_tiny_job.json"
 
 # --- registries ------------------------------------------------------------------------------
 def test_unknown_names_are_refused_with_the_known_ones():
-    with pytest.raises(UnknownName, match="unknown task 'nope'; known tasks: iiwa_bimanual"):
+    with pytest.raises(UnknownName, match="unknown task 'nope'; known tasks: iiwa_bimanual, allegro_hand_yaw, "):
         get_task("nope")
     with pytest.raises(UnknownName, match="known planners: greedy, rrt"):
         PLANNERS.get("prm")
@@ -162,7 +162,9 @@ def test_the_catalog_lists_the_registries(tmp_path):
         assert [p["name"] for p in cat["planners"]] == list(PLANNERS.names()) and all(
             p["summary"] for p in cat["planners"]
         )
-        assert '<code title="Greedy Search' in client.get("/").text
+        assert {t["name"]: t["planners"] for t in cat["tasks"]}["allegro_hand_yaw"] == ["greedy", "rrt"]
+        page = client.get("/").text
+        assert '<code title="Greedy Search' in page and "allegro_hand_hard</code> (no planner yet)" in page
 
 
 def test_a_manifest_that_does_not_fit_the_schema_is_one_clear_error(tiny_dataset, tmp_path):

@@ -38,6 +38,9 @@ class RRTConfig:
     # The node a regrasp starts from: "random" (uniform over the tree, as the paper says) or
     # "nearest" (the node nearest a sampled subgoal, as the reference code does).
     grasp_parent: str = "random"
+    # Extend from a new grasp node at once, toward a subgoal drawn for it: a grasp with the fingers
+    # a gap from the object has a small B, so the reachability metric seldom picks it otherwise.
+    extend_after_grasp: bool = False
     refine_steps: int = 15  # then PlanContact steps toward the goal itself from that node ...
     refine_fraction: float = 0.25  # ... until within this fraction (the greedy planner's target)
     refine_unreached: bool = False  # also refine from the closest node when the budget runs out
@@ -149,24 +152,15 @@ def contact_rrt(
                 continue
             k = tree.add(q_new, grasp.q, lin, i, None)
             tree.grasps[k] = (grasp, way)
+            if reached(task, tree.q[k][:n_o], cfg.goal_fraction):
+                goal_node = k
+            if goal_node is not None or not cfg.extend_after_grasp:
+                continue
+            sub = _subgoal(task, rng, cfg)
         else:
             sub = _subgoal(task, rng, cfg)
             k = tree.nearest(sub)
-            for _ in range(cfg.extend_steps):
-                step = plan_contact(cm, task, tree.q[k], sub, tree.u_bar[k], cfg.contact, lin=tree.lin[k])
-                if step is None:
-                    break
-                lin = _linearize_or_none(cm, step.q_next, step.u, cfg.contact)
-                if lin is None:
-                    break
-                k = tree.add(step.q_next, step.u, lin, k, step.u)
-                if reached(task, tree.q[k][:n_o], cfg.goal_fraction):
-                    goal_node = k
-                if goal_node is not None or len(tree) >= cfg.max_nodes:
-                    break
-            continue
-        if reached(task, tree.q[k][:n_o], cfg.goal_fraction):
-            goal_node = k
+        goal_node = _extend(cm, task, tree, k, sub, cfg)
     if goal_node is None:  # the closest node by the task's distance still gives a partial plan
         goal_node = int(np.argmin([task.progress_distance(q[:n_o]) for q in tree.q]))
         if cfg.refine_unreached:
@@ -177,6 +171,25 @@ def contact_rrt(
     # A reached goal is judged by the tree's criterion; the refinement only tightens it.
     ok = reached(task, tree.q[goal_node][:n_o], cfg.goal_fraction)
     return Plan("rrt", q0, tuple(segments), ok, len(tree), {"nodes": len(tree)})
+
+
+def _extend(cm: ContactModel, task: Task, tree: Tree, k: int, sub: np.ndarray, cfg: RRTConfig) -> int | None:
+    """Up to `extend_steps` PlanContact steps from node k toward the subgoal, each a new node;
+    returns the node that reached the goal, if one did."""
+    n_o = cm.pm.n_obj_q
+    for _ in range(cfg.extend_steps):
+        if len(tree) >= cfg.max_nodes:
+            break
+        step = plan_contact(cm, task, tree.q[k], sub, tree.u_bar[k], cfg.contact, lin=tree.lin[k])
+        if step is None:
+            break
+        lin = _linearize_or_none(cm, step.q_next, step.u, cfg.contact)
+        if lin is None:
+            break
+        k = tree.add(step.q_next, step.u, lin, k, step.u)
+        if reached(task, tree.q[k][:n_o], cfg.goal_fraction):
+            return k
+    return None
 
 
 def _subgoal(task: Task, rng: np.random.Generator, cfg: RRTConfig) -> np.ndarray:

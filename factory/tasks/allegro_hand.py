@@ -170,27 +170,25 @@ def _regrasp(scene: Scene):
 def rrt_settings():
     """Contact-RRT on the hand (measured in docs/planning_and_execution.md, "AllegroHand-Yaw"):
     - several PlanContact steps per extension (a fresh grasp needs a few squeezing steps before
-      the cube turns; one step per node grew 0.3 rad of yaw in 1000 nodes, eight grew 1.6 rad
-      in 3000);
+      the cube turns: one step per node grew 0.3 rad of yaw in 1000 nodes, eight 1.6 rad in 3000);
+    - an extension from every new grasp at once (`extend_after_grasp`): with the fingers a gap
+      from the cube its B is small and the reachability metric seldom picks it otherwise;
     - a larger trust region than on the arms (0.15 rad; the reference uses 0.2 with h = 0.1);
     - regrasps from the node nearest a sampled subgoal (the tree's frontier, as the reference
       code does), not from a uniformly drawn node;
-    - the plain least-squares loss (W = 1): weighting position or tilt (W up to 20 on position,
-      2 on roll and pitch) or narrowing the subgoals to a flat cube at the resting place kept the
-      tree within 1 rad of yaw (measured on seed 1, 4000 nodes): on this hand a turn of the cube
-      comes with some tilt and drift.
+    - the task's weights (position 20x, as Greedy Search), and forward steps kept within 1 cm of
+      the palm's centre (`keep_margin`).
     """
     from factory.planning.plan_contact import PlanContactConfig
     from factory.planning.rrt import RRTConfig
 
     return RRTConfig(
-        max_nodes=10000,
+        max_nodes=4000,
         extend_steps=8,
+        extend_after_grasp=True,
         grasp_parent="nearest",
         refine_unreached=True,
-        contact=PlanContactConfig(
-            weights=(1.0,), squeeze_weight=0.0, selection="first", trust_region=0.15, keep_margin=True
-        ),
+        contact=PlanContactConfig(squeeze_weight=0.0, selection="first", trust_region=0.15, keep_margin=True),
     )
 
 
