@@ -171,7 +171,8 @@ def execute_chunk(
 
 def _episode(task: Task, states, cmd, contact_end, plan_q, q0, n_o, tilt) -> Episode:
     obj = task.continue_trajectory(states[:, :n_o], q0[:n_o])  # on the plan's branch (unwrapped yaw)
-    return Episode(obj, states[:, n_o:], np.asarray(cmd), contact_end, plan_q[:, :n_o], plan_q[:, n_o:], tilt)
+    plan_obj = task.normalized(plan_q[:, :n_o])  # (sampled between knots)
+    return Episode(obj, states[:, n_o:], np.asarray(cmd), contact_end, plan_obj, plan_q[:, n_o:], tilt)
 
 
 def _execute_closed_loop(

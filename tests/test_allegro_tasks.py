@@ -160,6 +160,8 @@ def test_the_se3_layout_round_trips_through_the_store(task, tmp_path):
         rollout_cfg=RolloutConfig(execution="open-loop"),
     )
     eps = demo.rollout.episodes
+    planned = np.concatenate([e.plan_object_pose for e in eps])  # sampled between the plan's knots
+    np.testing.assert_allclose(np.linalg.norm(planned[:, 3:], axis=1), 1.0, atol=1e-12)
     pose = np.concatenate([e.object_pose for e in eps]).astype(np.float32)
     ends = np.cumsum([len(e) for e in eps]).astype(np.int64)
     meta = {

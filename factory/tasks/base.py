@@ -84,6 +84,10 @@ class Task:
         q[2] = unwrap_near(q[2], ref[2])
         return q
 
+    def normalized(self, poses) -> np.ndarray:
+        """Poses made valid after interpolation (planar poses need nothing)."""
+        return np.asarray(poses, dtype=float)
+
     def continue_trajectory(self, poses, ref) -> np.ndarray:
         """A sampled trajectory of poses made continuous and started on `ref`'s branch."""
         poses = np.asarray(poses, dtype=float)
@@ -182,6 +186,12 @@ class FreeObjectTask(Task):
         if float(q[3:7] @ np.asarray(ref, dtype=float)[3:7]) < 0:
             q[3:7] = -q[3:7]
         return q
+
+    def normalized(self, poses) -> np.ndarray:
+        """Unit quaternions again (a linear interpolation between planned poses shortens them)."""
+        out = np.array(poses, dtype=float)
+        out[..., 3:7] /= np.linalg.norm(out[..., 3:7], axis=-1, keepdims=True)
+        return out
 
     def continue_trajectory(self, poses, ref) -> np.ndarray:
         out = np.array(poses, dtype=float)
