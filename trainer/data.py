@@ -98,7 +98,7 @@ def load_version(store: Store, version: str) -> tuple[Episodes, Manifest, str]:
     if len(manifest.goal) != 3:
         # The policy's goal conditioning, relabelling tolerances and evaluation read (x, y, yaw).
         raise DatasetRefused(
-            f"dataset {version} is a {manifest.task} dataset with SE(3) object poses; the trainer "
+            f"dataset {version} (task {manifest.task}) has SE(3) object poses; the trainer "
             "supports planar-object tasks (x, y, yaw) only so far"
         )
     problems = store.verify(version)
