@@ -4,13 +4,9 @@ from __future__ import annotations
 
 import argparse
 import json
-import os
 import sys
 
 from factory.cliargs import Parser
-
-# Offscreen rendering on a headless machine: choose EGL before anything imports mujoco.
-os.environ.setdefault("MUJOCO_GL", "egl")
 
 
 def _cmd_push(args) -> int:

@@ -2,7 +2,6 @@
 
 from __future__ import annotations
 
-import os
 from pathlib import Path
 
 import numpy as np
@@ -24,7 +23,6 @@ class Recorded:
 
 def _frames(task: Task, ro: Rollout | Recorded, width: int, height: int, stride: int = 1):
     """Render every `stride`-th recorded sample from the recorded state (the planar pose and joints)."""
-    os.environ.setdefault("MUJOCO_GL", "egl")  # headless: EGL, no display needed
     import mujoco
 
     from factory.mujoco_model import build_mujoco_world
