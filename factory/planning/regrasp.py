@@ -150,8 +150,7 @@ class FingerRegrasp:
         open_ = np.asarray(self.open, dtype=float)
         q_from = np.asarray(q_from, dtype=float)
         lifted = q_from.copy()
-        for name in self.groups:
-            f = self.fingers(cm, (name,))[0]
+        for f in self.fingers(cm, tuple(self.groups)):
             distal = list(f.joints[-2:])
             lifted[distal] = open_[distal]
         for path in ([q_from, open_, grasp.q], [q_from, lifted, open_, grasp.q]):
