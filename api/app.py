@@ -19,7 +19,7 @@ from api.db import JobDB, KeyConflict
 from api.errors import store_http_error
 from api.jobs import JobManager
 from api.security import TokenGuard
-from factory.store import VERSION_PATTERN, Store, StoreError
+from factory.store import VERSION_PATTERN, StoreError, open_store
 from schemas.api import Catalog, DatasetList, DatasetSummary, DemoTrajectories, Health, Job, JobEvent, JobList
 from schemas.job import JOB_ID_PATTERN, TERMINAL_STATES, JobSpec, JobState
 from schemas.manifest import DatasetViews, Manifest, load_all, load_manifest, load_views
@@ -38,14 +38,16 @@ def _job_out(row: dict) -> Job:
 def create_app(home=None, host: str = "127.0.0.1", token: str | None = None, max_running: int = 4) -> FastAPI:
     """The FastAPI app; refuses to build without a token when it will listen beyond loopback."""
     require_token = TokenGuard(host, token, TOKEN_ENV)  # mutating routes depend on it
-    store = Store(home)
+    store = open_store(home)
+    store.check()  # an unreachable bucket or refused credentials: one line now, not at the first request
 
     @asynccontextmanager
     async def lifespan(app: FastAPI):
         from workers.ray_runtime import ensure_ray
 
-        db = JobDB(store.home / "jobs.sqlite3")
-        app.state.ray = ensure_ray(store.home)  # in the main thread, where Ray installs its signal handlers
+        store.local.mkdir(parents=True, exist_ok=True)
+        db = JobDB(store.local / "jobs.sqlite3")  # this machine's, also for a bucket home
+        app.state.ray = ensure_ray(store.local)  # in the main thread, where Ray installs its signal handlers
         app.state.db = db
         app.state.jobs = JobManager(store, db, max_running=max_running)
         app.state.recovery = app.state.jobs.recover()

@@ -160,9 +160,9 @@ def _cmd_generate(args) -> int:
 
 
 def _store(args):
-    from factory.store import Store
+    from factory.store import open_store
 
-    return Store(args.home)
+    return open_store(args.home)
 
 
 def _cmd_datasets(args) -> int:
@@ -171,7 +171,10 @@ def _cmd_datasets(args) -> int:
     from schemas.api import DatasetSummary
     from schemas.manifest import load_all, load_manifest
 
-    store = _store(args)
+    try:
+        store = _store(args)
+    except StoreError as e:
+        return _usage_error(f"datasets {args.action}", str(e))
 
     def summary(version: str) -> DatasetSummary:
         return DatasetSummary.from_manifest(load_manifest(store, version))
@@ -183,7 +186,7 @@ def _cmd_datasets(args) -> int:
             if args.json:
                 print(json.dumps([s.model_dump(mode="json") for s in sums]))
             elif not sums and not unreadable:
-                print(f"no datasets in {store.datasets}")
+                print(f"no datasets in {store.url}")
             elif sums:
                 print(format_list(sums))
             for why in unreadable.values():  # one old version does not hide the others
@@ -193,7 +196,7 @@ def _cmd_datasets(args) -> int:
                 print(json.dumps(store.manifest(args.version)))
                 return 0
             man = load_manifest(store, args.version)
-            print(f"{man.version}  {store.path(args.version)}")
+            print(f"{man.version}  {store.location(args.version)}")
             print(format_table([DatasetSummary.from_manifest(man)]))
             print(
                 f"code {man.code_version.git_commit} (dirty: {man.code_version.dirty}), job {man.job.model_dump_json()}"
@@ -215,6 +218,13 @@ def _cmd_datasets(args) -> int:
             print(f"{args.version}: OK ({n} files match their sha256)")
         elif args.action == "compare":
             print(format_table([summary(v) for v in args.versions]))
+        elif args.action == "gc":
+            if args.grace_hours < 0:
+                return _usage_error("datasets gc", "--grace-hours must be at least 0")
+            removed = store.gc(grace_s=args.grace_hours * 3600.0)
+            for r in removed:
+                print(f"removed {r}")
+            print(f"{len(removed)} unreferenced prefixes removed from {store.url}")
     except StoreError as e:
         return _usage_error(f"datasets {args.action}", str(e))
     return 0
@@ -224,11 +234,12 @@ def _cmd_serve(args) -> int:
     import uvicorn
 
     from api.app import create_app
+    from factory.store import StoreError
     from workers.ray_runtime import shutdown_ray
 
     try:
         app = create_app(args.home, host=args.host, max_running=args.max_jobs)
-    except RuntimeError as e:
+    except (RuntimeError, StoreError) as e:
         return _usage_error("serve", str(e))
     print(
         f"contact-factory service on http://{args.host}:{args.port}/ (API docs at /docs), home {app.state.store.home}",
@@ -275,7 +286,7 @@ def build_parser() -> argparse.ArgumentParser:
     plan.add_argument("--plot", metavar="PATH.png", help="top view of the object path, planned vs executed")
     plan.set_defaults(func=_cmd_plan)
 
-    home_help = "dataset home folder (default $FACTORY_HOME, else ./factory-data)"
+    home_help = "dataset home: a folder or s3://bucket/prefix (default $FACTORY_HOME, else ./factory-data)"
     gen = sub.add_parser("generate", help="generate N accepted demos on Ray workers and publish the next version")
     gen.add_argument("--task", default="iiwa_bimanual", help=f"one of: {', '.join(TASKS.names())}")
     gen.add_argument(
@@ -314,6 +325,7 @@ def build_parser() -> argparse.ArgumentParser:
         ("show", "one version's manifest, statistics and entropy summary"),
         ("verify", "check every file of a version against its sha256"),
         ("compare", "two or more versions side by side"),
+        ("gc", "remove staging and version objects that no ref names, after a grace period"),
     ):
         a = ds_sub.add_parser(name, help=helptext)
         if name in ("show", "verify"):
@@ -322,6 +334,13 @@ def build_parser() -> argparse.ArgumentParser:
             a.add_argument("versions", nargs="+", metavar="version")
         if name in ("list", "show"):
             a.add_argument("--json", action="store_true", help="machine-readable output")
+        if name == "gc":
+            a.add_argument(
+                "--grace-hours",
+                type=float,
+                default=24.0,
+                help="keep unreferenced objects younger than this: they may be a live publisher's (bucket homes)",
+            )
         a.add_argument("--home", default=None, help=home_help)
         a.set_defaults(func=_cmd_datasets)
     return p

@@ -17,7 +17,7 @@ from api.errors import store_http_error
 from api.figures import dataset_figures
 from api.report import ROWS
 from factory.fsio import atomic_target
-from factory.store import VERSION_PATTERN, Store, StoreError
+from factory.store import VERSION_PATTERN, DatasetStore, StoreError
 from schemas.api import Catalog, DatasetSummary
 from schemas.manifest import Manifest, load_all, load_manifest, load_views
 
@@ -57,13 +57,13 @@ def _size(n):
 class Previews:
     """Rendered clips of demo 0, made once per version in a background thread, outside the version."""
 
-    def __init__(self, store: Store):
+    def __init__(self, store: DatasetStore):
         self.store = store
         self._busy: set[str] = set()
         self._lock = threading.Lock()
 
     def path(self, version: str) -> Path:
-        return self.store.home / "previews" / f"{version}-demo0.mp4"
+        return self.store.local / "previews" / f"{version}-demo0.mp4"
 
     def request(self, version: str) -> Path | None:
         p = self.path(version)
@@ -94,7 +94,7 @@ class Previews:
                 self._busy.discard(version)
 
 
-def add_dashboard(app: FastAPI, store: Store) -> None:
+def add_dashboard(app: FastAPI, store: DatasetStore) -> None:
     previews = Previews(store)
 
     def manifest(version: str) -> Manifest:

@@ -4,7 +4,7 @@ from __future__ import annotations
 
 import numpy as np
 
-from factory.store import Store
+from factory.store import DatasetStore
 from schemas.api import DemoTrajectories, Trajectory
 from schemas.manifest import Manifest
 
@@ -17,7 +17,7 @@ def demo_span(g, demo: int) -> tuple[int, int, np.ndarray]:
     return start, int(ends[idx[-1]]), idx
 
 
-def demo_trajectories(store: Store, version: str, demo: int, manifest: Manifest) -> DemoTrajectories:
+def demo_trajectories(store: DatasetStore, version: str, demo: int, manifest: Manifest) -> DemoTrajectories:
     g = store.open(version)
     a, b, idx = demo_span(g, demo)
     ends = (g["meta/episode_ends"][:][idx] - a).tolist()

@@ -8,7 +8,7 @@ import threading
 import time
 
 from api.db import JobDB
-from factory.store import Store
+from factory.store import DatasetStore
 from schemas.job import TERMINAL_STATES, JobSpec, JobState, new_job_id
 from workers.job import CancelToken, JobCancelled, JobFailed, run_job
 
@@ -18,7 +18,7 @@ log = logging.getLogger("factory.api")
 class JobManager:
     """Starts, tracks, cancels and resumes jobs; at most `max_running` run at once."""
 
-    def __init__(self, store: Store, db: JobDB, max_running: int = 4):
+    def __init__(self, store: DatasetStore, db: JobDB, max_running: int = 4):
         self.store = store
         self.db = db
         self._slots = threading.Semaphore(max_running)

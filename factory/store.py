@@ -25,11 +25,12 @@ import stat
 from collections.abc import Collection
 from dataclasses import dataclass
 from pathlib import Path
+from typing import Any, Protocol
 
 import numpy as np
 
 from factory.errors import FactoryError
-from factory.fsio import atomic_open, atomic_write_json, fsync_path
+from factory.fsio import atomic_open, atomic_write_bytes, atomic_write_json, fsync_path
 
 # Format 2: the manifest is typed (schemas/manifest.py), holds the planner and rollout settings,
 # and the dashboard's views live in their own document (views.json). Format 1 is not read: its
@@ -85,8 +86,11 @@ def check_format(version: str, manifest: dict) -> None:
 
 
 def resolve_home(home: str | os.PathLike | None = None) -> Path:
-    """--home, else $FACTORY_HOME, else ./factory-data."""
-    return Path(home or os.environ.get(HOME_ENV) or "factory-data").resolve()
+    """A local home: --home, else $FACTORY_HOME, else ./factory-data."""
+    home = home or os.environ.get(HOME_ENV) or "factory-data"
+    if str(home).startswith("s3://"):
+        raise StoreError(f"{home} is a bucket home: open it with open_store")
+    return Path(home).resolve()
 
 
 def failpoint(name: str) -> None:
@@ -163,6 +167,87 @@ def field_stats(arr: np.ndarray) -> dict:
     return stats
 
 
+def compare_files(manifest: dict, actual: dict[str, str], zarr_json: bytes | None) -> list[str]:
+    """What differs between a manifest and the hashes and root attributes found (both homes)."""
+    expected = manifest.get("files", {})
+    problems = [f"{rel}: sha256 mismatch" for rel in sorted(expected) if rel in actual and actual[rel] != expected[rel]]
+    problems += [f"{rel}: missing" for rel in sorted(set(expected) - set(actual))]
+    problems += [f"{rel}: not in the manifest" for rel in sorted(set(actual) - set(expected))]
+    if zarr_json is None:
+        problems.append("zarr.json: missing")
+        return problems
+    try:
+        attrs = json.loads(zarr_json).get("attributes", {})
+        if attrs != {k: v for k, v in manifest.items() if k != "files"}:
+            problems.append("zarr.json: group attributes differ from manifest.json")
+    except (ValueError, AttributeError) as e:
+        problems.append(f"zarr.json: unreadable ({e})")
+    return problems
+
+
+class LocalFolder:
+    """A folder of whole files (a job's shards, a run's checkpoints) on a file system every
+    worker mounts, written through the atomic write."""
+
+    def __init__(self, path: str | os.PathLike):
+        self.path = Path(path)
+        self.url = str(self.path)
+
+    def put(self, name: str, data: bytes) -> None:
+        self.path.mkdir(parents=True, exist_ok=True)
+        atomic_write_bytes(self.path / name, data)
+
+    def get(self, name: str) -> bytes:
+        return (self.path / name).read_bytes()
+
+    def exists(self, name: str) -> bool:
+        return (self.path / name).exists()
+
+    def names(self) -> list[str]:
+        return sorted(p.name for p in self.path.iterdir() if p.is_file()) if self.path.is_dir() else []
+
+
+def folder_at(url: str):
+    """A folder of whole files at a local path or an s3:// prefix (LocalFolder or BucketFolder)."""
+    from factory.bucket import BucketFolder, is_bucket
+
+    return BucketFolder(url) if is_bucket(url) else LocalFolder(url)
+
+
+class DatasetStore(Protocol):
+    """What every home offers (a local folder: `Store`; a bucket: `factory.bucket.BucketStore`)."""
+
+    home: Any  # what open_store takes to open this home again (a Path or an s3:// URL)
+
+    @property
+    def url(self) -> str: ...
+    @property
+    def local(self) -> Path: ...
+    def check(self) -> None: ...
+    def versions(self) -> list[str]: ...
+    def location(self, version: str) -> str: ...
+    def manifest(self, version: str) -> dict: ...
+    def manifest_sha256(self, version: str) -> str: ...
+    def document(self, version: str, name: str) -> dict: ...
+    def open(self, version: str) -> Any: ...
+    def verify(self, version: str) -> list[str]: ...
+    def create_staging(self, job_id: str) -> Any: ...
+    def clean_staging(self, keep: Collection[str] = ...) -> list[str]: ...
+    def gc(self, grace_s: float = ..., keep: Collection[str] = ...) -> list[str]: ...
+    def publish(self, staging: Any, manifest: dict) -> str: ...
+
+
+def open_store(home: str | os.PathLike | None = None) -> DatasetStore:
+    """The store of a home: --home, else $FACTORY_HOME, else ./factory-data; `s3://bucket/prefix`
+    is a home on object storage (factory/bucket.py), anything else a local folder."""
+    from factory.bucket import BucketStore, is_bucket
+
+    url = home if home is not None else os.environ.get(HOME_ENV)
+    if is_bucket(url):
+        return BucketStore(str(url))
+    return Store(home)
+
+
 @dataclass
 class Staging:
     """A job's staging folder, owned (flock-ed) by this process until `release`."""
@@ -178,6 +263,25 @@ class Staging:
     @property
     def shards(self) -> Path:
         return self.path / "shards"
+
+    @property
+    def shards_dir(self) -> LocalFolder:
+        return LocalFolder(self.shards)
+
+    @property
+    def shards_url(self) -> str:
+        return str(self.shards)
+
+    def read_identity(self) -> dict | None:
+        p = self.path / "identity.json"
+        return json.loads(p.read_text()) if p.exists() else None
+
+    def write_identity(self, identity: dict) -> None:
+        atomic_write_json(self.path / "identity.json", identity)
+
+    def write_document(self, name: str, doc: dict) -> None:
+        self.dataset.mkdir(parents=True, exist_ok=True)
+        atomic_write_json(self.dataset / name, doc)
 
     def release(self, remove: bool = True) -> None:
         if remove:
@@ -244,22 +348,30 @@ class Store:
     def verify(self, version: str) -> list[str]:
         """Every problem found: changed, missing or unexpected files, attributes that disagree."""
         root = self.path(version)
-        man = self.manifest(version)
-        expected = man.get("files", {})
-        actual = hashed_files(root)
-        problems = [
-            f"{rel}: sha256 mismatch" for rel in sorted(expected) if rel in actual and actual[rel] != expected[rel]
-        ]
-        problems += [f"{rel}: missing" for rel in sorted(set(expected) - set(actual))]
-        problems += [f"{rel}: not in the manifest" for rel in sorted(set(actual) - set(expected))]
         try:
-            with open(root / "zarr.json") as f:
-                attrs = json.load(f).get("attributes", {})
-            if attrs != {k: v for k, v in man.items() if k != "files"}:
-                problems.append("zarr.json: group attributes differ from manifest.json")
-        except (OSError, ValueError) as e:
-            problems.append(f"zarr.json: unreadable ({e})")
-        return problems
+            zarr_json = (root / "zarr.json").read_bytes()
+        except OSError:
+            zarr_json = None
+        return compare_files(self.manifest(version), hashed_files(root), zarr_json)
+
+    def location(self, version: str) -> str:
+        return str(self.path(version))
+
+    @property
+    def url(self) -> str:
+        return str(self.home)
+
+    @property
+    def local(self) -> Path:
+        """This machine's state for the home (the job database, Ray's files): the home itself."""
+        return self.home
+
+    def check(self) -> None:
+        """Nothing to check for a local folder (it is created on first write)."""
+
+    def gc(self, grace_s: float = 0.0, keep: Collection[str] = frozenset()) -> list[str]:
+        """Staging no live process owns (a folder's lock tells, so there is no grace period)."""
+        return self.clean_staging(keep)
 
     # --- writing -----------------------------------------------------------------------------
     def create_staging(self, job_id: str) -> Staging:

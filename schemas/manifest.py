@@ -20,7 +20,7 @@ from factory.planning.registry import PLANNERS
 from factory.provenance import fingerprint
 from factory.rollout import RolloutConfig
 from factory.scene import ContactParams
-from factory.store import READABLE_FORMATS, VERSION_PATTERN, VIEWS, BadDocument, Store, StoreError
+from factory.store import READABLE_FORMATS, VERSION_PATTERN, VIEWS, BadDocument, DatasetStore, StoreError
 from factory.tasks import Task
 from schemas.job import ExecutionMode, JobSpec, PlannerName, TaskName
 
@@ -239,7 +239,7 @@ def _invalid(version: str, name: str, e: ValidationError) -> BadDocument:
     )
 
 
-def load_manifest(store: Store, version: str) -> Manifest:
+def load_manifest(store: DatasetStore, version: str) -> Manifest:
     """The typed manifest of a published version; StoreError for a bad name, an unreadable format
     or a manifest that does not fit the schema."""
     try:
@@ -248,7 +248,7 @@ def load_manifest(store: Store, version: str) -> Manifest:
         raise _invalid(version, "manifest.json", e) from None
 
 
-def load_all(store: Store) -> tuple[list[Manifest], dict[str, str]]:
+def load_all(store: DatasetStore) -> tuple[list[Manifest], dict[str, str]]:
     """Every published version's manifest, oldest first, and the versions that cannot be read here
     (version -> why), so one old or damaged version does not hide the others."""
     readable, unreadable = [], {}
@@ -260,7 +260,7 @@ def load_all(store: Store) -> tuple[list[Manifest], dict[str, str]]:
     return readable, unreadable
 
 
-def load_views(store: Store, version: str) -> DatasetViews:
+def load_views(store: DatasetStore, version: str) -> DatasetViews:
     try:
         return DatasetViews.model_validate(store.document(version, VIEWS))
     except ValidationError as e:

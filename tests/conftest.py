@@ -85,3 +85,46 @@ def tiny_checkpoint(tiny_dataset, tmp_path_factory):
         {"code_version": {"git_commit": "test"}},
     )
     return tr.run()
+
+
+@pytest.fixture(scope="session")
+def s3_server():
+    """A real S3-compatible server (moto's, pure Python) on 127.0.0.1 with one bucket; the AWS
+    variables point this process and its children at it. Yields the endpoint URL."""
+    import logging
+    import os
+
+    import boto3
+    from moto.server import ThreadedMotoServer
+
+    logging.getLogger("werkzeug").setLevel(logging.ERROR)  # one line per request otherwise
+
+    server = ThreadedMotoServer(ip_address="127.0.0.1", port=0, verbose=False)
+    server.start()
+    host, port = server.get_host_and_port()
+    endpoint = f"http://{host}:{port}"
+    env = {
+        "AWS_ENDPOINT_URL": endpoint,
+        "AWS_ALLOW_HTTP": "true",
+        "AWS_REGION": "us-east-1",
+        "AWS_ACCESS_KEY_ID": "factory-test",
+        "AWS_SECRET_ACCESS_KEY": "factory-test-secret",
+    }
+    saved = {k: os.environ.get(k) for k in env}
+    os.environ.update(env)
+    boto3.client("s3", endpoint_url=endpoint, region_name="us-east-1").create_bucket(Bucket="factory-test")
+    yield endpoint
+    for k, v in saved.items():
+        if v is None:
+            os.environ.pop(k, None)
+        else:
+            os.environ[k] = v
+    server.stop()
+
+
+@pytest.fixture
+def bucket_home(s3_server, request):
+    """A fresh home prefix in the test bucket for one test."""
+    import re
+
+    return f"s3://factory-test/{re.sub(r'[^a-z0-9]+', '-', request.node.name.lower()).strip('-')}"

@@ -16,7 +16,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from factory.store import Store, StoreError
+from factory.store import DatasetStore, StoreError
 from schemas.manifest import Manifest, load_manifest
 from trainer.errors import BadTrainConfig, TrainerError
 
@@ -92,7 +92,7 @@ def _continues(last: np.ndarray, first: np.ndarray, n_obj: int, tol: RunToleranc
     return bool(np.linalg.norm(d[:2]) <= tol.position and d[2] <= tol.yaw and d[n_obj:].max() <= tol.joints)
 
 
-def load_version(store: Store, version: str) -> tuple[Episodes, Manifest, str]:
+def load_version(store: DatasetStore, version: str) -> tuple[Episodes, Manifest, str]:
     """Verify a version's hashes, then load its arrays; returns (episodes, manifest, manifest sha256)."""
     manifest = load_manifest(store, version)  # refuses an unreadable format before any array is read
     if len(manifest.goal) != 3:

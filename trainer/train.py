@@ -15,7 +15,7 @@ import numpy as np
 import torch
 
 from factory.fsio import atomic_open
-from factory.store import Store
+from factory.store import DatasetStore
 from trainer.config import TrainConfig
 from trainer.data import Normalizer, WindowSampler, delta_range, load_version, split_demos
 from trainer.device import autocast
@@ -101,7 +101,7 @@ class Trainer:
 
     def __init__(
         self,
-        store: Store,
+        store: DatasetStore,
         version: str,
         cfg: TrainConfig,
         out: Path,

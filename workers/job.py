@@ -8,7 +8,6 @@ so the data is byte-identical for any number of workers and after any retries.
 
 from __future__ import annotations
 
-import json
 import math
 import os
 import platform
@@ -22,10 +21,10 @@ from datetime import UTC, datetime
 
 import numpy as np
 
+from factory.bucket import is_bucket
 from factory.entropy import Grid, entropy_report
-from factory.fsio import atomic_write_json
 from factory.provenance import code_version, package_versions
-from factory.store import FAILPOINT_ENV, VIEWS, Store, field_stats, write_layout
+from factory.store import FAILPOINT_ENV, VIEWS, field_stats, open_store, write_layout
 from factory.views import dataset_views
 from schemas.job import JobSpec, new_job_id
 from schemas.manifest import (
@@ -41,7 +40,24 @@ from schemas.manifest import (
 )
 from workers.errors import WorkerError
 from workers.ray_runtime import ensure_ray
-from workers.shard import load_shard, run_shard, shard_path
+from workers.shard import load_shard, run_shard, shard_indices
+
+# What a shard task needs to reach the job's bucket, taken from the driver where set: on a cluster
+# whose nodes have their own credentials (an instance profile) none of these need to be set.
+AWS_ENV = (
+    "AWS_ENDPOINT_URL",
+    "AWS_REGION",
+    "AWS_DEFAULT_REGION",
+    "AWS_ALLOW_HTTP",
+    "AWS_ACCESS_KEY_ID",
+    "AWS_SECRET_ACCESS_KEY",
+    "AWS_SESSION_TOKEN",
+)
+
+
+def forwarded_env() -> dict[str, str]:
+    return {k: os.environ[k] for k in AWS_ENV if os.environ.get(k)}
+
 
 SEED_RULE = (
     "shard k = SeedSequence(seed).spawn(k + 1)[k]; attempt j of shard k has seed "
@@ -117,6 +133,8 @@ def _schedule(spec: JobSpec, staging, progress: Progress, on_progress, cancel, t
     import ray
 
     remote = ray.remote(num_cpus=1, max_retries=3)(run_shard)
+    if is_bucket(staging.shards_url):
+        remote = remote.options(runtime_env={"env_vars": forwarded_env()})
     fp = os.environ.get(FAILPOINT_ENV, "")
     failpoint = fp if fp.startswith("kill_shard:") else None
     spec_json = spec.model_dump_json()
@@ -135,10 +153,9 @@ def _schedule(spec: JobSpec, staging, progress: Progress, on_progress, cancel, t
                 progress.reasons[_reason_kind(s["reject_reason"])] += 1
 
     # Resume: shards already written to staging by an earlier run of this job are reused.
-    for p in sorted(staging.shards.glob("shard-*.npz")):
-        k = int(p.stem.split("-")[1])
+    for k in shard_indices(staging.shards_dir):
         if k < max_shards:
-            record(k, load_shard(p)["summaries"])
+            record(k, load_shard(staging.shards_dir, k)["summaries"])
     if done and on_progress:
         on_progress(progress)
 
@@ -164,7 +181,7 @@ def _schedule(spec: JobSpec, staging, progress: Progress, on_progress, cancel, t
                     next_shard += 1
                 if next_shard >= max_shards or optimistic >= spec.num_demos:
                     break
-                inflight[remote.remote(spec_json, next_shard, str(staging.shards), failpoint)] = next_shard
+                inflight[remote.remote(spec_json, next_shard, staging.shards_url, failpoint)] = next_shard
                 optimistic += spec.shard_size
                 next_shard += 1
             if not inflight:
@@ -220,7 +237,7 @@ def _assemble(spec: JobSpec, staging, taken: list[dict]) -> tuple[dict, dict, di
     demo: list[int] = []
     contact_off: list[int] = []
     for k in range(last_shard + 1):
-        sh = load_shard(shard_path(staging.shards, k))
+        sh = load_shard(staging.shards_dir, k)
         ends = sh["episode_ends"]
         starts = np.concatenate([[0], ends[:-1]]).astype(np.int64)
         for e, att in enumerate(sh["episode_attempt"]):
@@ -338,7 +355,7 @@ def run_job(
     task = get_task(spec.task)
     settings = settings_of(task, spec.planner, spec.execution)
     identity = data_identity(spec, settings, task)
-    store = Store(home)
+    store = open_store(home)
     if clean:
         store.clean_staging(keep={job_id} if job_id else set())  # never the staging this job resumes
     job_id = job_id or new_job_id()
@@ -346,20 +363,19 @@ def run_job(
     # Resume only shards made with the same spec, settings and task (a code change to a default
     # would otherwise mix two kinds of demos in one version). Staging that is not this job's is
     # left as it is: the job id may simply be the wrong one.
-    identity_file = staging.path / "identity.json"
     stale = None
-    if identity_file.exists():
-        if json.loads(identity_file.read_text()) != identity:
+    found = staging.read_identity()
+    if found is not None:
+        if found != identity:
             stale = f"staging of job {job_id} was made with a different job spec, settings or task"
-    elif any(staging.shards.glob("shard-*.npz")):
+    elif shard_indices(staging.shards_dir):
         stale = f"staging of job {job_id} has shards of unknown settings (no identity.json)"
     if stale:
         staging.release(remove=False)
         raise StaleStaging(stale)
     try:
-        atomic_write_json(identity_file, identity)
-        staging.shards.mkdir(exist_ok=True)
-        ensure_ray(store.home)
+        staging.write_identity(identity)
+        ensure_ray(store.local)
         t0 = time.monotonic()
         progress = Progress(target=spec.num_demos)
         done = _schedule(spec, staging, progress, on_progress, cancel, t0)
@@ -367,7 +383,7 @@ def run_job(
         data, meta, plan, extra = _assemble(spec, staging, taken)
         write_layout(staging.dataset, data, meta, plan, extra)
         views = DatasetViews.model_validate(dataset_views(task, data, meta, plan, [s["attempt"] for s in taken]))
-        atomic_write_json(staging.dataset / VIEWS, views.model_dump(mode="json"))
+        staging.write_document(VIEWS, views.model_dump(mode="json"))
         wall = time.monotonic() - t0
         body = build_manifest(spec, task, settings, data, meta, plan, extra, taken, attempted, job_id, wall)
         version = store.publish(staging, body.model_dump(mode="json"))

@@ -1,21 +1,23 @@
 """One shard of a generation job: a fixed run of demo attempts, planned, executed and saved.
 
 A shard is a pure function of (job spec, shard index): its demo seeds are spawned from the job
-seed with numpy's SeedSequence, and its output file is written to a temporary name and renamed
-into place, so a shard that Ray re-runs after a worker died writes exactly the same bytes and a
-half-written shard is never read.
+seed with numpy's SeedSequence, and its output appears whole or not at all (a local file is
+written to a temporary name and renamed; an object in a bucket is one PUT), so a shard that Ray
+re-runs after a worker died writes exactly the same bytes and a half-written shard is never read.
 """
 
 from __future__ import annotations
 
+import io
 import json
 import os
+import re
 import signal
 from pathlib import Path
 
 import numpy as np
 
-from factory.fsio import atomic_open
+from factory.store import folder_at
 from schemas.job import JobSpec
 
 _MODELS: dict[str, tuple] = {}  # task name -> (task, contact model, MuJoCo world), built once per worker
@@ -33,8 +35,18 @@ def demo_seeds(job_seed: int, shard: int, shard_size: int) -> list[int]:
     return [int(c.generate_state(1, np.uint64)[0] >> np.uint64(1)) for c in children]
 
 
+def shard_name(shard: int) -> str:
+    return f"shard-{shard:06d}.npz"
+
+
 def shard_path(shards_dir: Path, shard: int) -> Path:
-    return Path(shards_dir) / f"shard-{shard:06d}.npz"
+    """Where a shard lies in a local shard folder."""
+    return Path(shards_dir) / shard_name(shard)
+
+
+def shard_indices(shards) -> list[int]:
+    """The shards finished in a shard folder (LocalFolder or BucketFolder)."""
+    return sorted(int(n[6:12]) for n in shards.names() if re.fullmatch(r"shard-[0-9]{6}\.npz", n))
 
 
 def _models(task_name: str):
@@ -52,22 +64,25 @@ def _models(task_name: str):
     return _MODELS[task_name]
 
 
-def _maybe_die(failpoint: str | None, shard: int, shards_dir: Path) -> None:
-    """Fault injection: `kill_shard:K` SIGKILLs the worker in shard K's first run (a marker file remembers)."""
+def _maybe_die(failpoint: str | None, shard: int, shards) -> None:
+    """Fault injection: `kill_shard:K` SIGKILLs the worker in shard K's first run (a marker remembers)."""
     if failpoint != f"kill_shard:{shard}":
         return
-    marker = Path(shards_dir) / f".killed-{shard}"
-    if not marker.exists():
-        marker.touch()
+    marker = f".killed-{shard}"
+    if not shards.exists(marker):
+        shards.put(marker, b"")
         os.kill(os.getpid(), signal.SIGKILL)
 
 
 def run_shard(spec_json: str, shard: int, shards_dir: str, failpoint: str | None = None) -> dict:
-    """Plan and execute the shard's attempts; write its npz; return the per-attempt summaries."""
+    """Plan and execute the shard's attempts; write its npz into `shards_dir` (a local folder or
+    an s3:// prefix: on a cluster each worker writes straight to the bucket); return the
+    per-attempt summaries."""
     from factory.demo import make_demo
     from factory.rollout import RolloutConfig
 
     spec = JobSpec.model_validate_json(spec_json)
+    shards = folder_at(shards_dir)
     task, cm, world = _models(spec.task)
     first = shard * spec.shard_size
     arrays: dict[str, list[np.ndarray]] = {
@@ -98,7 +113,7 @@ def run_shard(spec_json: str, shard: int, shards_dir: str, failpoint: str | None
         s.update(attempt=attempt, demo_seed=seed)
         summaries.append(s)
         if j == 0:
-            _maybe_die(failpoint, shard, Path(shards_dir))
+            _maybe_die(failpoint, shard, shards)
         if demo is None or not s["accepted"]:
             continue
         for ep in demo.rollout.episodes:
@@ -121,15 +136,15 @@ def run_shard(spec_json: str, shard: int, shards_dir: str, failpoint: str | None
         episode_contact_end=np.array(contact_end, np.int64),
         summaries=np.array(json.dumps(summaries, sort_keys=True)),
     )
-    path = shard_path(Path(shards_dir), shard)
-    with atomic_open(path) as f:
-        np.savez(f, **out)  # type: ignore[arg-type]  # numpy's stub types **kwds as allow_pickle
+    buf = io.BytesIO()
+    np.savez(buf, **out)  # type: ignore[arg-type]  # numpy's stub types **kwds as allow_pickle
+    shards.put(shard_name(shard), buf.getvalue())
     return {"shard": shard, "summaries": summaries}
 
 
-def load_shard(path: Path) -> dict:
-    """A shard file's arrays and its summaries (list of dicts)."""
-    with np.load(path, allow_pickle=False) as z:
+def load_shard(shards, shard: int) -> dict:
+    """A shard's arrays and its summaries (list of dicts)."""
+    with np.load(io.BytesIO(shards.get(shard_name(shard))), allow_pickle=False) as z:
         out = {k: z[k] for k in z.files}
     out["summaries"] = json.loads(str(out["summaries"]))
     return out

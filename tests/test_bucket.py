@@ -1,0 +1,177 @@
+"""Bucket homes (s3://bucket/prefix) against a real S3 server on loopback: the publish protocol
+under concurrent and killed writers, verify, garbage collection and the errors a user sees."""
+
+import json
+import os
+import subprocess
+import sys
+import textwrap
+import threading
+import time
+
+import boto3
+import numpy as np
+import pytest
+import zarr
+from obstore.store import S3Store
+
+from factory.bucket import BucketError, BucketStore
+from factory.store import StoreError, open_store, write_layout
+
+WRITER = textwrap.dedent("""
+    import sys, numpy as np
+    from factory.store import open_store, write_layout
+    store = open_store(sys.argv[1])
+    st = store.create_staging(sys.argv[2])
+    n = 50
+    write_layout(st.dataset, {"object_pose": np.ones((n, 3), np.float32)},
+                 {"episode_ends": np.array([n], np.int64)}, {"object_pose": np.ones((n, 3), np.float32)})
+    print(store.publish(st, {"task": "t"}))
+    st.release()
+""")
+
+
+def s3(endpoint):
+    return boto3.client("s3", endpoint_url=endpoint, region_name="us-east-1")
+
+
+def tiny_version(store, job="job", n=20):
+    st = store.create_staging(job)
+    rng = np.random.default_rng(0)
+    write_layout(
+        st.dataset,
+        {"object_pose": rng.random((n, 3)).astype(np.float32)},
+        {"episode_ends": np.array([n // 2, n], np.int64)},
+        {"object_pose": np.zeros((n, 3), np.float32)},
+    )
+    st.write_document("views.json", {"note": job})
+    v = store.publish(st, {"task": "t", "note": job})
+    st.release()
+    return v
+
+
+def keys(endpoint, prefix):
+    out = s3(endpoint).list_objects_v2(Bucket="factory-test", Prefix=prefix).get("Contents", [])
+    return sorted(o["Key"] for o in out)
+
+
+def test_publish_verify_and_read_back_with_plain_zarr(s3_server, bucket_home):
+    store = open_store(bucket_home)
+    assert isinstance(store, BucketStore) and store.versions() == []
+    assert tiny_version(store) == "v1" and tiny_version(store, "second") == "v2"
+    assert store.versions() == ["v1", "v2"] and store.latest() == "v2"
+    assert store.verify("v1") == [] and store.manifest("v2")["note"] == "second"
+    assert store.document("v1", "views.json") == {"note": "job"}
+    # A reader with only boto3 and zarr: ref -> prefix -> the Zarr group.
+    prefix = bucket_home.removeprefix("s3://factory-test/")
+    ref = json.loads(s3(s3_server).get_object(Bucket="factory-test", Key=f"{prefix}/refs/v1.json")["Body"].read())
+    g = zarr.open_group(zarr.storage.ObjectStore(S3Store("factory-test", prefix=f"{prefix}/{ref['prefix']}")), mode="r")
+    np.testing.assert_array_equal(g["data/object_pose"][:], np.random.default_rng(0).random((20, 3)).astype(np.float32))
+    assert g.attrs["version"] == "v1"
+    # No staging is left behind, and nothing the refs do not name.
+    assert keys(s3_server, f"{prefix}/staging/") == []
+    assert store.gc(grace_s=0) == []
+
+
+def test_concurrent_publishers_get_distinct_versions(s3_server, bucket_home):
+    store = open_store(bucket_home)
+    out: list[str] = []
+    threads = [
+        threading.Thread(target=lambda i=i: out.append(tiny_version(open_store(bucket_home), f"j{i}")))
+        for i in range(4)
+    ]
+    for t in threads:
+        t.start()
+    for t in threads:
+        t.join()
+    assert sorted(out, key=lambda v: int(v[1:])) == ["v1", "v2", "v3", "v4"]
+    assert store.versions() == ["v1", "v2", "v3", "v4"]
+    assert all(store.verify(v) == [] for v in out)
+    assert sorted(store.manifest(v)["note"] for v in out) == ["j0", "j1", "j2", "j3"]
+    assert store.latest() == "v4"
+
+
+@pytest.mark.parametrize("point", ["publish:before_manifest", "publish:after_manifest", "publish:after_ref"])
+def test_killed_publisher_leaves_no_version_or_a_complete_one(s3_server, bucket_home, point):
+    store = open_store(bucket_home)
+    tiny_version(store, "first")
+    env = {**os.environ, "FACTORY_FAILPOINT": point, "FACTORY_LEASE_SECONDS": "1"}
+    r = subprocess.run([sys.executable, "-c", WRITER, bucket_home, "killed"], env=env, capture_output=True, text=True)
+    assert r.returncode == -9, r.stderr
+    time.sleep(1.2)  # the dead writer's lease lapses
+    if point == "publish:after_ref":
+        assert store.versions() == ["v1", "v2"] and store.verify("v2") == []
+    else:
+        assert store.versions() == ["v1"]
+    assert store.verify("v1") == []
+    # The dead writer's objects: kept during the grace period, then collected (never v1's).
+    assert store.gc() == []
+    removed = store.gc(grace_s=0)
+    assert "staging/killed" in removed
+    assert any(p.startswith("objects/killed-") for p in removed) == (point != "publish:after_ref")
+    n = len(store.versions())
+    assert store.verify("v1") == [] and tiny_version(store, "next") == f"v{n + 1}"
+
+
+def test_a_repeated_ref_create_is_read_back_not_taken_for_a_conflict(s3_server, bucket_home):
+    # A client that retries a create whose reply was lost gets 412 for its own ref: reading the
+    # ref back shows it is ours, so the version is v1, not v2 (and no v2 is made).
+    env = {**os.environ, "FACTORY_FAILPOINT": "publish:repeat_ref"}
+    r = subprocess.run([sys.executable, "-c", WRITER, bucket_home, "j"], env=env, capture_output=True, text=True)
+    assert r.returncode == 0, r.stderr
+    assert r.stdout.strip() == "v1" and open_store(bucket_home).versions() == ["v1"]
+
+
+def test_verify_catches_a_flipped_byte_and_a_stray_object(s3_server, bucket_home):
+    store = open_store(bucket_home)
+    v = tiny_version(store)
+    prefix = f"{bucket_home.removeprefix('s3://factory-test/')}/{store.ref(v)['prefix']}"
+    chunk = f"{prefix}/data/object_pose/c/0/0"
+    client = s3(s3_server)
+    body = bytearray(client.get_object(Bucket="factory-test", Key=chunk)["Body"].read())
+    body[len(body) // 2] ^= 0x01
+    client.put_object(Bucket="factory-test", Key=chunk, Body=bytes(body))
+    client.put_object(Bucket="factory-test", Key=f"{prefix}/stray", Body=b"x")
+    assert open_store(bucket_home).verify(v) == [
+        "data/object_pose/c/0/0: sha256 mismatch",
+        "stray: not in the manifest",
+    ]
+    # A rewritten manifest no longer matches the sha256 in its ref.
+    man = f"{prefix}/manifest.json"
+    doc = json.loads(client.get_object(Bucket="factory-test", Key=man)["Body"].read())
+    client.put_object(Bucket="factory-test", Key=man, Body=json.dumps({**doc, "files": {}}).encode())
+    with pytest.raises(StoreError, match="does not match the sha256 its ref names"):
+        open_store(bucket_home).manifest(v)
+
+
+def test_unreachable_endpoint_and_bad_names_give_one_line(s3_server, bucket_home, monkeypatch):
+    monkeypatch.setenv("AWS_ENDPOINT_URL", "http://127.0.0.1:9")
+    with pytest.raises(BucketError) as e:
+        open_store(bucket_home).versions()
+    msg = str(e.value)
+    assert "\n" not in msg and "cannot reach s3://factory-test/" in msg and "127.0.0.1:9" in msg
+    monkeypatch.setenv("AWS_ENDPOINT_URL", s3_server)
+    with pytest.raises(BucketError, match="does not exist"):
+        open_store("s3://no-such-bucket/x").versions()
+    with pytest.raises(BucketError, match="valid S3 bucket name"):
+        open_store("s3://A_B/x")
+
+
+def test_cli_on_a_bucket_home(s3_server, bucket_home):
+    store = open_store(bucket_home)
+    v = tiny_version(store)
+
+    def cli(*args):
+        return subprocess.run([sys.executable, "-m", "api.cli", *args], capture_output=True, text=True)
+
+    r = cli("datasets", "verify", v, "--home", bucket_home)
+    assert r.returncode == 0 and "OK" in r.stdout, r.stdout + r.stderr
+    r = cli("datasets", "gc", "--home", bucket_home, "--grace-hours", "0")
+    assert r.returncode == 0, r.stderr
+    r = subprocess.run(
+        [sys.executable, "-m", "api.cli", "datasets", "list", "--home", bucket_home],
+        capture_output=True,
+        text=True,
+        env={**os.environ, "AWS_ENDPOINT_URL": "http://127.0.0.1:9"},
+    )
+    assert r.returncode == 2 and r.stderr.count("\n") == 1 and "cannot reach" in r.stderr, r.stderr
