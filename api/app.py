@@ -43,7 +43,7 @@ def create_app(home=None, host: str = "127.0.0.1", token: str | None = None, max
 
     @asynccontextmanager
     async def lifespan(app: FastAPI):
-        from workers.ray_runtime import ensure_ray
+        from cluster.ray_runtime import ensure_ray
 
         store.local.mkdir(parents=True, exist_ok=True)
         db = JobDB(store.local / "jobs.sqlite3")  # this machine's, also for a bucket home

@@ -234,8 +234,8 @@ def _cmd_serve(args) -> int:
     import uvicorn
 
     from api.app import create_app
+    from cluster.ray_runtime import shutdown_ray
     from factory.store import StoreError
-    from workers.ray_runtime import shutdown_ray
 
     try:
         app = create_app(args.home, host=args.host, max_running=args.max_jobs)

@@ -4,14 +4,13 @@ from __future__ import annotations
 
 import json
 import sys
-from pathlib import Path
 
 from factory.cliargs import Parser, add_eval_args, check_eval_args
 
 
 def server_main(argv=None) -> int:
     p = Parser(prog="policy-server", description="serve a trained checkpoint over REST and a msgpack WebSocket")
-    p.add_argument("--checkpoint", required=True)
+    p.add_argument("--checkpoint", required=True, help="a checkpoint file, or its s3:// URL")
     p.add_argument("--host", default="127.0.0.1")
     p.add_argument("--port", type=int, default=8100)
     p.add_argument("--threads", type=int, default=None, help="torch CPU threads for inference")
@@ -24,8 +23,9 @@ def server_main(argv=None) -> int:
         p.error("--port must be in 1..65535")
     if args.threads is not None and args.threads < 1:
         p.error("--threads must be at least 1")
-    if not Path(args.checkpoint).is_file():
-        p.error(f"--checkpoint: no such file {args.checkpoint}")
+    from trainer.runs import checkpoint_or_exit
+
+    checkpoint = checkpoint_or_exit(p, args.checkpoint)  # an s3:// URL is fetched into the cache
     device = device_or_exit(p, args.device)
 
     import torch
@@ -36,7 +36,7 @@ def server_main(argv=None) -> int:
     if args.threads:
         torch.set_num_threads(args.threads)
     try:
-        app = create_app(args.checkpoint, args.host, device=device)
+        app = create_app(checkpoint, args.host, device=device)
     except (RuntimeError, ValueError, KeyError) as e:
         p.error(str(e))
     print(f"policy-server: {args.checkpoint} on http://{args.host}:{args.port} (WebSocket /ws)", flush=True)

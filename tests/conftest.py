@@ -44,7 +44,7 @@ def ray_info(tmp_path_factory):
     """One embedded Ray for the session, started here in the main thread: Ray's helper processes
     die with the thread that started them, and a TestClient runs the app's lifespan in a
     short-lived thread."""
-    from workers.ray_runtime import ensure_ray
+    from cluster.ray_runtime import ensure_ray
 
     return ensure_ray(tmp_path_factory.mktemp("ray"), num_cpus=2)
 
@@ -53,7 +53,7 @@ def ray_info(tmp_path_factory):
 def _shutdown_ray_at_exit():
     """Tests that start an embedded Ray share one per session; stop it (and its agents) at the end."""
     yield
-    from workers.ray_runtime import shutdown_ray
+    from cluster.ray_runtime import shutdown_ray
 
     shutdown_ray()
 

@@ -175,3 +175,89 @@ def test_cli_on_a_bucket_home(s3_server, bucket_home):
         env={**os.environ, "AWS_ENDPOINT_URL": "http://127.0.0.1:9"},
     )
     assert r.returncode == 2 and r.stderr.count("\n") == 1 and "cannot reach" in r.stderr, r.stderr
+
+
+@pytest.fixture(scope="module")
+def bucket_dataset(ray_info, s3_server):
+    """A 2-demo dataset generated on the session's Ray straight into a bucket home."""
+    from schemas.job import JobSpec
+    from workers.job import run_job
+
+    home = "s3://factory-test/generated"
+    res = run_job(JobSpec(num_demos=2, seed=3, shard_size=1, workers=2), home)
+    return home, res.version
+
+
+def test_train_from_a_bucket_with_checkpoints_in_the_bucket(bucket_dataset, s3_server, tmp_path, monkeypatch):
+    import torch
+
+    from trainer.runs import local_checkpoint
+
+    home, version = bucket_dataset
+    monkeypatch.setenv("FACTORY_STATE_DIR", str(tmp_path / "state"))
+    assert open_store(home).verify(version) == []
+    r = subprocess.run(
+        [
+            sys.executable,
+            "-m",
+            "trainer.cli",
+            "--dataset",
+            version,
+            "--home",
+            home,
+            "--preset",
+            "tiny",
+            "--epochs",
+            "1",
+        ],
+        capture_output=True,
+        text=True,
+    )
+    assert r.returncode == 0, r.stderr[-2000:]
+    best = r.stdout.strip().splitlines()[-1]
+    assert best == f"{home}/runs/{version}-tiny-seed0/best.pt"
+    run_keys = keys(s3_server, f"generated/runs/{version}-tiny-seed0/")
+    assert {k.rsplit("/", 1)[1] for k in run_keys} >= {"best.pt", "latest.pt", "train_log.jsonl"}
+    # The checkpoint comes back from its URL (what `policy-server --checkpoint s3://...` does).
+    ck = torch.load(local_checkpoint(best), weights_only=True)
+    assert ck["meta"]["manifest_sha256"] == open_store(home).manifest_sha256(version)
+    # A second run into the same bucket prefix is refused without --resume.
+    r = subprocess.run(
+        [sys.executable, "-m", "trainer.cli", "--dataset", version, "--home", home, "--preset", "tiny"],
+        capture_output=True,
+        text=True,
+    )
+    assert r.returncode == 2 and "already holds a run" in r.stderr
+
+
+def test_trainer_refuses_a_flipped_byte_in_the_bucket(bucket_dataset, s3_server, tmp_path):
+    home, version = bucket_dataset
+    src = open_store(home)
+    # A copy of the version under another home, one byte of one chunk flipped.
+    client = s3(s3_server)
+    prefix = src.ref(version)["prefix"]
+    for k in keys(s3_server, f"generated/{prefix}/") + [f"generated/refs/{version}.json"]:
+        body = client.get_object(Bucket="factory-test", Key=k)["Body"].read()
+        if k.endswith("data/action/c/0/0"):
+            body = body[:-1] + bytes([body[-1] ^ 0xFF])
+        client.put_object(Bucket="factory-test", Key="flipped/" + k.removeprefix("generated/"), Body=body)
+    bad = "s3://factory-test/flipped"
+    assert open_store(bad).verify(version) == ["data/action/c/0/0: sha256 mismatch"]
+    r = subprocess.run(
+        [
+            sys.executable,
+            "-m",
+            "trainer.cli",
+            "--dataset",
+            version,
+            "--home",
+            bad,
+            "--preset",
+            "tiny",
+            "--out",
+            str(tmp_path),
+        ],
+        capture_output=True,
+        text=True,
+    )
+    assert r.returncode == 2 and "failed verification" in r.stderr and "sha256 mismatch" in r.stderr

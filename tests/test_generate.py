@@ -247,3 +247,19 @@ def test_resume_reuses_finished_shards_even_with_gaps(one_worker, tmp_path):
     assert seen[0] == (1, inode)  # reported before any work: the reused shard's attempt
     assert all(ino == inode for _, ino in seen)  # shard 1's file was never rewritten
     assert not shards.exists()  # staging removed after publishing
+
+
+def test_bucket_home_job_matches_a_local_run_byte_for_byte(one_worker, bucket_home, monkeypatch):
+    # Shards go straight to the bucket's staging from the Ray workers; a worker killed in shard
+    # 1 is retried; the published objects hash the same as the one-worker local run's files.
+    from factory.store import open_store
+
+    store1, _ = one_worker
+    monkeypatch.setenv("FACTORY_FAILPOINT", "kill_shard:1")
+    res = run_job(JobSpec(**SPEC, workers=2), bucket_home)
+    bucket = open_store(bucket_home)
+    assert bucket.versions() == [res.version] and bucket.verify(res.version) == []
+    assert bucket.manifest(res.version)["files"] == store1.manifest("v1")["files"]
+    assert bucket.clean_staging() == []  # the job removed its staging, marker objects included
+    g = bucket.open(res.version)
+    np.testing.assert_array_equal(g["data/action"][:], store1.open("v1")["data/action"][:])

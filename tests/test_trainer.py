@@ -348,3 +348,26 @@ def test_ddpm_schedule_and_posterior_step_match_their_closed_forms():
         mean = ap.sqrt() * beta / (1 - at) * x0_hat + (1 - beta).sqrt() * (1 - ap) / (1 - at) * x
         x = mean + (beta * (1 - ap) / (1 - at)).sqrt() * torch.randn((1, 2, 1), generator=g)
     assert torch.allclose(out, (x / a_[0].sqrt()).clamp(-1, 1), atol=1e-6)
+
+
+def test_two_ray_train_workers_train_checkpoint_and_resume(tiny_dataset, tmp_path):
+    # trainer --workers 2 on CPU: Ray Train's TorchTrainer with DDP over gloo, in its own
+    # embedded Ray. Rank 0 writes the checkpoints, holding both ranks' generator states.
+    store, version = tiny_dataset
+    out = tmp_path / "ddp"
+    common = ("--dataset", version, "--home", str(store.home), "--preset", "tiny", "--out", str(out), "--workers", "2")
+    r = trainer_cli(*common, "--epochs", "1")
+    assert r.returncode == 0, r.stderr[-3000:]
+    assert r.stdout.strip().splitlines()[-1] == str(out / "best.pt")
+    ck = torch.load(out / "latest.pt", weights_only=True)
+    steps = ck["step"]
+    assert ck["meta"]["workers"] == 2 and len(ck["rank_rng"]) == 2 and ck["epoch"] == 1 and steps == 256 // 32
+    assert ck["rank_rng"][0]["rng"] != ck["rank_rng"][1]["rng"]  # each rank draws its own windows
+    r = trainer_cli(*common, "--epochs", "2", "--resume")
+    assert r.returncode == 0, r.stderr[-3000:]
+    ck = torch.load(out / "latest.pt", weights_only=True)
+    assert ck["epoch"] == 2 and ck["step"] == 2 * steps
+    assert [json.loads(x)["epoch"] for x in (out / "train_log.jsonl").read_text().splitlines()] == [1, 2]
+    # A two-worker checkpoint resumed on one worker would replay rank 0's stream only: refused.
+    r = trainer_cli(*common[:-2], "--epochs", "3", "--resume")
+    assert r.returncode == 2 and "--workers 2" in r.stderr

@@ -5,7 +5,6 @@ from __future__ import annotations
 import json
 import os
 import sys
-from pathlib import Path
 
 from factory.cliargs import Parser, add_eval_args, check_eval_args
 from trainer.device import add_device_arg, device_or_exit
@@ -18,10 +17,25 @@ def _train(argv) -> int:
     p.add_argument("--dataset", required=True, help="dataset version, e.g. v3")
     p.add_argument("--preset", default="paper", help="paper, cpu or tiny")
     p.add_argument("--epochs", type=int, default=None)
-    p.add_argument("--out", default=None, help="run folder (default <home>/runs/<version>-<preset>-seed<S>)")
+    p.add_argument(
+        "--out",
+        default=None,
+        help="run folder or s3:// prefix (default <home>/runs/<version>-<preset>-seed<S>; "
+        "a bucket home's runs are kept in the bucket and cached locally)",
+    )
     p.add_argument("--seed", type=int, default=0)
     p.add_argument("--resume", action="store_true", help="continue from the run folder's latest.pt")
-    p.add_argument("--home", default=None, help="dataset home (default $FACTORY_HOME, else ./factory-data)")
+    p.add_argument(
+        "--home",
+        default=None,
+        help="dataset home: a folder or s3://bucket/prefix (default $FACTORY_HOME, else ./factory-data)",
+    )
+    p.add_argument(
+        "--workers",
+        type=int,
+        default=1,
+        help="training workers under Ray Train (DDP: gloo on CPU, NCCL on GPU); 1 trains in this process",
+    )
     p.add_argument("--threads", type=int, default=None, help="torch CPU threads")
     add_device_arg(p)
     p.add_argument(
@@ -38,20 +52,27 @@ def _train(argv) -> int:
     args = p.parse_args(argv)
     if args.epochs is not None and args.epochs < 1:
         p.error("--epochs must be at least 1")
+    if args.workers < 1:
+        p.error("--workers must be at least 1")
+    if args.workers > 1 and args.compile:
+        p.error("--compile is for one worker (--workers 1)")
     try:
         snapshots = tuple(sorted({int(x) for x in args.snapshots.split(",") if x.strip()}))
     except ValueError:
         p.error(f"--snapshots must be comma-separated step counts, got {args.snapshots!r}")
     if any(s < 1 for s in snapshots):
         p.error("--snapshots: step counts must be at least 1")
-    device = device_or_exit(p, args.device)
+    # With --workers N the workers run where Ray places them: this process needs no GPU itself.
+    device = device_or_exit(p, args.device) if args.workers == 1 else None
 
     import torch
     from tqdm import tqdm
 
     from factory.provenance import code_version
-    from factory.store import Store, StoreError
+    from factory.store import StoreError, open_store
     from trainer.config import preset
+    from trainer.errors import TrainerError
+    from trainer.runs import run_folder
     from trainer.train import Trainer
 
     try:
@@ -60,28 +81,38 @@ def _train(argv) -> int:
         p.error(str(e))
     if args.threads:
         torch.set_num_threads(args.threads)
-    store = Store(args.home)
-    out = Path(args.out) if args.out else store.home / "runs" / f"{args.dataset}-{cfg.preset}-seed{cfg.seed}"
+    if cfg.batch_size % args.workers:
+        p.error(f"--workers {args.workers} does not divide the preset's batch size {cfg.batch_size}")
     try:
-        tr = Trainer(store, args.dataset, cfg, out, {"code_version": code_version()}, device, snapshots, args.compile)
-    except (StoreError, ValueError) as e:
-        print(f"trainer: error: {e}", file=sys.stderr)
-        return 2
-    latest = out / "latest.pt"
-    if args.resume:
-        if not latest.exists():
-            print(f"trainer: error: --resume: no {latest}", file=sys.stderr)
+        store = open_store(args.home)
+        folder = run_folder(store, f"{args.dataset}-{cfg.preset}-seed{cfg.seed}", args.out)
+        if args.resume and not folder.has("latest.pt"):
+            print(f"trainer: error: --resume: no latest.pt in {folder.where}", file=sys.stderr)
             return 2
-        tr.load(latest)
-    elif latest.exists():
-        print(f"trainer: error: {out} already holds a run; pass --resume or another --out", file=sys.stderr)
+        if not args.resume and folder.has("latest.pt"):
+            print(
+                f"trainer: error: {folder.where} already holds a run; pass --resume or another --out", file=sys.stderr
+            )
+            return 2
+        meta = {"code_version": code_version()}
+        if args.workers > 1:
+            return _train_distributed(args, store, folder, cfg, meta, snapshots)
+        out = folder.local
+        assert device is not None
+        tr = Trainer(store, args.dataset, cfg, out, meta, device, snapshots, args.compile)
+        if args.resume:
+            latest = folder.fetch("latest.pt")
+            assert latest is not None
+            tr.load(latest)
+    except (StoreError, TrainerError, ValueError) as e:
+        print(f"trainer: error: {e}", file=sys.stderr)
         return 2
     n_params = sum(p.numel() for p in tr.model.parameters())
     print(
         f"{args.dataset} ({tr.manifest.planner}, {tr.manifest.num_demos} demos, {tr.train.num_windows} train windows); "
         f"preset {cfg.preset}, {n_params / 1e6:.2f} M parameters, {cfg.epochs} epochs x {tr.steps_per_epoch} steps "
         f"on {device.type}; "
-        f"run folder {out}",
+        f"run folder {folder.where}",
         file=sys.stderr,
     )
     bar = tqdm(total=tr.total_steps, initial=tr.step, unit="step", file=sys.stderr, dynamic_ncols=True)
@@ -101,15 +132,40 @@ def _train(argv) -> int:
 
     out.mkdir(parents=True, exist_ok=True)
     with open(out / "train_log.jsonl", "a") as log:
-        best = tr.run(progress, log)
+        best = tr.run(progress, log, on_epoch=lambda record: folder.sync())
     bar.close()
-    print(best)
+    print(f"{folder.remote}/{best.name}" if folder.remote else best)
+    return 0
+
+
+def _train_distributed(args, store, folder, cfg, meta, snapshots) -> int:
+    """`--workers N`: the loop under Ray Train (trainer/distributed.py)."""
+    from trainer.distributed import DistributedRun, fit
+
+    run = DistributedRun(
+        home=str(store.home),
+        version=args.dataset,
+        cfg=cfg.to_dict(),
+        local=str(folder.local),
+        remote=folder.remote,
+        meta=meta,
+        threads=args.threads or 1,
+        resume=args.resume,
+        snapshots=snapshots,
+    )
+    print(
+        f"{args.dataset}: preset {cfg.preset}, {cfg.epochs} epochs on {args.workers} workers "
+        f"(--device {args.device}, batch {cfg.batch_size // args.workers} each); run folder {folder.where}",
+        file=sys.stderr,
+    )
+    fit(run, args.workers, args.device, store.local)
+    print(f"{folder.remote}/best.pt" if folder.remote else folder.local / "best.pt")
     return 0
 
 
 def _eval(argv) -> int:
     p = Parser(prog="trainer eval", description="closed-loop evaluation of a checkpoint in MuJoCo")
-    p.add_argument("--checkpoint", required=True)
+    p.add_argument("--checkpoint", required=True, help="a checkpoint file, or its s3:// URL")
     add_eval_args(p)
     p.add_argument("--video", default=None, help="MP4 of the first episode")
     p.add_argument("--threads", type=int, default=None, help="torch CPU threads (1 on a loaded machine)")
@@ -118,8 +174,9 @@ def _eval(argv) -> int:
     check_eval_args(p, args)
     if args.threads is not None and args.threads < 1:
         p.error("--threads must be at least 1")
-    if not Path(args.checkpoint).is_file():
-        p.error(f"--checkpoint: no such file {args.checkpoint}")
+    from trainer.runs import checkpoint_or_exit
+
+    checkpoint = checkpoint_or_exit(p, args.checkpoint)  # an s3:// URL is fetched into the cache
     device = device_or_exit(p, args.device)
 
     import torch
@@ -131,7 +188,7 @@ def _eval(argv) -> int:
     if args.threads:
         torch.set_num_threads(args.threads)
     try:
-        policy = load_policy(args.checkpoint, device)
+        policy = load_policy(checkpoint, device)
     except ValueError as e:
         p.error(str(e))
     rc = check_eval_args(p, args, policy.cfg.action_horizon, policy.cfg.execute)

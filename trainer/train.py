@@ -109,8 +109,17 @@ class Trainer:
         device: torch.device | str = "cpu",
         snapshot_steps: tuple[int, ...] = (),
         compile: bool = False,
+        rank: int = 0,
+        world: int = 1,
     ):
+        if cfg.batch_size % world:
+            raise ValueError(f"batch size {cfg.batch_size} does not split evenly over {world} workers")
         self.cfg, self.out, self.device = cfg, Path(out), torch.device(device)
+        # Under DDP (trainer/distributed.py) each of `world` workers draws batch_size / world
+        # windows a step from its own generators; gradients are averaged, so a step sees the
+        # configured batch. Only rank 0 evaluates and writes checkpoints.
+        self.rank, self.world = rank, world
+        self.batch = cfg.batch_size // world
         self.snapshot_steps = frozenset(snapshot_steps)
         episodes, self.manifest, self.manifest_sha = load_version(store, version)
         # Offsets are not in the manifest: their range is computed once from the whole dataset.
@@ -140,8 +149,13 @@ class Trainer:
         self.windows = cfg.windows_per_epoch or self.train.num_windows
         self.steps_per_epoch = max(1, self.windows // cfg.batch_size)
         self.total_steps = self.steps_per_epoch * cfg.epochs
-        self.rng = np.random.default_rng(cfg.seed)
-        self.gen = torch.Generator().manual_seed(cfg.seed)
+        if world == 1:
+            self.rng = np.random.default_rng(cfg.seed)
+            self.gen = torch.Generator().manual_seed(cfg.seed)
+        else:  # one independent stream per rank, a pure function of (seed, rank)
+            ss = np.random.SeedSequence([cfg.seed, rank])
+            self.rng = np.random.default_rng(ss)
+            self.gen = torch.Generator().manual_seed(int(ss.generate_state(1, np.uint64)[0] >> np.uint64(1)))
         self.step, self.epoch, self.best = 0, 0, math.inf
         self.meta = {
             **meta,
@@ -154,13 +168,16 @@ class Trainer:
             "seed": cfg.seed,
             "device": self.device.type,
             "compiled": compile,
+            "workers": world,
             "train_windows": self.train.num_windows,
             "train_demos": int(len(np.unique(train_ep.demo))),
         }
 
     # --- checkpoints -------------------------------------------------------------------------
-    def state(self) -> dict:
+    def state(self, rank_rng: list | None = None) -> dict:
+        extra = {"rank_rng": rank_rng} if rank_rng is not None else {}
         return {
+            **extra,
             "format": CHECKPOINT_FORMAT,
             "config": self.cfg.to_dict(),
             "normalizer": self.norm.to_dict(),
@@ -177,12 +194,24 @@ class Trainer:
             "torch_rng": torch.get_rng_state(),
         }
 
-    def save(self, name: str) -> Path:
+    def save(self, name: str, rank_rng: list | None = None) -> Path:
         self.out.mkdir(parents=True, exist_ok=True)
         path = self.out / name
         with atomic_open(path) as f:  # a reader never sees half a checkpoint
-            torch.save(self.state(), f)
+            torch.save(self.state(rank_rng), f)
         return path
+
+    def _rank_rng(self) -> list | None:
+        """Every rank's generator states, gathered to all (None with one worker): a resumed
+        multi-worker run continues each rank's own stream."""
+        if self.world == 1:
+            return None
+        import torch.distributed as dist
+
+        mine = {"rng": self.rng.bit_generator.state, "gen": self.gen.get_state()}
+        out: list = [None] * self.world
+        dist.all_gather_object(out, mine)
+        return out
 
     def load(self, path: Path) -> None:
         ck = torch.load(path, map_location="cpu", weights_only=True)
@@ -192,9 +221,16 @@ class Trainer:
         self.ema.model.load_state_dict(ck["ema"])
         self.ema.step = ck["ema_step"]
         self.opt.load_state_dict(ck["optimizer"])
+        ranks = ck.get("rank_rng")
+        trained_on = len(ranks) if ranks else 1
+        if trained_on != self.world:
+            raise CheckpointRefused(
+                f"{path} was trained with {trained_on} workers; resume it with --workers {trained_on}"
+            )
         self.step, self.epoch, self.best = ck["step"], ck["epoch"], ck["best"]
-        self.rng.bit_generator.state = ck["rng"]
-        self.gen.set_state(ck["gen"])
+        own = ranks[self.rank] if ranks else ck
+        self.rng.bit_generator.state = own["rng"]
+        self.gen.set_state(own["gen"])
         torch.set_rng_state(ck["torch_rng"])
 
     # --- training ----------------------------------------------------------------------------
@@ -205,7 +241,7 @@ class Trainer:
         loss = diffusion_loss(
             self.train_model,
             self.ddpm,
-            make_batch(self.train, self.norm, self.rng, self.cfg.batch_size, device=self.device),
+            make_batch(self.train, self.norm, self.rng, self.batch, device=self.device),
             self.gen,
         )
         self.opt.zero_grad(set_to_none=True)
@@ -213,7 +249,7 @@ class Trainer:
         self.opt.step()
         self.ema.update(self.model)
         self.step += 1
-        if self.step in self.snapshot_steps:  # for the learning curve (bench/learning_curve.py)
+        if self.step in self.snapshot_steps and self.rank == 0:  # for the learning curve (bench/learning_curve.py)
             self.save(f"step-{self.step:07d}.pt")
         return loss.item()
 
@@ -245,8 +281,11 @@ class Trainer:
             )
         )
 
-    def run(self, progress=None, log=None) -> Path:
-        """Train to the configured epoch count; returns the best checkpoint's path."""
+    def run(self, progress=None, log=None, on_epoch=None) -> Path:
+        """Train to the configured epoch count; returns the best checkpoint's path.
+
+        `on_epoch(record)` runs on every rank after each epoch (rank 0's record, {} elsewhere):
+        Ray Train's report, which is also the barrier that keeps ranks in step."""
         while self.epoch < self.cfg.epochs:
             t0, losses = time.perf_counter(), []
             for _ in range(self.steps_per_epoch):
@@ -254,6 +293,11 @@ class Trainer:
                 if progress:
                     progress(self, losses[-1])
             self.epoch += 1
+            rank_rng = self._rank_rng()
+            if self.rank != 0:
+                if on_epoch:
+                    on_epoch({})
+                continue
             val = self.validation_loss()
             act_err = self.action_error()
             rate = self.steps_per_epoch * self.cfg.batch_size / (time.perf_counter() - t0)
@@ -268,9 +312,11 @@ class Trainer:
             }
             if act_err < self.best:  # the best checkpoint is the one whose sampled actions are closest
                 self.best = act_err
-                self.save("best.pt")
-            self.save("latest.pt")
+                self.save("best.pt", rank_rng)
+            self.save("latest.pt", rank_rng)
             if log:
                 log.write(json.dumps(record) + "\n")
                 log.flush()
+            if on_epoch:
+                on_epoch(record)
         return self.out / "best.pt"

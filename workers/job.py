@@ -21,6 +21,7 @@ from datetime import UTC, datetime
 
 import numpy as np
 
+from cluster.ray_runtime import ensure_ray
 from factory.bucket import is_bucket
 from factory.entropy import Grid, entropy_report
 from factory.provenance import code_version, package_versions
@@ -39,7 +40,6 @@ from schemas.manifest import (
     settings_of,
 )
 from workers.errors import WorkerError
-from workers.ray_runtime import ensure_ray
 from workers.shard import load_shard, run_shard, shard_indices
 
 # What a shard task needs to reach the job's bucket, taken from the driver where set: on a cluster
