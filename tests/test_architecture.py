@@ -261,7 +261,7 @@ def test_the_tree_is_clean(cmd):
 def test_the_layer_contract_catches_a_core_module_that_imports_the_service(tmp_path):
     """import-linter really checks: a copy of the tree with one bad import breaks the contract."""
     tree = tmp_path / "tree"
-    for pkg in ("factory", "schemas", "workers", "trainer", "api", "deploy"):
+    for pkg in ("factory", "schemas", "cluster", "workers", "trainer", "api", "deploy"):
         shutil.copytree(ROOT / pkg, tree / pkg, ignore=shutil.ignore_patterns("__pycache__"))
     shutil.copy(ROOT / "pyproject.toml", tree / "pyproject.toml")
     bad = tree / "factory" / "store.py"
