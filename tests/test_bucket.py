@@ -5,7 +5,6 @@ import json
 import os
 import subprocess
 import sys
-import textwrap
 import threading
 import time
 
@@ -14,40 +13,15 @@ import numpy as np
 import pytest
 import zarr
 from obstore.store import S3Store
+from test_store import WRITER, tiny_version  # the same publisher and version, on a bucket home
+from test_trainer import trainer_cli
 
 from factory.bucket import BucketError, BucketStore
-from factory.store import StoreError, open_store, write_layout
-
-WRITER = textwrap.dedent("""
-    import sys, numpy as np
-    from factory.store import open_store, write_layout
-    store = open_store(sys.argv[1])
-    st = store.create_staging(sys.argv[2])
-    n = 50
-    write_layout(st.dataset, {"object_pose": np.ones((n, 3), np.float32)},
-                 {"episode_ends": np.array([n], np.int64)}, {"object_pose": np.ones((n, 3), np.float32)})
-    print(store.publish(st, {"task": "t"}))
-    st.release()
-""")
+from factory.store import StoreError, open_store
 
 
 def s3(endpoint):
     return boto3.client("s3", endpoint_url=endpoint, region_name="us-east-1")
-
-
-def tiny_version(store, job="job", n=20):
-    st = store.create_staging(job)
-    rng = np.random.default_rng(0)
-    write_layout(
-        st.dataset,
-        {"object_pose": rng.random((n, 3)).astype(np.float32)},
-        {"episode_ends": np.array([n // 2, n], np.int64)},
-        {"object_pose": np.zeros((n, 3), np.float32)},
-    )
-    st.write_document("views.json", {"note": job})
-    v = store.publish(st, {"task": "t", "note": job})
-    st.release()
-    return v
 
 
 def keys(endpoint, prefix):
@@ -196,22 +170,15 @@ def test_train_from_a_bucket_with_checkpoints_in_the_bucket(bucket_dataset, s3_s
     home, version = bucket_dataset
     monkeypatch.setenv("FACTORY_STATE_DIR", str(tmp_path / "state"))
     assert open_store(home).verify(version) == []
-    r = subprocess.run(
-        [
-            sys.executable,
-            "-m",
-            "trainer.cli",
-            "--dataset",
-            version,
-            "--home",
-            home,
-            "--preset",
-            "tiny",
-            "--epochs",
-            "1",
-        ],
-        capture_output=True,
-        text=True,
+    r = trainer_cli(
+        "--dataset",
+        version,
+        "--home",
+        home,
+        "--preset",
+        "tiny",
+        "--epochs",
+        "1",
     )
     assert r.returncode == 0, r.stderr[-2000:]
     best = r.stdout.strip().splitlines()[-1]
@@ -222,11 +189,7 @@ def test_train_from_a_bucket_with_checkpoints_in_the_bucket(bucket_dataset, s3_s
     ck = torch.load(local_checkpoint(best), weights_only=True)
     assert ck["meta"]["manifest_sha256"] == open_store(home).manifest_sha256(version)
     # A second run into the same bucket prefix is refused without --resume.
-    r = subprocess.run(
-        [sys.executable, "-m", "trainer.cli", "--dataset", version, "--home", home, "--preset", "tiny"],
-        capture_output=True,
-        text=True,
-    )
+    r = trainer_cli("--dataset", version, "--home", home, "--preset", "tiny")
     assert r.returncode == 2 and "already holds a run" in r.stderr
 
 
@@ -243,21 +206,37 @@ def test_trainer_refuses_a_flipped_byte_in_the_bucket(bucket_dataset, s3_server,
         client.put_object(Bucket="factory-test", Key="flipped/" + k.removeprefix("generated/"), Body=body)
     bad = "s3://factory-test/flipped"
     assert open_store(bad).verify(version) == ["data/action/c/0/0: sha256 mismatch"]
-    r = subprocess.run(
-        [
-            sys.executable,
-            "-m",
-            "trainer.cli",
-            "--dataset",
-            version,
-            "--home",
-            bad,
-            "--preset",
-            "tiny",
-            "--out",
-            str(tmp_path),
-        ],
-        capture_output=True,
-        text=True,
+    r = trainer_cli(
+        "--dataset",
+        version,
+        "--home",
+        bad,
+        "--preset",
+        "tiny",
+        "--out",
+        str(tmp_path),
     )
     assert r.returncode == 2 and "failed verification" in r.stderr and "sha256 mismatch" in r.stderr
+
+
+def test_the_service_and_dashboard_read_a_bucket_home(bucket_dataset, tmp_path, monkeypatch):
+    from fastapi.testclient import TestClient
+
+    from api.app import create_app
+
+    home, version = bucket_dataset
+    monkeypatch.setenv("FACTORY_STATE_DIR", str(tmp_path / "state"))
+    with TestClient(create_app(home, max_running=0)) as client:
+        assert client.get("/healthz").json()["home"] == home
+        assert [d["version"] for d in client.get("/datasets").json()["datasets"]] == [version]
+        assert client.get(f"/datasets/{version}").json()["num_demos"] == 2
+        assert client.get(f"/datasets/{version}/views").status_code == 200
+        demo = client.get(f"/datasets/{version}/demos/1").json()
+        assert len(demo["executed"]["object_pose"]) > 0
+        page = client.get(f"/ui/datasets/{version}")
+        assert page.status_code == 200 and version in page.text
+    assert (tmp_path / "state" / "jobs.sqlite3").exists()  # the job database is this machine's
+    # A service whose bucket cannot be reached refuses to start, in one line.
+    monkeypatch.setenv("AWS_ENDPOINT_URL", "http://127.0.0.1:9")
+    r = subprocess.run([sys.executable, "-m", "api.cli", "serve", "--home", home], capture_output=True, text=True)
+    assert r.returncode == 2 and r.stderr.count("\n") == 1 and "cannot reach" in r.stderr, r.stderr

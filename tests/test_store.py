@@ -14,8 +14,8 @@ from factory.store import FORMAT_VERSION, Store, StoreError, write_layout
 
 WRITER = textwrap.dedent("""
     import sys, numpy as np
-    from factory.store import Store, write_layout
-    store = Store(sys.argv[1])
+    from factory.store import open_store, write_layout
+    store = open_store(sys.argv[1])  # a folder, or s3://bucket/prefix (tests/test_bucket.py)
     st = store.create_staging(sys.argv[2])
     n = 50
     write_layout(st.dataset, {"object_pose": np.ones((n, 3), np.float32)},
@@ -39,6 +39,7 @@ def tiny_version(store, job="job", n=20):
         {"episode_ends": np.array([n // 2, n], np.int64)},
         {"object_pose": np.zeros((n, 3), np.float32)},
     )
+    st.write_document("views.json", {"note": job})
     v = store.publish(st, {"task": "t", "note": job})
     st.release()
     return v

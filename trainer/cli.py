@@ -18,6 +18,9 @@ def _train(argv) -> int:
     p.add_argument("--preset", default="paper", help="paper, cpu or tiny")
     p.add_argument("--epochs", type=int, default=None)
     p.add_argument(
+        "--windows-per-epoch", type=int, default=None, help="training windows per epoch (default: the preset's)"
+    )
+    p.add_argument(
         "--out",
         default=None,
         help="run folder or s3:// prefix (default <home>/runs/<version>-<preset>-seed<S>; "
@@ -52,6 +55,8 @@ def _train(argv) -> int:
     args = p.parse_args(argv)
     if args.epochs is not None and args.epochs < 1:
         p.error("--epochs must be at least 1")
+    if args.windows_per_epoch is not None and args.windows_per_epoch < 1:
+        p.error("--windows-per-epoch must be at least 1")
     if args.workers < 1:
         p.error("--workers must be at least 1")
     if args.workers > 1 and args.compile:
@@ -76,7 +81,7 @@ def _train(argv) -> int:
     from trainer.train import Trainer
 
     try:
-        cfg = preset(args.preset, epochs=args.epochs, seed=args.seed)
+        cfg = preset(args.preset, epochs=args.epochs, seed=args.seed, windows_per_epoch=args.windows_per_epoch)
     except ValueError as e:
         p.error(str(e))
     if args.threads:
