@@ -23,7 +23,7 @@ sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 
 import numpy as np  # noqa: E402
 
-from factory.store import VIEWS, open_store, write_layout  # noqa: E402
+from factory.store import FORMAT_VERSION, VIEWS, open_store, write_layout  # noqa: E402
 
 
 def start_s3() -> str:
@@ -48,11 +48,16 @@ def start_s3() -> str:
     return endpoint
 
 
-def read_version(store, version: str):
-    """The version's arrays by group, its views and its manifest (what the job had in memory)."""
-    g = store.open(version)
+def read_version(home: str, version: str):
+    """The version's arrays by group, its views and its manifest (what the job had in memory),
+    read straight from a local home's folder, so that older formats serve as a source too."""
+    import zarr
+
+    root = Path(home) / "datasets" / version
+    g = zarr.open_group(root, mode="r")
     groups = {name: {k: g[f"{name}/{k}"][:] for k in g[name].array_keys()} for name in ("data", "meta", "plan")}
-    return groups, store.document(version, VIEWS), store.manifest(version)
+    views = json.loads((root / VIEWS).read_text()) if (root / VIEWS).exists() else {}
+    return groups, views, json.loads((root / "manifest.json").read_text())
 
 
 def publish_once(home, groups, views, manifest) -> tuple[str, float, float]:
@@ -101,7 +106,7 @@ def main() -> None:
 
         args.source_home = str(work / "source")
         args.version = run_job(JobSpec(num_demos=4, seed=0, workers=2), args.source_home).version
-    groups, views, manifest = read_version(open_store(args.source_home), args.version)
+    groups, views, manifest = read_version(args.source_home, args.version)
     endpoint = start_s3()
     demos, size = manifest["num_demos"], manifest["size_bytes"]
     rows = {}
@@ -133,8 +138,16 @@ def main() -> None:
         **rows,
     }
     if args.train:
+        train_home, train_version = "s3://bench/home", "v1"
+        if manifest.get("format_version") != FORMAT_VERSION:  # an older source: train on a fresh 4-demo job
+            from schemas.job import JobSpec
+            from workers.job import run_job
+
+            train_home = "s3://bench/train"
+            train_version = run_job(JobSpec(num_demos=4, seed=0, workers=2), train_home).version
+        result["train_dataset"] = f"{train_home} {train_version}"
         for w in (1, 2):
-            rate = train_rate("s3://bench/home", "v1", w, args.windows)
+            rate = train_rate(train_home, train_version, w, args.windows)
             result[f"train_samples_per_s_{w}_workers"] = rate
             print(f"training, cpu preset, {w} worker(s) x 1 thread: {rate:.0f} samples/s")
     print(json.dumps(result))
