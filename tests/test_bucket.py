@@ -240,3 +240,30 @@ def test_the_service_and_dashboard_read_a_bucket_home(bucket_dataset, tmp_path, 
     monkeypatch.setenv("AWS_ENDPOINT_URL", "http://127.0.0.1:9")
     r = subprocess.run([sys.executable, "-m", "api.cli", "serve", "--home", home], capture_output=True, text=True)
     assert r.returncode == 2 and r.stderr.count("\n") == 1 and "cannot reach" in r.stderr, r.stderr
+
+
+def test_refused_credentials_give_one_line(s3_server, bucket_home):
+    import httpx
+
+    # moto's server checks signatures against its IAM users once auth is switched on (after 0
+    # more unauthenticated requests); the test's key belongs to no user.
+    httpx.post(f"{s3_server}/moto-api/reset-auth", content=b"0").raise_for_status()
+    try:
+        r = subprocess.run(
+            [sys.executable, "-m", "api.cli", "datasets", "list", "--home", bucket_home],
+            capture_output=True,
+            text=True,
+        )
+    finally:
+        httpx.post(f"{s3_server}/moto-api/reset-auth", content=b"1000000000").raise_for_status()
+    assert r.returncode == 2 and r.stderr.count("\n") == 1, r.stderr
+    assert "refused the credentials" in r.stderr and "AWS_ACCESS_KEY_ID" in r.stderr
+
+
+def test_policy_server_names_a_missing_checkpoint_object(s3_server, bucket_home):
+    r = subprocess.run(
+        [sys.executable, "-m", "deploy.cli", "--checkpoint", f"{bucket_home}/runs/none/best.pt"],
+        capture_output=True,
+        text=True,
+    )
+    assert r.returncode == 2 and "no such object" in r.stderr and "Traceback" not in r.stderr, r.stderr
