@@ -54,8 +54,10 @@ def read_version(home: str, version: str):
     import zarr
 
     root = Path(home) / "datasets" / version
-    g = zarr.open_group(root, mode="r")
-    groups = {name: {k: g[f"{name}/{k}"][:] for k in g[name].array_keys()} for name in ("data", "meta", "plan")}
+    groups = {}
+    for name in ("data", "meta", "plan"):
+        sub = zarr.open_group(root / name, mode="r")
+        groups[name] = {k: np.asarray(a[:]) for k, a in sub.arrays()}
     views = json.loads((root / VIEWS).read_text()) if (root / VIEWS).exists() else {}
     return groups, views, json.loads((root / "manifest.json").read_text())
 

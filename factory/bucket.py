@@ -22,6 +22,7 @@ obstore reads itself.
 
 from __future__ import annotations
 
+import functools
 import hashlib
 import json
 import os
@@ -33,6 +34,7 @@ import time
 from collections.abc import Collection, Iterator
 from contextlib import contextmanager
 from dataclasses import dataclass, field
+from datetime import timedelta
 from pathlib import Path
 
 from factory.store import (
@@ -91,29 +93,42 @@ class BucketHome:
         return f"{SCHEME}{self.bucket}/{self.key(*parts)}"
 
     def client(self, *parts: str):
-        """An obstore S3Store rooted at `prefix/parts` (credentials and endpoint from the AWS variables)."""
-        from obstore.store import S3Store
-
-        opts = {"connect_timeout": "10s", "timeout": "120s"}
-        if os.environ.get("AWS_ALLOW_HTTP", "").lower() == "true":
-            opts["allow_http"] = "true"
-        key = self.key(*parts)
-        return S3Store(
-            self.bucket,
-            prefix=key or None,
-            client_options=opts,  # type: ignore[arg-type]
-            retry_config={"max_retries": 3, "retry_timeout": dt(60)},
-        )
+        """An obstore S3Store rooted at `prefix/parts` (credentials and endpoint from the AWS
+        variables), kept per process so that requests share its connection pool."""
+        env = tuple(os.environ.get(k, "") for k in _CLIENT_ENV)
+        return _client(self.bucket, self.key(*parts), env)
 
     def describe(self) -> str:
         ep = os.environ.get("AWS_ENDPOINT_URL") or f"AWS S3 ({os.environ.get('AWS_REGION') or 'default region'})"
         return f"{self.url()} at {ep}"
 
 
-def dt(seconds: float):
-    from datetime import timedelta
+# The variables a client is built from: a change to any of them (a test pointing the process at
+# another endpoint) builds a new client.
+_CLIENT_ENV = (
+    "AWS_ENDPOINT_URL",
+    "AWS_ALLOW_HTTP",
+    "AWS_REGION",
+    "AWS_DEFAULT_REGION",
+    "AWS_ACCESS_KEY_ID",
+    "AWS_SECRET_ACCESS_KEY",
+    "AWS_SESSION_TOKEN",
+)
 
-    return timedelta(seconds=seconds)
+
+@functools.lru_cache(maxsize=64)
+def _client(bucket: str, key: str, env: tuple[str, ...]):
+    from obstore.store import S3Store
+
+    opts = {"connect_timeout": "10s", "timeout": "120s"}
+    if os.environ.get("AWS_ALLOW_HTTP", "").lower() == "true":
+        opts["allow_http"] = "true"
+    return S3Store(
+        bucket,
+        prefix=key or None,
+        client_options=opts,  # type: ignore[arg-type]
+        retry_config={"max_retries": 3, "retry_timeout": timedelta(seconds=60)},
+    )
 
 
 @contextmanager
@@ -247,10 +262,6 @@ class BucketStaging:
             _delete_prefix(self.home, self.home.key("staging", self.job_id) + "/")
         else:
             _delete(self.home, self.home.key("staging", self.job_id, "lease.json"))
-
-
-def _root(home: BucketHome):
-    return home.client()
 
 
 def _bucket_client(home: BucketHome):
