@@ -98,9 +98,12 @@ class DemoRecord(_Frozen):
 
 
 class Generation(_Frozen):
-    wall_seconds: float
+    wall_seconds: float  # of the run that published (a resumed job: since its resume)
     workers: int
+    # Attempts made in that run per minute of it: shards an earlier run of the job finished
+    # (`resumed_attempts` of them) count for neither the attempts nor the time.
     demos_per_minute: float | None
+    resumed_attempts: int = 0
 
 
 class CodeVersion(_Frozen):

@@ -3,6 +3,7 @@ cluster through RAY_ADDRESS, and the dashboard opened in headless Chromium."""
 
 import json
 import os
+import random
 import shutil
 import signal
 import socket
@@ -20,9 +21,19 @@ TINY = {"task": "iiwa_bimanual", "planner": "greedy", "num_demos": 1, "seed": 11
 
 
 def free_port() -> int:
-    with socket.socket() as s:
-        s.bind(("127.0.0.1", 0))
-        return s.getsockname()[1]
+    """A free port outside the kernel's ephemeral range (32768-60999) and Ray's worker ports
+    (10002-19999): the service binds it only after its embedded Ray has started, and a port
+    bind(0) just handed out and released is the next one the kernel gives Ray (seen once)."""
+    rng = random.Random()
+    for _ in range(100):
+        port = rng.randrange(20000, 32000)
+        with socket.socket() as s:
+            try:
+                s.bind(("127.0.0.1", port))
+            except OSError:
+                continue
+            return port
+    raise RuntimeError("no free port in 20000-32000")
 
 
 def http(method, url, body=None, timeout=10):
@@ -103,6 +114,13 @@ def test_service_killed_mid_job_resumes_after_restart(tmp_path):
         assert "resumed" in events
         assert Store(tmp_path).verify("v1") == [] and Store(tmp_path).manifest("v1")["num_demos"] == 3
         assert len(finished) >= 1
+        # The rate counts only what this run made, over this run's time (not the finished
+        # shards reused from before the kill against the time since the restart).
+        gen = Store(tmp_path).manifest("v1")["generation"]
+        assert gen["resumed_attempts"] == len(finished) * TINY["shard_size"]
+        made = Store(tmp_path).manifest("v1")["num_demos_attempted"] - gen["resumed_attempts"]
+        assert gen["demos_per_minute"] == pytest.approx(60 * made / gen["wall_seconds"], rel=1e-3)
+        assert done["demos_per_minute"] == gen["demos_per_minute"]
     finally:
         svc.stop()
 

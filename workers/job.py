@@ -93,13 +93,15 @@ class Progress:
     accepted: int = 0
     rejected: int = 0
     shards_done: int = 0
+    resumed: int = 0  # attempts finished by an earlier run of the job (reused shards)
     elapsed_s: float = 0.0
     target: int = 0
     reasons: Counter = field(default_factory=Counter)
 
     @property
     def demos_per_minute(self) -> float:
-        return 60.0 * self.attempted / self.elapsed_s if self.elapsed_s > 0 else 0.0
+        """Attempts made by this run per minute of this run (reused shards count for neither)."""
+        return 60.0 * (self.attempted - self.resumed) / self.elapsed_s if self.elapsed_s > 0 else 0.0
 
     def to_dict(self) -> dict:
         return {
@@ -156,6 +158,7 @@ def _schedule(spec: JobSpec, staging, progress: Progress, on_progress, cancel, t
     for k in shard_indices(staging.shards_dir):
         if k < max_shards:
             record(k, load_shard(staging.shards_dir, k)["summaries"])
+    progress.resumed = progress.attempted
     if done and on_progress:
         on_progress(progress)
 
@@ -273,7 +276,18 @@ def _assemble(spec: JobSpec, staging, taken: list[dict]) -> tuple[dict, dict, di
 
 
 def build_manifest(
-    spec: JobSpec, task, settings: DemoSettings, data, meta, plan, extra, taken, attempted, job_id, wall_s
+    spec: JobSpec,
+    task,
+    settings: DemoSettings,
+    data,
+    meta,
+    plan,
+    extra,
+    taken,
+    attempted,
+    job_id,
+    wall_s,
+    progress: Progress | None = None,
 ) -> ManifestBody:
     """Everything a reader needs to trust and use the version, except what the store adds."""
     grid = Grid.covering(task.pose_lb, task.pose_ub, task.entropy_cell_size)
@@ -288,6 +302,8 @@ def build_manifest(
         task.planar,
     )
     n_att = len(attempted)
+    # Attempts this run made (all it attempted, used or not) and those reused from an earlier run.
+    made, resumed = (progress.attempted, progress.resumed) if progress is not None else (n_att, 0)
     fields = {f"data/{k}": field_stats(v) for k, v in data.items()}
     fields.update({f"plan/{k}": field_stats(v) for k, v in plan.items()})
     fields.update({f"meta/{k}": field_stats(v) for k, v in {**meta, **extra}.items()})
@@ -332,7 +348,8 @@ def build_manifest(
         generation={
             "wall_seconds": round(wall_s, 3),
             "workers": spec.workers,
-            "demos_per_minute": round(60 * n_att / wall_s, 3) if wall_s > 0 else None,
+            "demos_per_minute": round(60 * (made - resumed) / wall_s, 3) if wall_s > 0 else None,
+            "resumed_attempts": resumed,
         },
     )
 
@@ -385,7 +402,7 @@ def run_job(
         views = DatasetViews.model_validate(dataset_views(task, data, meta, plan, [s["attempt"] for s in taken]))
         staging.write_document(VIEWS, views.model_dump(mode="json"))
         wall = time.monotonic() - t0
-        body = build_manifest(spec, task, settings, data, meta, plan, extra, taken, attempted, job_id, wall)
+        body = build_manifest(spec, task, settings, data, meta, plan, extra, taken, attempted, job_id, wall, progress)
         version = store.publish(staging, body.model_dump(mode="json"))
         return JobResult(version, load_manifest(store, version), progress)
     except KeyboardInterrupt as e:
