@@ -4,7 +4,7 @@ VENV := .venv
 BIN := $(VENV)/bin
 STAMP := $(VENV)/.installed
 
-.PHONY: demo stop test lint bench install clean
+.PHONY: demo stop test test-lerobot lint bench install clean
 
 $(BIN)/python:
 	$(PYTHON) -m venv $(VENV)
@@ -24,6 +24,12 @@ stop: $(STAMP)
 
 test: $(STAMP)
 	$(BIN)/python -m pytest
+
+# Opt-in: LeRobot's own loader reads an export (tests/test_export.py). LeRobot 0.4.4 is the last
+# release for Python 3.11 and needs torch < 2.11: a separate environment, several GB.
+test-lerobot: $(STAMP)
+	test -x .venv-lerobot/bin/python || { $(PYTHON) -m venv .venv-lerobot && .venv-lerobot/bin/pip install --quiet "lerobot==0.4.4"; }
+	$(BIN)/python -m pytest -m lerobot tests/test_export.py
 
 # The same checks `make test` runs in tests/test_architecture.py, alone and faster.
 lint: $(STAMP)

@@ -5,6 +5,7 @@ from __future__ import annotations
 import argparse
 import json
 import sys
+from pathlib import Path
 
 from factory.cliargs import Parser
 
@@ -218,6 +219,11 @@ def _cmd_datasets(args) -> int:
             print(f"{args.version}: OK ({n} files match their sha256)")
         elif args.action == "compare":
             print(format_table([summary(v) for v in args.versions]))
+        elif args.action == "export":
+            from factory.export import export
+
+            path = export(store, args.version, args.format, Path(args.out))
+            print(f"{args.version} exported as {args.format} to {path}")
         elif args.action == "gc":
             if args.grace_hours < 0:
                 return _usage_error("datasets gc", "--grace-hours must be at least 0")
@@ -326,14 +332,20 @@ def build_parser() -> argparse.ArgumentParser:
         ("verify", "check every file of a version against its sha256"),
         ("compare", "two or more versions side by side"),
         ("gc", "remove staging and version objects that no ref names, after a grace period"),
+        ("export", "write a version as a LeRobot (v3.0) or Diffusion Policy (Zarr 2) dataset"),
     ):
         a = ds_sub.add_parser(name, help=helptext)
-        if name in ("show", "verify"):
+        if name in ("show", "verify", "export"):
             a.add_argument("version", help="v1, v2, ...")
         if name == "compare":
             a.add_argument("versions", nargs="+", metavar="version")
         if name in ("list", "show"):
             a.add_argument("--json", action="store_true", help="machine-readable output")
+        if name == "export":
+            from factory.export import FORMATS
+
+            a.add_argument("--format", required=True, choices=FORMATS)
+            a.add_argument("--out", required=True, help="a new or empty folder")
         if name == "gc":
             a.add_argument(
                 "--grace-hours",
