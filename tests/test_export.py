@@ -142,11 +142,13 @@ class _Broken:
 
 
 LEROBOT_READER = textwrap.dedent("""
-    import sys
+    import json, sys
     from lerobot.datasets.lerobot_dataset import LeRobotDataset
     ds = LeRobotDataset("contact-factory/export", root=sys.argv[1])
     item = ds[int(sys.argv[2])]
-    print(ds.num_episodes, ds.num_frames, list(item["observation.state"].shape), list(item["action"].shape))
+    print(json.dumps({"episodes": ds.num_episodes, "frames": ds.num_frames, "fps": ds.fps,
+                      "state": item["observation.state"].tolist(), "action": item["action"].tolist(),
+                      "episode": int(item["episode_index"]), "frame": int(item["frame_index"])}))
 """)
 
 
@@ -161,8 +163,13 @@ def test_lerobot_loads_the_export_with_its_own_dataset_class(exported):
     if not py.exists():
         pytest.skip(f"no LeRobot environment at {py}: run `make test-lerobot`")
     man = store.manifest(version)
-    r = subprocess.run([str(py), "-c", LEROBOT_READER, str(out["lerobot"]), "5"], capture_output=True, text=True)
+    g = store.open(version)
+    i = int(g["meta/episode_ends"][0]) + 3  # the 4th frame of the second episode
+    r = subprocess.run([str(py), "-c", LEROBOT_READER, str(out["lerobot"]), str(i)], capture_output=True, text=True)
     assert r.returncode == 0, r.stderr[-3000:]
-    episodes, frames, state, action = r.stdout.strip().splitlines()[-1].split(" ", 3)
-    assert int(episodes) == man["num_episodes"] and int(frames) == man["num_steps"]
-    assert json.loads(state) == [9] and json.loads(action) == [6]
+    got = json.loads(r.stdout.strip().splitlines()[-1])
+    assert got["episodes"] == man["num_episodes"] and got["frames"] == man["num_steps"]
+    assert got["fps"] == round(1 / man["dt"]) and (got["episode"], got["frame"]) == (1, 3)
+    state = np.concatenate([g["data/object_pose"][i], g["data/robot_q"][i]])
+    np.testing.assert_allclose(got["state"], state, rtol=0, atol=1e-7)
+    np.testing.assert_allclose(got["action"], g["data/action"][i], rtol=0, atol=1e-7)
