@@ -10,10 +10,22 @@ MAX_CURVE_DEMOS = 60  # distance curves drawn per dataset (views.json keeps up t
 
 
 def _layout(title: str, **kw) -> dict:
+    # The title sits below the row of Plotly's toolbar (top right, about 30 px high), so a long
+    # title never runs under it; the width comes from the page (the plots are responsive).
     return {
-        "title": {"text": title, "font": {"size": 14}},
-        "margin": {"l": 50, "r": 20, "t": 40, "b": 45},
-        "height": 340,
+        "title": {
+            "text": title,
+            "font": {"size": 14},
+            "x": 0.01,
+            "xanchor": "left",
+            "yref": "container",
+            "y": 1,
+            "yanchor": "top",
+            "pad": {"t": 34},
+        },
+        "margin": {"l": 55, "r": 20, "t": 72, "b": 45},
+        "height": 420,
+        "autosize": True,
         **kw,
     }
 

@@ -210,6 +210,7 @@ def test_dashboard_renders_its_plots_in_headless_chromium(tmp_path):
                     "--no-first-run",
                     f"--user-data-dir={tmp_path / 'chrome'}",
                     "--virtual-time-budget=15000",
+                    "--window-size=1600,1000",
                     "--dump-dom",
                     svc.url + path,
                 ],
@@ -220,6 +221,11 @@ def test_dashboard_renders_its_plots_in_headless_chromium(tmp_path):
             # Plotly replaces each empty plot div with an SVG figure once it has drawn.
             assert dom.count('class="main-svg"') >= n_plots, dom[:2000]
             assert dom.count("plot-container") == n_plots
+            # The page's layout self-check: no title under Plotly's toolbar, and the plots of a
+            # figure fill the page's width (one version: one plot across it).
+            assert 'data-title-overlaps="0"' in dom, dom[:600]
+            narrowest = float(dom.split('data-narrowest-plot="')[1].split('"')[0])
+            assert narrowest > 0.9, narrowest
         dom = subprocess.run(
             [
                 CHROMIUM,
