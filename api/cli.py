@@ -219,6 +219,18 @@ def _cmd_datasets(args) -> int:
             print(f"{args.version}: OK ({n} files match their sha256)")
         elif args.action == "compare":
             print(format_table([summary(v) for v in args.versions]))
+        elif args.action == "render":
+            from api.demo_data import demo_clips
+            from factory.render import write_video
+            from factory.tasks import get_task
+
+            if not args.out.endswith(".mp4"):
+                return _usage_error("datasets render", f"--out must name an .mp4 file, got {args.out!r}")
+            clips = demo_clips(store, args.version, args.demo)
+            shown = list(clips) if args.planned else [clips[0]]
+            task = get_task(store.manifest(args.version)["task"])
+            n = write_video(task, shown, args.out, width=args.width, height=args.height, stride=args.stride)
+            print(f"{args.version} demo {args.demo}: {n} frames to {args.out}")
         elif args.action == "export":
             from factory.export import export
 
@@ -333,9 +345,10 @@ def build_parser() -> argparse.ArgumentParser:
         ("compare", "two or more versions side by side"),
         ("gc", "remove staging and version objects that no ref names, after a grace period"),
         ("export", "write a version as a LeRobot (v3.0) or Diffusion Policy (Zarr 2) dataset"),
+        ("render", "an MP4 of one published demo, executed beside planned"),
     ):
         a = ds_sub.add_parser(name, help=helptext)
-        if name in ("show", "verify", "export"):
+        if name in ("show", "verify", "export", "render"):
             a.add_argument("version", help="v1, v2, ...")
         if name == "compare":
             a.add_argument("versions", nargs="+", metavar="version")
@@ -346,6 +359,13 @@ def build_parser() -> argparse.ArgumentParser:
 
             a.add_argument("--format", required=True, choices=FORMATS)
             a.add_argument("--out", required=True, help="a new or empty folder")
+        if name == "render":
+            a.add_argument("--demo", type=int, default=0, help="demo index (0 to num_demos - 1)")
+            a.add_argument("--out", required=True, help="the MP4 to write")
+            a.add_argument("--executed-only", dest="planned", action="store_false", help="no planned panel")
+            a.add_argument("--width", type=int, default=640, help="width of each panel")
+            a.add_argument("--height", type=int, default=480)
+            a.add_argument("--stride", type=int, default=2, help="show every k-th sample (k times real time)")
         if name == "gc":
             a.add_argument(
                 "--grace-hours",

@@ -76,19 +76,17 @@ class Previews:
         return None
 
     def _render(self, version: str) -> None:
-        from api.demo_data import demo_span
-        from factory.render import Recorded, write_video
+        from api.demo_data import demo_clips
+        from factory.render import write_video
         from factory.tasks import get_task
 
         try:
             man = load_manifest(self.store, version)
-            g = self.store.open(version)
-            a, b, _ = demo_span(g, 0)
-            clip = Recorded(g["data/object_pose"][a:b], g["data/robot_q"][a:b])
+            executed, planned = demo_clips(self.store, version, 0)
             out = self.path(version)
             out.parent.mkdir(parents=True, exist_ok=True)
-            with atomic_target(out) as tmp:
-                write_video(get_task(man.task), clip, tmp, width=480, height=360, stride=4)
+            with atomic_target(out) as tmp:  # what `factory datasets render` makes, smaller
+                write_video(get_task(man.task), [executed, planned], tmp, width=480, height=360, stride=4)
         finally:
             with self._lock:
                 self._busy.discard(version)

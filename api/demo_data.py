@@ -4,7 +4,7 @@ from __future__ import annotations
 
 import numpy as np
 
-from factory.store import DatasetStore
+from factory.store import DatasetStore, StoreError
 from schemas.api import DemoTrajectories, Trajectory
 from schemas.manifest import Manifest
 
@@ -15,6 +15,23 @@ def demo_span(g, demo: int) -> tuple[int, int, np.ndarray]:
     idx = np.flatnonzero(g["meta/episode_demo"][:] == demo)
     start = int(ends[idx[0] - 1]) if idx[0] > 0 else 0
     return start, int(ends[idx[-1]]), idx
+
+
+def demo_clips(store: DatasetStore, version: str, demo: int):
+    """A published demo as the renderer's clips: (executed, planned), with its chunks and goal."""
+    from factory.render import Clip
+
+    g = store.open(version)
+    n = int(g["meta/demo_seed"].shape[0])
+    if not 0 <= demo < n:
+        raise StoreError(f"--demo {demo}: {version} has {n} demos (0 to {n - 1})")
+    a, b, idx = demo_span(g, demo)
+    ends = tuple(int(x) for x in g["meta/episode_ends"][:][idx] - a)
+    goal = g["meta/demo_goal"][demo] if "demo_goal" in g["meta"] else np.asarray(store.manifest(version)["goal"])
+    return tuple(
+        Clip(g[f"{grp}/object_pose"][a:b], g[f"{grp}/robot_q"][a:b], ends, np.asarray(goal, float), label)
+        for grp, label in (("data", "executed"), ("plan", "planned"))
+    )
 
 
 def demo_trajectories(store: DatasetStore, version: str, demo: int, manifest: Manifest) -> DemoTrajectories:

@@ -44,8 +44,86 @@ def _robot_geom(body, bit: int, others: int, scene: Scene, name: str, kind, size
     g.rgba = rgba
 
 
-def build_mujoco_spec(scene: Scene) -> mujoco.MjSpec:
-    """An MjSpec of the scene (compile it with `.compile()`)."""
+VISUAL_RGBA = {"link": [0.55, 0.57, 0.62, 1.0], "base": [0.3, 0.3, 0.34, 1.0], "marker": [1.0, 0.85, 0.1, 1.0]}
+GHOST_RGBA = [0.15, 0.85, 0.35, 0.3]
+
+
+def _visual(g, rgba) -> None:
+    """A geom that is only seen: it collides with nothing (contype 0) and weighs nothing."""
+    g.contype = g.conaffinity = 0
+    g.group = 2
+    g.mass = 0.0
+    g.rgba = rgba
+
+
+def _object_markers(body, shape, rgba_x, rgba_z) -> None:
+    """Plates that show the object's orientation: a cylinder looks the same at every yaw, a cube
+    after every quarter turn. Visual only (no contacts; the body's inertia is explicit)."""
+    if isinstance(shape, Cylinder):
+        m = body.add_geom()
+        m.type = mujoco.mjtGeom.mjGEOM_BOX
+        m.size = [shape.radius * 0.45, shape.radius * 0.12, 0.002]
+        m.pos = [shape.radius * 0.5, 0.0, shape.height / 2 + 0.002]  # a bar on the top face, along +x
+        _visual(m, rgba_x)
+        return
+    half = [s / 2 for s in shape.size]
+    for axis, rgba in ((0, rgba_x), (2, rgba_z)):
+        m = body.add_geom()
+        m.type = mujoco.mjtGeom.mjGEOM_BOX
+        size = [0.3 * h for h in half]
+        size[axis] = 0.001
+        pos = [0.0, 0.0, 0.0]
+        pos[axis] = half[axis] + 0.001
+        m.size, m.pos = size, pos
+        _visual(m, rgba)
+
+
+def _add_render_geoms(spec: mujoco.MjSpec, scene: Scene) -> None:
+    """What a video needs beyond the simulation: each arm's links as capsules between its joints
+    and a base under its root, orientation markers on the object, and the goal pose as a
+    translucent ghost (a mocap body, moved per demo). The simulated model never has them."""
+    for robot in scene.robots:
+        T_model = link_frames(robot)
+        radii = [sph.radius for link in robot.links for sph in link.spheres]
+        radius = 0.6 * float(np.median(radii)) if radii else 0.02  # thinner than the collision spheres
+        root = spec.body(f"{robot.name}/{robot.links[0].name}")
+        base = root.add_geom()
+        base.type = mujoco.mjtGeom.mjGEOM_CYLINDER
+        base.size = [radius * 2.2, radius * 0.6, 0.0]
+        _visual(base, VISUAL_RGBA["base"])
+        for joint in robot.ordered_joints():
+            child = spec.body(f"{robot.name}/{joint.child}")
+            p = relative(T_model[joint.child], T_model[joint.parent])[
+                :3, 3
+            ]  # the parent's origin, in the child's frame
+            if np.linalg.norm(p) < 1e-4:
+                continue
+            g = child.add_geom()
+            g.type = mujoco.mjtGeom.mjGEOM_CAPSULE
+            g.fromto = [0.0, 0.0, 0.0, *p]
+            g.size = [radius, 0.0, 0.0]
+            _visual(g, VISUAL_RGBA["link"])
+    obj = scene.obj
+    if isinstance(obj.shape, Cylinder):
+        _object_markers(spec.body(obj.name), obj.shape, VISUAL_RGBA["marker"], VISUAL_RGBA["marker"])
+    ghost = spec.worldbody.add_body()
+    ghost.name = "goal_ghost"
+    ghost.mocap = True
+    g = ghost.add_geom()
+    grow = 1.03  # a little larger than the object, so the two never share a surface (no flicker)
+    if isinstance(obj.shape, Cylinder):
+        g.type = mujoco.mjtGeom.mjGEOM_CYLINDER
+        g.size = [grow * obj.shape.radius, grow * obj.shape.height / 2, 0.0]
+    else:
+        g.type = mujoco.mjtGeom.mjGEOM_BOX
+        g.size = [grow * s / 2 for s in obj.shape.size]
+    _visual(g, GHOST_RGBA)
+    _object_markers(ghost, obj.shape, [1.0, 0.85, 0.1, 0.4], [0.9, 0.15, 0.1, 0.4])
+
+
+def build_mujoco_spec(scene: Scene, render: bool = False) -> mujoco.MjSpec:
+    """An MjSpec of the scene (compile it with `.compile()`); `render` adds the geoms only a
+    video needs (`_add_render_geoms`)."""
     spec = mujoco.MjSpec()
     spec.modelname = scene.name
     spec.compiler.degree = False  # MjSpec defaults to degrees; every angle here is in radians
@@ -99,21 +177,9 @@ def build_mujoco_spec(scene: Scene) -> mujoco.MjSpec:
     g.contype, g.conaffinity = obj_bit, robot_bits | table_bit
     g.rgba = [0.2, 0.5, 0.9, 1.0]
     if not isinstance(obj.shape, Cylinder):
-        # A cube looks the same after a quarter turn: a plate on its +x face (yellow) and one on
-        # its +z face (red) show its orientation in videos. Visual only: no contacts, and the body's
-        # inertia is explicit, so they change nothing in the simulation.
-        half = [s / 2 for s in obj.shape.size]
-        for axis, rgba in ((0, [1.0, 0.85, 0.1, 1.0]), (2, [0.9, 0.15, 0.1, 1.0])):
-            m = body.add_geom()
-            m.name = f"{obj.name}_marker{axis}"
-            m.type = mujoco.mjtGeom.mjGEOM_BOX
-            size = [0.3 * h for h in half]
-            size[axis] = 0.001
-            pos = [0.0, 0.0, 0.0]
-            pos[axis] = half[axis] + 0.001
-            m.size, m.pos = size, pos
-            m.contype = m.conaffinity = 0
-            m.rgba = rgba
+        # The cube's plates (yellow +x, red +z) are in the simulated model too, as they were
+        # before render-only geoms existed; visual only, they change nothing in the simulation.
+        _object_markers(body, obj.shape, [1.0, 0.85, 0.1, 1.0], [0.9, 0.15, 0.1, 1.0])
 
     for ri, robot in enumerate(scene.robots):
         bit = 1 << ri
@@ -186,6 +252,8 @@ def build_mujoco_spec(scene: Scene) -> mujoco.MjSpec:
                     box.friction,
                     [0.35, 0.35, 0.4, 1.0],
                 )
+    if render:
+        _add_render_geoms(spec, scene)
     return spec
 
 
@@ -251,15 +319,25 @@ class MujocoWorld:
         """World positions (S, 3) of the robot spheres, in the planner's order."""
         return self.data.geom_xpos[self.sphere_geoms].copy()
 
+    def set_goal(self, pose: np.ndarray) -> None:
+        """Move the goal ghost (a world built with `render`) to an object pose."""
+        body = mujoco.mj_name2id(self.model, mujoco.mjtObj.mjOBJ_BODY, "goal_ghost")
+        if body < 0:
+            return
+        qpos = self.object_qpos(np.concatenate([np.asarray(pose, float), np.zeros(len(self.robot_qpos))]))
+        m = self.model.body_mocapid[body]
+        self.data.mocap_pos[m], self.data.mocap_quat[m] = qpos[:3], qpos[3:]
+
     def max_penetration(self) -> float:
         """Deepest current contact penetration (m, >= 0)."""
         d = self.data
         return float(max([0.0] + [-d.contact[i].dist for i in range(d.ncon)]))
 
 
-def build_mujoco_world(scene: Scene) -> MujocoWorld:
-    """Compile `scene` and index its joints, actuators and sphere geoms in planner order."""
-    model = build_mujoco_spec(scene).compile()
+def build_mujoco_world(scene: Scene, render: bool = False) -> MujocoWorld:
+    """Compile `scene` and index its joints, actuators and sphere geoms in planner order
+    (`render`: with the render-only geoms, for videos)."""
+    model = build_mujoco_spec(scene, render).compile()
     data = mujoco.MjData(model)
     names = scene.joint_names()
     jids = [mujoco.mj_name2id(model, mujoco.mjtObj.mjOBJ_JOINT, n) for n in names]

@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+from dataclasses import dataclass, replace
 from pathlib import Path
 
 import numpy as np
@@ -21,35 +22,107 @@ class Recorded:
         self.episodes = (ep,)
 
 
-def _frames(task: Task, ro: Rollout | Recorded, width: int, height: int, stride: int = 1):
-    """Render every `stride`-th recorded sample from the recorded state (the planar pose and joints)."""
+@dataclass(frozen=True)
+class Clip:
+    """What a video shows of one demo: poses and joints at the recording rate, where its chunks
+    end (relative to its first sample), and its goal."""
+
+    object_pose: np.ndarray
+    robot_q: np.ndarray
+    episode_ends: tuple[int, ...] = ()
+    goal: np.ndarray | None = None
+    label: str = "executed"
+
+    @classmethod
+    def of(cls, ro: Rollout | Recorded, goal=None, label: str = "executed") -> Clip:
+        eps = ro.episodes
+        ends = tuple(int(x) for x in np.cumsum([len(e.object_pose) for e in eps]))
+        pose = np.concatenate([e.object_pose for e in eps])
+        q = np.concatenate([e.robot_q for e in eps])
+        return cls(pose, q, ends, None if goal is None else np.asarray(goal, float), label)
+
+
+def workspace_camera(task: Task, world) -> tuple[np.ndarray, float]:
+    """Where to look from so the whole workspace is in view: the centre of the object's pose
+    bounds and the robots' bases, and a distance that takes them all in."""
+    import mujoco
+
+    lb, ub = np.asarray(task.pose_lb, float), np.asarray(task.pose_ub, float)
+    z = float(task.scene.obj.plane_height) if task.pose_size == 3 else float((lb[2] + ub[2]) / 2)
+    pts = [np.array([x, y, z]) for x in (lb[0], ub[0]) for y in (lb[1], ub[1])]
+    for robot in task.scene.robots:
+        b = mujoco.mj_name2id(world.model, mujoco.mjtObj.mjOBJ_BODY, f"{robot.name}/{robot.links[0].name}")
+        pts.append(world.data.xpos[b].copy())
+    pts_a = np.array(pts)
+    centre = (pts_a.min(axis=0) + pts_a.max(axis=0)) / 2
+    extent = float(np.linalg.norm(pts_a.max(axis=0) - pts_a.min(axis=0)))
+    return centre, 1.9 * extent + 0.3
+
+
+def _overlay(frame: np.ndarray, lines: list[str]) -> np.ndarray:
+    """Text in a dark band at the top left of a frame (Pillow's built-in font)."""
+    from PIL import Image, ImageDraw
+
+    img = Image.fromarray(frame)
+    draw = ImageDraw.Draw(img)
+    h = 14 * len(lines) + 8
+    draw.rectangle([0, 0, max(draw.textlength(t) for t in lines) + 12, h], fill=(0, 0, 0))
+    for i, t in enumerate(lines):
+        draw.text((6, 4 + 14 * i), t, fill=(255, 255, 255))
+    return np.asarray(img)
+
+
+def _frames(task: Task, clips: list[Clip], width: int, height: int, stride: int = 1):
+    """Frames of the clips side by side (each `width` x `height`), every `stride`-th sample, with
+    the arms' links, the object's orientation marker, the goal ghost and an overlay of time,
+    chunk and distance to the goal."""
     import mujoco
 
     from factory.mujoco_model import build_mujoco_world
 
-    world = build_mujoco_world(task.scene)
+    world = build_mujoco_world(task.scene, render=True)
+    mujoco.mj_forward(world.model, world.data)
     cam = mujoco.MjvCamera()
-    view = task.camera
-    cam.lookat[:] = view.lookat
-    cam.distance, cam.elevation, cam.azimuth = view.distance, view.elevation, view.azimuth
+    cam.lookat[:], cam.distance = workspace_camera(task, world)
+    cam.elevation, cam.azimuth = task.camera.elevation, task.camera.azimuth
+    n = max(len(c.object_pose) for c in clips)
+    goal_task = {id(c): replace(task, goal=np.asarray(c.goal, float)) if c.goal is not None else task for c in clips}
     with mujoco.Renderer(world.model, height, width) as r:
-        for e in ro.episodes:
-            for pose, joints in zip(e.object_pose[::stride], e.robot_q[::stride]):
-                world.set_plan_state(np.concatenate([pose, joints]))
+        for k in range(0, n, stride):
+            panels = []
+            for c in clips:
+                i = min(k, len(c.object_pose) - 1)
+                world.set_goal(c.goal if c.goal is not None else task.goal)
+                world.set_plan_state(np.concatenate([c.object_pose[i], c.robot_q[i]]))
                 r.update_scene(world.data, camera=cam)
-                yield r.render()
+                chunk = int(np.searchsorted(c.episode_ends, i, side="right")) + 1 if c.episode_ends else 1
+                pos_err, ang_err = goal_task[id(c)].pose_errors(c.object_pose[i])
+                lines = [
+                    f"{c.label}  t = {i * task.data_dt:5.1f} s",
+                    f"chunk {chunk}/{max(len(c.episode_ends), 1)}",
+                    f"to goal: {100 * pos_err:4.1f} cm, {np.degrees(ang_err):5.1f} deg",
+                ]
+                panels.append(_overlay(r.render(), lines))
+            yield np.concatenate(panels, axis=1)
 
 
 def write_video(
-    task: Task, ro: Rollout | Recorded, path: str | Path, width: int = 640, height: int = 480, stride: int = 1
+    task: Task,
+    ro: Rollout | Recorded | Clip | list[Clip],
+    path: str | Path,
+    width: int = 640,
+    height: int = 480,
+    stride: int = 1,
 ) -> int:
-    """An MP4 of the executed demo at its recording rate (`stride` times real time); returns the frame count."""
+    """An MP4 at the recording rate (`stride` times real time): one clip, or several side by
+    side (a demo executed and planned); returns the frame count."""
     import imageio.v2 as imageio
 
+    clips = ro if isinstance(ro, list) else [ro if isinstance(ro, Clip) else Clip.of(ro)]
     fps = int(round(1.0 / task.data_dt))
     n = 0
     with imageio.get_writer(str(path), fps=fps, codec="libx264", macro_block_size=1) as w:
-        for frame in _frames(task, ro, width, height, stride):
+        for frame in _frames(task, clips, width, height, stride):
             w.append_data(frame)  # type: ignore[attr-defined]  # imageio's get_writer returns a Writer
             n += 1
     return n
@@ -62,7 +135,7 @@ def write_frames(task: Task, ro: Rollout | Recorded, folder: str | Path, width: 
     folder = Path(folder)
     folder.mkdir(parents=True, exist_ok=True)
     n = 0
-    for n, frame in enumerate(_frames(task, ro, width, height), start=1):
+    for n, frame in enumerate(_frames(task, [Clip.of(ro)], width, height), start=1):
         imageio.imwrite(folder / f"frame_{n - 1:05d}.png", frame)
     return n
 
