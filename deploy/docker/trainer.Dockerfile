@@ -4,13 +4,12 @@
 #   docker build -f deploy/docker/trainer.Dockerfile -t contact-factory:trainer .
 #   docker run --gpus all contact-factory:trainer --home s3://BUCKET/factory --dataset v1 --device cuda
 #
-# Why not FROM pytorch/pytorch or nvidia/cuda: pyproject.toml pins torch, and `pip install .`
-# over an image's own torch either replaces it (a second multi-gigabyte copy) or fails to
-# resolve; nvidia/cuda's Ubuntu 24.04 ships Python 3.12 and the project requires 3.11. PyTorch's
-# CUDA wheels bring the CUDA runtime, cuDNN and NCCL as pip packages, so a plain Python base and
-# the CUDA wheel index give the torch pyproject.toml asks for; the host supplies only the
-# driver (through the NVIDIA container toolkit). Change TORCH_INDEX when the pin moves to a
-# torch built for another CUDA (the index must hold a version pyproject.toml accepts).
+# Why a plain Python base and not FROM pytorch/pytorch or nvidia/cuda: `pip install .` over an
+# image's own torch may replace it with another build (a second multi-gigabyte copy) when that
+# torch is older than pyproject.toml's lower bound. PyTorch's CUDA wheels bring the CUDA runtime,
+# cuDNN and NCCL as pip packages, so a plain Python base and the CUDA wheel index give a torch
+# within pyproject.toml's range; the host supplies only the driver (through the NVIDIA container
+# toolkit). Change TORCH_INDEX for a torch built for another CUDA.
 ARG PYTHON_IMAGE=python:3.11-slim-bookworm
 FROM ${PYTHON_IMAGE}
 
