@@ -234,7 +234,7 @@ def _cmd_datasets(args) -> int:
         elif args.action == "export":
             from factory.export import export
 
-            path = export(store, args.version, args.format, Path(args.out))
+            path = export(store, args.version, args.format, Path(args.out), videos=args.videos)
             print(f"{args.version} exported as {args.format} to {path}")
         elif args.action == "gc":
             if args.grace_hours < 0:
@@ -359,6 +359,11 @@ def build_parser() -> argparse.ArgumentParser:
 
             a.add_argument("--format", required=True, choices=FORMATS)
             a.add_argument("--out", required=True, help="a new or empty folder")
+            a.add_argument(
+                "--videos",
+                action="store_true",
+                help="LeRobot: every step rendered into an MP4 image feature (about 15 ms a frame)",
+            )
         if name == "render":
             a.add_argument("--demo", type=int, default=0, help="demo index (0 to num_demos - 1)")
             a.add_argument("--out", required=True, help="the MP4 to write")

@@ -187,9 +187,37 @@ def lerobot_frames(v: VersionArrays) -> dict[str, np.ndarray]:
     }
 
 
-def export_lerobot(store: DatasetStore, version: str, out: Path) -> Path:
-    """A LeRobot dataset, format v3.0, state-only (no video): meta/info.json, meta/stats.json,
-    meta/tasks.parquet, meta/episodes/chunk-000/file-000.parquet, data/chunk-000/file-000.parquet."""
+VIDEO_KEY = "observation.images.top"
+
+
+def _write_video(store: DatasetStore, version: str, v: VersionArrays, path: Path, size: tuple[int, int]) -> None:
+    """Every step rendered (the renderer of `factory datasets render`), all episodes in one MP4
+    at the dataset's rate: frame k is step k, at k / fps, as LeRobot's v3.0 layout expects."""
+    import imageio.v2 as imageio
+
+    from factory.render import Clip, _frames
+    from factory.tasks import get_task
+
+    task = get_task(v.task)
+    starts, ends = v.episode_starts, v.episode_ends
+    path.parent.mkdir(parents=True, exist_ok=True)
+    fps = round(1.0 / v.dt)
+    with imageio.get_writer(str(path), fps=fps, codec="libx264", macro_block_size=1, pixelformat="yuv420p") as w:
+        for demo in np.unique(v.episode_demo):
+            eps = np.flatnonzero(v.episode_demo == demo)
+            a, b = int(starts[eps[0]]), int(ends[eps[-1]])
+            clip = Clip(v.object_pose[a:b], v.robot_q[a:b], tuple(int(e) - a for e in ends[eps]), v.demo_goal[demo])
+            for frame in _frames(task, [clip], *size):
+                w.append_data(frame)  # type: ignore[attr-defined]  # imageio's get_writer returns a Writer
+
+
+def export_lerobot(
+    store: DatasetStore, version: str, out: Path, videos: bool = False, size: tuple[int, int] = (256, 192)
+) -> Path:
+    """A LeRobot dataset, format v3.0: meta/info.json, meta/stats.json, meta/tasks.parquet,
+    meta/episodes/chunk-000/file-000.parquet, data/chunk-000/file-000.parquet; with `videos`,
+    also videos/observation.images.top/chunk-000/file-000.mp4 (every step rendered, `size`
+    = (width, height): about 15 ms a frame on one core here, 17 minutes for 70,000 steps)."""
     import pandas as pd
     import pyarrow as pa
     import pyarrow.parquet as pq
@@ -209,6 +237,23 @@ def export_lerobot(store: DatasetStore, version: str, out: Path) -> Path:
         "task_index": _feature("int64", None),
         "demo_index": _feature("int64", None),
     }
+    fps = round(1.0 / v.dt)
+    if videos:
+        features[VIDEO_KEY] = {
+            "dtype": "video",
+            "shape": [size[1], size[0], 3],
+            "names": ["height", "width", "channels"],
+            "info": {
+                "video.height": size[1],
+                "video.width": size[0],
+                "video.codec": "h264",
+                "video.pix_fmt": "yuv420p",
+                "video.is_depth_map": False,
+                "video.fps": fps,
+                "video.channels": 3,
+                "has_audio": False,
+            },
+        }
 
     def column(name: str, arr: np.ndarray) -> pa.Array:
         if arr.ndim == 1:
@@ -237,6 +282,12 @@ def export_lerobot(store: DatasetStore, version: str, out: Path) -> Path:
             "meta/episodes/chunk_index": [0] * E,
             "meta/episodes/file_index": [0] * E,
         }
+        if videos:
+            _write_video(store, version, v, root / "videos" / VIDEO_KEY / "chunk-000" / "file-000.mp4", size)
+            episodes[f"videos/{VIDEO_KEY}/chunk_index"] = [0] * E
+            episodes[f"videos/{VIDEO_KEY}/file_index"] = [0] * E
+            episodes[f"videos/{VIDEO_KEY}/from_timestamp"] = (starts / fps).tolist()
+            episodes[f"videos/{VIDEO_KEY}/to_timestamp"] = (ends / fps).tolist()
         for key, arr in cols.items():
             per = [_stats(arr[a:b]) for a, b in zip(starts, ends)]
             for stat in ("min", "max", "mean", "std", "count"):
@@ -254,10 +305,10 @@ def export_lerobot(store: DatasetStore, version: str, out: Path) -> Path:
             "chunks_size": LEROBOT_CHUNKS_SIZE,
             "data_files_size_in_mb": max(100, int(np.ceil(size_mb))),
             "video_files_size_in_mb": 500,
-            "fps": round(1.0 / v.dt),
+            "fps": fps,
             "splits": {"train": f"0:{E}"},
             "data_path": "data/chunk-{chunk_index:03d}/file-{file_index:03d}.parquet",
-            "video_path": None,
+            "video_path": "videos/{video_key}/chunk-{chunk_index:03d}/file-{file_index:03d}.mp4" if videos else None,
             "features": features,
             "source": f"contact-factory {v.task} {v.version} ({v.planner}); one episode per chunk",
         }
@@ -272,8 +323,12 @@ EXPORTERS: dict[str, Callable[[DatasetStore, str, Path], Path]] = {
 }
 
 
-def export(store: DatasetStore, version: str, fmt: str, out: Path) -> Path:
+def export(store: DatasetStore, version: str, fmt: str, out: Path, videos: bool = False) -> Path:
     if fmt not in EXPORTERS:
         raise ExportError(f"unknown export format {fmt!r}; known: {', '.join(EXPORTERS)}")
+    if videos and fmt != "lerobot":
+        raise ExportError("--videos: only the LeRobot format holds videos")
     store.manifest(version)  # an unknown version is refused before anything is written
+    if fmt == "lerobot":
+        return export_lerobot(store, version, Path(out), videos=videos)
     return EXPORTERS[fmt](store, version, Path(out))

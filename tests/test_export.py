@@ -25,11 +25,41 @@ def exported(tiny_dataset, tmp_path_factory):
     store, version = tiny_dataset
     root = tmp_path_factory.mktemp("export")
     out = {}
-    for fmt in ("lerobot", "diffusion-policy"):
-        r = cli("datasets", "export", version, "--home", str(store.home), "--format", fmt, "--out", str(root / fmt))
+    for name, fmt, extra in (
+        ("lerobot", "lerobot", []),
+        ("diffusion-policy", "diffusion-policy", []),
+        ("lerobot-videos", "lerobot", ["--videos"]),
+    ):
+        r = cli(
+            "datasets", "export", version, "--home", str(store.home), "--format", fmt, "--out", str(root / name), *extra
+        )
         assert r.returncode == 0, r.stderr
-        out[fmt] = root / fmt
+        out[name] = root / name
     return store, version, out
+
+
+def test_lerobot_videos_hold_a_frame_per_step(exported):
+    import imageio.v2 as imageio
+
+    store, version, out = exported
+    root = out["lerobot-videos"]
+    info = json.loads((root / "meta" / "info.json").read_text())
+    feat = info["features"]["observation.images.top"]
+    assert feat["dtype"] == "video" and feat["shape"] == [192, 256, 3] and info["video_path"].startswith("videos/")
+    video = root / "videos" / "observation.images.top" / "chunk-000" / "file-000.mp4"
+    reader = imageio.get_reader(video)
+    assert reader.count_frames() == store.manifest(version)["num_steps"]
+    eps = pq.read_table(root / "meta" / "episodes" / "chunk-000" / "file-000.parquet").to_pydict()
+    fps = info["fps"]
+    np.testing.assert_allclose(
+        eps["videos/observation.images.top/from_timestamp"], np.array(eps["dataset_from_index"]) / fps
+    )
+    np.testing.assert_allclose(
+        eps["videos/observation.images.top/to_timestamp"], np.array(eps["dataset_to_index"]) / fps
+    )
+    # The rest of the export is the state-only one.
+    same = pq.read_table(root / "data" / "chunk-000" / "file-000.parquet")
+    assert same.equals(pq.read_table(out["lerobot"] / "data" / "chunk-000" / "file-000.parquet"))
 
 
 def test_lerobot_export_matches_the_version(exported):
@@ -143,9 +173,14 @@ class _Broken:
 
 LEROBOT_READER = textwrap.dedent("""
     import json, sys
+    import numpy as np
     from lerobot.datasets.lerobot_dataset import LeRobotDataset
-    ds = LeRobotDataset("contact-factory/export", root=sys.argv[1])
+    # pyav: torchcodec needs FFmpeg's shared libraries, which this machine does not have.
+    ds = LeRobotDataset("contact-factory/export", root=sys.argv[1], video_backend="pyav")
     item = ds[int(sys.argv[2])]
+    video = item.get("observation.images.top")
+    if video is not None:  # (3, H, W) floats in [0, 1] -> (H, W, 3) bytes, for the parent to compare
+        np.save(sys.argv[3], (video.permute(1, 2, 0).numpy() * 255).round().astype(np.uint8))
     print(json.dumps({"episodes": ds.num_episodes, "frames": ds.num_frames, "fps": ds.fps,
                       "state": item["observation.state"].tolist(), "action": item["action"].tolist(),
                       "episode": int(item["episode_index"]), "frame": int(item["frame_index"])}))
@@ -153,7 +188,8 @@ LEROBOT_READER = textwrap.dedent("""
 
 
 @pytest.mark.lerobot
-def test_lerobot_loads_the_export_with_its_own_dataset_class(exported):
+@pytest.mark.parametrize("export_name", ["lerobot", "lerobot-videos"])
+def test_lerobot_loads_the_export_with_its_own_dataset_class(exported, export_name, tmp_path):
     """LeRobot 0.4.4 (the last on Python 3.11; it needs torch < 2.11, a download of several GB
     here) in its own environment: $LEROBOT_PYTHON, or .venv-lerobot made by `make test-lerobot`."""
     store, version, out = exported
@@ -165,7 +201,10 @@ def test_lerobot_loads_the_export_with_its_own_dataset_class(exported):
     man = store.manifest(version)
     g = store.open(version)
     i = int(g["meta/episode_ends"][0]) + 3  # the 4th frame of the second episode
-    r = subprocess.run([str(py), "-c", LEROBOT_READER, str(out["lerobot"]), str(i)], capture_output=True, text=True)
+    frame_file = tmp_path / "frame.npy"
+    r = subprocess.run(
+        [str(py), "-c", LEROBOT_READER, str(out[export_name]), str(i), str(frame_file)], capture_output=True, text=True
+    )
     assert r.returncode == 0, r.stderr[-3000:]
     got = json.loads(r.stdout.strip().splitlines()[-1])
     assert got["episodes"] == man["num_episodes"] and got["frames"] == man["num_steps"]
@@ -173,3 +212,12 @@ def test_lerobot_loads_the_export_with_its_own_dataset_class(exported):
     state = np.concatenate([g["data/object_pose"][i], g["data/robot_q"][i]])
     np.testing.assert_allclose(got["state"], state, rtol=0, atol=1e-7)
     np.testing.assert_allclose(got["action"], g["data/action"][i], rtol=0, atol=1e-7)
+    if export_name == "lerobot-videos":
+        # LeRobot's timestamp lookup lands on the MP4's frame i: the frame rendered for step i.
+        import imageio.v2 as imageio
+
+        video = out[export_name] / "videos" / "observation.images.top" / "chunk-000" / "file-000.mp4"
+        reader = imageio.get_reader(video)
+        theirs = np.load(frame_file).astype(int)
+        diff = {k: float(np.abs(theirs - reader.get_data(k).astype(int)).mean()) for k in (i - 1, i, i + 1)}
+        assert theirs.shape == (192, 256, 3) and min(diff, key=diff.get) == i and diff[i] < 2.0, diff
