@@ -239,6 +239,17 @@ def sphere_positions(pm: PlanningModel, q: np.ndarray) -> np.ndarray:
     return np.einsum("sij,sj->si", T[s, :3, :3], pm.spheres.local) + T[s, :3, 3]
 
 
+def sphere_positions_many(pm: PlanningModel, qs: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """Sphere positions (n, S, 3) and moving-joint placements (n, J, 4, 4) at each configuration of
+    qs (n, nq): `sphere_positions` of each, the same values, with one einsum for all of them."""
+    T = np.empty((len(qs), len(pm.moving_joints), 4, 4))
+    for k, q in enumerate(qs):
+        pin.forwardKinematics(pm.model, pm.data, q)
+        T[k] = _placements(pm)
+    s = pm.sphere_slot
+    return np.einsum("nsij,sj->nsi", T[:, s, :3, :3], pm.spheres.local) + T[:, s, :3][..., 3], T
+
+
 def _placements(pm: PlanningModel) -> np.ndarray:
     """Homogeneous placements (J, 4, 4) of the moving joints after forward kinematics."""
     oMi = pm.data.oMi

@@ -167,6 +167,7 @@ def paused_run(tiny_dataset, tmp_path_factory):
             ("--windows-per-epoch", "512"),
             "windows_per_epoch is 256 in its checkpoint, 512 here (resume it with --windows-per-epoch 256)",
         ),
+        (("--delta-power", "0.5"), "delta_power is 1.0 in its checkpoint, 0.5 here (resume it with --delta-power 1.0)"),
     ],
 )
 def test_resume_with_another_training_config_is_refused(paused_run, change, message, capsys):
@@ -463,3 +464,64 @@ def test_two_ray_train_workers_train_checkpoint_and_resume(tiny_dataset, tmp_pat
     # A two-worker checkpoint resumed on one worker would replay rank 0's stream only: refused.
     r = trainer_cli(*common[:-2], "--epochs", "2", "--resume")
     assert r.returncode == 2 and "workers is 2 in its checkpoint, 1 here (resume it with --workers 2)" in r.stderr
+
+
+# --- speed without changing what is computed ----------------------------------------------
+def test_the_fast_mish_equals_torchs_in_value_and_gradient():
+    from trainer.model import Mish, _MishFunction
+
+    x = torch.cat(
+        [torch.linspace(-60, 60, 2001, dtype=torch.float64), torch.tensor([0.0, 1e4, -1e4], dtype=torch.float64)]
+    )
+    x.requires_grad_(True)
+    y = Mish()(x)
+    (g,) = torch.autograd.grad(y.sum(), x)
+    x2 = x.detach().clone().requires_grad_(True)
+    y2 = torch.nn.functional.mish(x2)
+    (g2,) = torch.autograd.grad(y2.sum(), x2)
+    torch.testing.assert_close(y, y2, rtol=1e-12, atol=1e-12)
+    torch.testing.assert_close(g, g2, rtol=1e-10, atol=1e-12)
+    assert torch.autograd.gradcheck(
+        _MishFunction.apply, (torch.randn(64, dtype=torch.float64, requires_grad=True) * 4,)
+    )
+    xf = torch.randn(4, 32, 16) * 5
+    torch.testing.assert_close(Mish()(xf), torch.nn.functional.mish(xf), rtol=1e-5, atol=1e-6)
+
+
+def test_compiled_and_eager_models_give_the_same_loss_on_one_batch(tiny_dataset, tmp_path):
+    """`trainer --compile` trains the compiled module on the plain module's parameters: the loss
+    it computes on a batch is the eager one (float rounding aside)."""
+    store, version = tiny_dataset
+    tr = Trainer(store, version, preset("tiny", seed=0), tmp_path, {})
+    batch = make_batch(tr.train, tr.norm, np.random.default_rng(0), 16)
+    eager = diffusion_loss(tr.model, tr.ddpm, batch, torch.Generator().manual_seed(0))
+    compiled = diffusion_loss(torch.compile(tr.model), tr.ddpm, batch, torch.Generator().manual_seed(0))
+    torch.testing.assert_close(compiled, eager, rtol=1e-4, atol=1e-6)
+
+
+def test_companded_offsets_train_and_act_in_physical_units(tiny_dataset, tmp_path):
+    """delta_power P: the network learns sign(z)|z|^P of the normalised offsets z; the policy
+    expands its samples back, so the recorded windows and the actions are in radians either way."""
+    from trainer.data import compand, expand
+    from trainer.policy import load_policy
+
+    z = np.linspace(-1, 1, 101)
+    np.testing.assert_allclose(expand(compand(z, 0.5), 0.5), z, atol=1e-12)
+    np.testing.assert_allclose(compand(np.array([0.04, -0.25]), 0.5), [0.2, -0.5])
+    store, version = tiny_dataset
+    tr = Trainer(store, version, preset("tiny", seed=0, delta_power=0.5, epochs=1), tmp_path, {})
+    lin = make_batch(tr.train, tr.norm, np.random.default_rng(1), 32)
+    comp = make_batch(tr.train, tr.norm, np.random.default_rng(1), 32, delta_power=0.5)
+    torch.testing.assert_close(comp.actions, torch.from_numpy(compand(lin.actions.numpy(), 0.5)).float())
+    assert comp.actions.abs().mean() > lin.actions.abs().mean()  # small offsets widened
+    tr.run()
+    policy = load_policy(tmp_path / "latest.pt")
+    assert policy.cfg.delta_power == 0.5
+    o, a, g, _ = tr.train.sample(np.random.default_rng(2), 4)
+    out = policy.act(o, g, torch.Generator().manual_seed(0))
+    # within the trained range of offsets around the last observed joints
+    q = o[:, -1:, o.shape[2] - a.shape[2] :]
+    lo, hi = tr.norm.lo["delta"], tr.norm.hi["delta"]
+    assert np.all(out - q >= lo - 1e-4) and np.all(out - q <= hi + 1e-4)
+    with pytest.raises(ValueError, match="delta_power must be in"):
+        preset("tiny", delta_power=1.5)

@@ -28,6 +28,12 @@ def _train(argv) -> int:
     )
     p.add_argument("--seed", type=int, default=0)
     p.add_argument(
+        "--delta-power",
+        type=float,
+        default=None,
+        help="compand the normalised action offsets z as sign(z)|z|^P, P in (0, 1] (default: the preset's)",
+    )
+    p.add_argument(
         "--resume",
         action="store_true",
         help="continue from the run folder's latest.pt (with the same dataset, preset, epochs, seed, "
@@ -87,7 +93,13 @@ def _train(argv) -> int:
     from trainer.train import Trainer
 
     try:
-        cfg = preset(args.preset, epochs=args.epochs, seed=args.seed, windows_per_epoch=args.windows_per_epoch)
+        cfg = preset(
+            args.preset,
+            epochs=args.epochs,
+            seed=args.seed,
+            windows_per_epoch=args.windows_per_epoch,
+            delta_power=args.delta_power,
+        )
     except ValueError as e:
         p.error(str(e))
     if args.threads:

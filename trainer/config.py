@@ -61,6 +61,11 @@ class TrainConfig:
     # RunTolerance(0, 0, 0) joins only chunks whose reset moved nothing at all.
     run_tolerance: RunTolerance = field(default_factory=RunTolerance)
     execute_horizon: int | None = None  # actions run before replanning in closed loop (None: all h_a)
+    # Companding of the normalised action offsets z in [-1, 1]: the network learns
+    # sign(z) |z|^delta_power. Below 1 it widens small offsets: in greedy data the contact
+    # windows' offsets fill only 6-8 % of the per-offset range that transits set (docs/trainer.md),
+    # so the same network error is a much smaller share of a push. 1.0 is the linear map.
+    delta_power: float = 1.0
     seed: int = 0
 
     def __post_init__(self):
@@ -84,6 +89,8 @@ class TrainConfig:
                 raise BadTrainConfig(f"{name} must be at least 1, got {getattr(self, name)}")
         if not self.lr > 0:
             raise BadTrainConfig(f"lr must be positive, got {self.lr}")
+        if not 0 < self.delta_power <= 1:
+            raise BadTrainConfig(f"delta_power must be in (0, 1], got {self.delta_power}")
         if not 0 <= self.val_fraction < 1:
             raise BadTrainConfig(f"val_fraction must be in [0, 1), got {self.val_fraction}")
 

@@ -162,6 +162,16 @@ class Normalizer:
         )
 
 
+def compand(z, power: float):
+    """sign(z) |z|^power: normalised offsets into the space the network learns (power 1: unchanged)."""
+    return z if power == 1.0 else np.sign(z) * np.abs(z) ** power
+
+
+def expand(s, power: float):
+    """The inverse of `compand`."""
+    return s if power == 1.0 else np.sign(s) * np.abs(s) ** (1.0 / power)
+
+
 def window_starts(run_starts: np.ndarray, run_ends: np.ndarray, h_a: int) -> np.ndarray:
     """Every step t at which a window fits its run: actions t .. t+h_a-1 and a goal after them."""
     return np.concatenate([np.arange(s, e - h_a - 1) for s, e in zip(run_starts, run_ends)] + [np.zeros(0, np.int64)])

@@ -12,13 +12,41 @@ from torch import nn
 from trainer.config import ModelConfig
 
 
+class _MishFunction(torch.autograd.Function):
+    """Mish, x tanh(softplus(x)), from one exp: tanh(softplus(x)) = n / (n + 2) with
+    n = e^x (e^x + 2). torch's own Mish kernel is not vectorised on this machine's CPUs: it took
+    a fifth of a training step, this takes half as long (bench/trainer.py). The values agree
+    with torch.nn.functional.mish to float rounding (tests/test_trainer.py)."""
+
+    @staticmethod
+    def forward(ctx, x: torch.Tensor) -> torch.Tensor:
+        e = torch.exp(x.clamp(max=20.0))  # past 20, tanh(softplus(x)) is 1 in float32
+        t = e.add(2.0).mul_(e)
+        t = t.div_(t + 2.0)
+        ctx.save_for_backward(x, t)
+        return x * t
+
+    @staticmethod
+    def backward(ctx, grad: torch.Tensor) -> torch.Tensor:
+        x, t = ctx.saved_tensors
+        # d/dx x tanh(sp(x)) = t + x (1 - t^2) sigmoid(x)
+        return (1 - t * t).mul_(torch.sigmoid(x)).mul_(x).add_(t).mul_(grad)
+
+
+class Mish(nn.Module):
+    """nn.Mish with the faster kernel above; no parameters, so state dicts are unchanged."""
+
+    def forward(self, x: torch.Tensor) -> torch.Tensor:
+        return cast(torch.Tensor, _MishFunction.apply(x))
+
+
 class StepEmbedding(nn.Module):
     """Sinusoidal embedding of the diffusion step, then an MLP."""
 
     def __init__(self, dim: int):
         super().__init__()
         self.dim = dim
-        self.mlp = nn.Sequential(nn.Linear(dim, dim * 4), nn.Mish(), nn.Linear(dim * 4, dim))
+        self.mlp = nn.Sequential(nn.Linear(dim, dim * 4), Mish(), nn.Linear(dim * 4, dim))
 
     def forward(self, k: torch.Tensor) -> torch.Tensor:
         half = self.dim // 2
@@ -31,7 +59,7 @@ class ConvBlock(nn.Sequential):
     """Conv1d, GroupNorm, Mish; keeps the length."""
 
     def __init__(self, c_in: int, c_out: int, k: int, groups: int):
-        super().__init__(nn.Conv1d(c_in, c_out, k, padding=k // 2), nn.GroupNorm(groups, c_out), nn.Mish())
+        super().__init__(nn.Conv1d(c_in, c_out, k, padding=k // 2), nn.GroupNorm(groups, c_out), Mish())
 
 
 class FiLMResBlock(nn.Module):
@@ -40,7 +68,7 @@ class FiLMResBlock(nn.Module):
     def __init__(self, c_in: int, c_out: int, cond_dim: int, k: int, groups: int):
         super().__init__()
         self.b1, self.b2 = ConvBlock(c_in, c_out, k, groups), ConvBlock(c_out, c_out, k, groups)
-        self.film = nn.Sequential(nn.Mish(), nn.Linear(cond_dim, 2 * c_out))
+        self.film = nn.Sequential(Mish(), nn.Linear(cond_dim, 2 * c_out))
         self.skip = nn.Conv1d(c_in, c_out, 1) if c_in != c_out else nn.Identity()
 
     def forward(self, x: torch.Tensor, cond: torch.Tensor) -> torch.Tensor:
@@ -57,8 +85,8 @@ class ConditionEncoder(nn.Module):
     def __init__(self, state_dim: int, goal_dim: int, h_o: int, dim: int, heads: int):
         super().__init__()
         self.goal_dim = goal_dim
-        self.obs = nn.Sequential(nn.Linear(state_dim, dim), nn.Mish(), nn.Linear(dim, dim))
-        self.goal = nn.Sequential(nn.Linear(2 * goal_dim, dim), nn.Mish(), nn.Linear(dim, dim))
+        self.obs = nn.Sequential(nn.Linear(state_dim, dim), Mish(), nn.Linear(dim, dim))
+        self.goal = nn.Sequential(nn.Linear(2 * goal_dim, dim), Mish(), nn.Linear(dim, dim))
         self.pos = nn.Parameter(torch.zeros(1, h_o + 1, dim))  # which history slot (or the goal) a token is
         self.attn = nn.MultiheadAttention(dim, heads, batch_first=True)
         self.norm = nn.LayerNorm(dim)

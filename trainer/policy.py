@@ -9,7 +9,7 @@ import numpy as np
 import torch
 
 from trainer.config import TrainConfig
-from trainer.data import Normalizer
+from trainer.data import Normalizer, compand, expand
 from trainer.device import autocast
 from trainer.errors import CheckpointRefused
 from trainer.model import DDPM, GoalConditionedUnet
@@ -61,13 +61,18 @@ class Policy:
         o = t(n.normalize("state", np.asarray(obs, np.float32)))
         g = t(n.normalize("goal", np.asarray(goal, np.float32)))
         q = np.asarray(obs, np.float32)[:, -1:, self.state_dim - self.action_dim :]  # actions are offsets from q
-        x0 = None if init is None else t(np.clip(n.normalize("delta", np.asarray(init, np.float32) - q), -1.0, 1.0))
+        p = self.cfg.delta_power
+        x0 = (
+            None
+            if init is None
+            else t(compand(np.clip(n.normalize("delta", np.asarray(init, np.float32) - q), -1.0, 1.0), p))
+        )
         shape = (o.shape[0], self.cfg.action_horizon, self.action_dim)
         with autocast(dev):
             x = DDPM(self.cfg.train_steps).sample(
                 self.model, shape, o, g, self.cfg.inference_steps, generator, x0, strength
             )
-        return n.unnormalize("delta", x.float().cpu().numpy()) + q
+        return n.unnormalize("delta", expand(x.float().cpu().numpy(), p)) + q
 
 
 def load_policy(path: str | Path, device: torch.device | str = "cpu") -> Policy:

@@ -20,7 +20,7 @@ from trainer.policy import CHECKPOINT_FORMAT
 # Compared in this order, then every TrainConfig field in its declaration order (a nested one
 # as `model.down_dims`, `run_tolerance.position`): preset, model, obs_horizon, action_horizon,
 # train_steps, inference_steps, batch_size, epochs, lr, weight_decay, warmup_steps, ema_power,
-# ema_max_decay, windows_per_epoch, val_fraction, run_tolerance, execute_horizon, seed. Every one
+# ema_max_decay, windows_per_epoch, val_fraction, run_tolerance, execute_horizon, delta_power, seed. Every one
 # shapes the network, the data it is trained on, the schedule, the random streams or the choice
 # of best.pt (execute_horizon and inference_steps set the held-out action error), so none may
 # differ; a config field added later is compared too.
@@ -49,6 +49,7 @@ _FLAGS = {
     "epochs": "--epochs",
     "seed": "--seed",
     "windows_per_epoch": "--windows-per-epoch",
+    "delta_power": "--delta-power",
 }
 _ABSENT = object()
 

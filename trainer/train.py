@@ -17,7 +17,7 @@ import torch
 from factory.fsio import atomic_open
 from factory.store import DatasetStore
 from trainer.config import TrainConfig
-from trainer.data import Normalizer, WindowSampler, delta_range, load_version, split_demos
+from trainer.data import Normalizer, WindowSampler, compand, delta_range, load_version, split_demos
 from trainer.device import autocast
 from trainer.model import DDPM, GoalConditionedUnet
 from trainer.policy import CHECKPOINT_FORMAT, Policy, build_model
@@ -37,9 +37,18 @@ class EMA:
     @torch.no_grad()
     def update(self, model: torch.nn.Module) -> None:
         d = self.decay()
-        for e, p in zip(self.model.parameters(), model.parameters()):
-            e.mul_(d).add_(p.detach(), alpha=1 - d)
+        # ema <- d ema + (1 - d) p for every parameter in one call (a Python loop over ~150
+        # tensors cost more than the arithmetic at the cpu preset's sizes)
+        torch._foreach_lerp_(list(self.model.parameters()), [p.detach() for p in model.parameters()], 1 - d)
         self.step += 1
+
+
+def make_optimizer(model: torch.nn.Module, cfg: TrainConfig) -> torch.optim.AdamW:
+    """AdamW with one fused kernel for all parameters: at the cpu preset's batch of 64, the
+    per-tensor update was a tenth of a step (bench/trainer.py)."""
+    return torch.optim.AdamW(
+        model.parameters(), lr=cfg.lr, betas=(0.95, 0.999), weight_decay=cfg.weight_decay, fused=True
+    )
 
 
 def lr_factor(step: int, warmup: int, total: int) -> float:
@@ -63,15 +72,21 @@ def make_batch(
     size: int,
     index=None,
     device: torch.device | str = "cpu",
+    delta_power: float = 1.0,
 ) -> Batch:
-    """Normalised windows; the actions become offsets from the last observed joints."""
+    """Normalised windows; the actions become offsets from the last observed joints, companded
+    by `delta_power` (TrainConfig.delta_power)."""
     o, a, g, _ = sampler.sample(rng, size, index)
     delta = a - o[:, -1:, o.shape[2] - a.shape[2] :]
 
     def t(x):
         return torch.from_numpy(np.ascontiguousarray(x, np.float32)).to(device)
 
-    return Batch(t(norm.normalize("state", o)), t(norm.normalize("delta", delta)), t(norm.normalize("goal", g)))
+    return Batch(
+        t(norm.normalize("state", o)),
+        t(compand(norm.normalize("delta", delta), delta_power)),
+        t(norm.normalize("goal", g)),
+    )
 
 
 def diffusion_loss(model, ddpm: DDPM, batch: Batch, gen: torch.Generator) -> torch.Tensor:
@@ -142,9 +157,7 @@ class Trainer:
         # rate on one CPU core, docs/trainer.md, "Speed") for a compile of a few minutes; it shares the
         # parameters, so checkpoints, the EMA and evaluation use the plain module.
         self.train_model = torch.compile(self.model) if compile else self.model
-        self.opt = torch.optim.AdamW(
-            self.model.parameters(), lr=cfg.lr, betas=(0.95, 0.999), weight_decay=cfg.weight_decay
-        )
+        self.opt = make_optimizer(self.model, cfg)
         self.ddpm = DDPM(cfg.train_steps)
         self.windows = cfg.windows_per_epoch or self.train.num_windows
         self.steps_per_epoch = max(1, self.windows // cfg.batch_size)
@@ -240,7 +253,9 @@ class Trainer:
         loss = diffusion_loss(
             self.train_model,
             self.ddpm,
-            make_batch(self.train, self.norm, self.rng, self.batch, device=self.device),
+            make_batch(
+                self.train, self.norm, self.rng, self.batch, device=self.device, delta_power=self.cfg.delta_power
+            ),
             self.gen,
         )
         self.opt.zero_grad(set_to_none=True)
@@ -259,7 +274,12 @@ class Trainer:
         rng, gen = np.random.default_rng(12345), torch.Generator().manual_seed(12345)
         idx = rng.integers(0, sampler.num_windows, n)
         return float(
-            diffusion_loss(self.ema.model, self.ddpm, make_batch(sampler, self.norm, rng, n, idx, self.device), gen)
+            diffusion_loss(
+                self.ema.model,
+                self.ddpm,
+                make_batch(sampler, self.norm, rng, n, idx, self.device, self.cfg.delta_power),
+                gen,
+            )
         )
 
     @torch.no_grad()

@@ -6,7 +6,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from factory.contact.geometry import cross, point_box_local, sphere_shape, sphere_sphere
+from factory.contact.geometry import cross, point_box_local, sphere_shape, sphere_shape_distance, sphere_sphere
 from factory.planning_model import PlanningModel, kinematics, sphere_positions
 
 
@@ -135,7 +135,7 @@ def clearance(pm: PlanningModel, q: np.ndarray) -> tuple[np.ndarray, np.ndarray]
     centers = sphere_positions(pm, q)  # runs forward kinematics, so oMi below is current
     T_o = pm.data.oMi[pm.obj_joint]
     sp = pm.spheres
-    phi_o = sphere_shape(centers, sp.radius, T_o.rotation, T_o.translation, pm.scene.obj.shape)[0]
+    phi_o = sphere_shape_distance(centers, sp.radius, T_o.rotation, T_o.translation, pm.scene.obj.shape)
     ia, ib = pm.robot_pairs[:, 0], pm.robot_pairs[:, 1]
     d = centers[ia] - centers[ib]
     return phi_o, np.sqrt(np.einsum("ij,ij->i", d, d)) - sp.radius[ia] - sp.radius[ib]

@@ -96,3 +96,48 @@ def sphere_shape(centers, radii, R, t, shape):
     n = n_l @ R.T
     p_b = c_l @ R.T + t
     return phi - radii, n, centers - radii[:, None] * n, p_b
+
+
+def cylinder_distance_local(p, radius: float, half_height: float) -> np.ndarray:
+    """The signed distance of `point_cylinder_local` alone, by the same arithmetic (the same
+    values to the bit), without normals or closest points: the collision checker's hot path."""
+    x, y, z = p[:, 0], p[:, 1], p[:, 2]
+    rho = np.sqrt(x * x + y * y)
+    d_side = rho - radius
+    d_cap = np.abs(z) - half_height
+    phi = d_side.copy()
+    other = d_cap > np.minimum(d_side, 0.0)
+    if other.any():
+        rim = other & (d_side > 0) & (d_cap > 0)
+        cap = other & ~rim & (d_cap > d_side)
+        phi[cap] = d_cap[cap]
+        if rim.any():
+            xr, yr, zr, rr = x[rim], y[rim], z[rim], rho[rim]
+            inv = 1.0 / np.maximum(rr, _EPS)
+            rx = np.where(rr > _EPS, xr * inv, 1.0)
+            ry = np.where(rr > _EPS, yr * inv, 0.0)
+            sz = np.where(zr >= 0.0, 1.0, -1.0)
+            edge = np.column_stack([radius * rx, radius * ry, sz * half_height])
+            phi[rim] = np.linalg.norm(p[rim] - edge, axis=1)
+    return phi
+
+
+def box_distance_local(p, half_size) -> np.ndarray:
+    """The signed distance of `point_box_local` alone, by the same arithmetic."""
+    q = np.abs(p) - np.asarray(half_size, float)
+    dist_out = np.linalg.norm(np.maximum(q, 0.0), axis=1)
+    return np.where(dist_out <= _EPS, q.max(axis=1), dist_out)
+
+
+def object_distance_local(local, shape) -> np.ndarray:
+    """Signed distances of points in the object's frame to its surface (a cylinder or a box)."""
+    if isinstance(shape, Cylinder):
+        return cylinder_distance_local(local, shape.radius, 0.5 * shape.height)
+    if isinstance(shape, Box):
+        return box_distance_local(local, 0.5 * np.asarray(shape.size))
+    raise TypeError(f"no distance function for {type(shape).__name__}")
+
+
+def sphere_shape_distance(centers, radii, R, t, shape) -> np.ndarray:
+    """The signed distances of `sphere_shape` alone (the same values)."""
+    return object_distance_local((centers - t) @ R, shape) - radii

@@ -5,20 +5,48 @@ from __future__ import annotations
 import numpy as np
 
 from factory.contact import ContactModel, clearance
+from factory.contact.geometry import object_distance_local
+from factory.planning_model import sphere_positions_many
 
 
 def min_clearance(cm: ContactModel, q: np.ndarray, robot: int | None = None) -> float:
     """Smallest signed distance at q over the object pairs and robot pairs (of one robot, or all)."""
-    phi_o, gap = clearance(cm.pm, q)
-    if robot is not None:
-        sp = cm.pm.spheres.robot
-        pr = cm.pm.robot_pairs
-        phi_o = phi_o[sp == robot]
-        gap = gap[(sp[pr[:, 0]] == robot) | (sp[pr[:, 1]] == robot)]
-    return float(min(phi_o.min(initial=np.inf), gap.min(initial=np.inf)))
+    return float(min_clearances(cm, np.asarray(q, float)[None], robot)[0])
 
 
 def object_clearance(cm: ContactModel, q: np.ndarray, robot: int) -> float:
     """Smallest signed distance between one robot's spheres and the object."""
     phi_o, _ = clearance(cm.pm, q)
     return float(phi_o[cm.pm.spheres.robot == robot].min())
+
+
+def min_clearances(cm: ContactModel, qs: np.ndarray, robot: int | None = None) -> np.ndarray:
+    """`min_clearance` of each configuration in qs (n, nq): forward kinematics one configuration at
+    a time, then the distances of all of them in one pass of array arithmetic, with no normals or
+    witness points. The values equal, to the bit, those of `clearance` one configuration at a
+    time (tested), so plans do not change; a line check's points cost a quarter as much."""
+    pm = cm.pm
+    qs = np.asarray(qs, float)
+    n, sp = len(qs), pm.spheres
+    centers, T = sphere_positions_many(pm, qs)
+    R, t = T[:, pm.obj_slot, :3, :3], T[:, pm.obj_slot, None, :3, 3]
+    local = np.matmul(centers - t, R).reshape(-1, 3)
+    phi_o = object_distance_local(local, pm.scene.obj.shape).reshape(n, -1) - sp.radius
+    pr = pm.robot_pairs
+    if robot is not None:
+        phi_o = phi_o[:, sp.robot == robot]
+        pr = pr[(sp.robot[pr[:, 0]] == robot) | (sp.robot[pr[:, 1]] == robot)]
+    d = (centers[:, pr[:, 0]] - centers[:, pr[:, 1]]).reshape(-1, 3)
+    gap = (np.sqrt(np.einsum("ij,ij->i", d, d)).reshape(n, -1) - sp.radius[pr[:, 0]]) - sp.radius[pr[:, 1]]
+    return np.minimum(phi_o.min(axis=1, initial=np.inf), gap.min(axis=1, initial=np.inf))
+
+
+def first_failure(fails, n: int, block: int = 12) -> int | None:
+    """The first index in [0, n) that fails, or None; `fails(lo, hi)` tests indices lo..hi-1 at
+    once (a bool array). Blocks keep the early exit of a one-by-one loop for a line that hits
+    something near its start."""
+    for lo in range(0, n, block):
+        bad = np.flatnonzero(fails(lo, min(n, lo + block)))
+        if len(bad):
+            return lo + int(bad[0])
+    return None

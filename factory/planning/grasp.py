@@ -14,7 +14,7 @@ import numpy as np
 
 from factory.contact import ContactModel
 from factory.errors import BadConfig, require_positive
-from factory.planning.collision import min_clearance, object_clearance
+from factory.planning.collision import first_failure, min_clearance, min_clearances, object_clearance
 from factory.tasks import Task
 
 
@@ -106,11 +106,24 @@ def sample_arm(
         a[j] = value
         return a
 
+    def first_hit(j: int, values: np.ndarray) -> int | None:
+        """The first k >= 1 at which joint j set to values[k] is not clear (values[0] is)."""
+
+        def fails(lo: int, hi: int) -> np.ndarray:
+            r = np.repeat(base[None], hi - lo, axis=0)
+            r[:, sl] = arm
+            r[:, sl.start + j] = values[1 + lo : 1 + hi]
+            q = np.hstack([np.broadcast_to(q_obj, (hi - lo, len(q_obj))), r])
+            return ~(min_clearances(cm, q, robot) > cfg.min_gap)
+
+        k = first_failure(fails, len(values) - 1)
+        return None if k is None else k + 1
+
     if not clear(arm):
         return None
     far = arm.copy()
     grid = np.linspace(sweeps[0, 0], sweeps[0, 1], cfg.sweep_samples)
-    hit = next((k for k in range(1, len(grid)) if not clear(with_joint(0, grid[k]))), None)
+    hit = first_hit(0, grid)
     if hit is None:
         return None  # the sweep never meets the object
     arm[0] = _bisect(lambda v: clear(with_joint(0, v)), grid[hit - 1], grid[hit], cfg.sweep_tolerance)
@@ -119,7 +132,7 @@ def sample_arm(
     # object, the elbow having passed through it) and bisecting at the first collision.
     end = sweeps[1, 1]
     walk = np.linspace(arm[1], end, max(2, int(np.ceil(abs(end - arm[1]) / cfg.envelop_step)) + 1))
-    hit = next((k for k in range(1, len(walk)) if not clear(with_joint(1, walk[k]))), None)
+    hit = first_hit(1, walk)
     if hit is None:
         arm[1] = end
     else:

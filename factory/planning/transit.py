@@ -22,7 +22,7 @@ import numpy as np
 
 from factory.contact import ContactModel
 from factory.errors import BadConfig, require_positive
-from factory.planning.collision import min_clearance
+from factory.planning.collision import first_failure, min_clearance, min_clearances
 from factory.planning.grasp import Grasp, robot_slices
 from factory.planning.plan_contact import padded_limits
 from factory.tasks import Task
@@ -68,8 +68,21 @@ class _Checker:
         return self.clearance(x) >= (self.relax if relaxed else self.cfg.margin)
 
     def line(self, a, b, relaxed: bool | None = None) -> bool:
+        """Every point at `resolution` from a to b is free (checked in blocks: the same verdict
+        as one point at a time, at a third of the cost per point)."""
         n = max(1, int(np.ceil(np.max(np.abs(b - a)) / self.cfg.resolution)))
-        return all(self.free(a + (b - a) * (k / n), relaxed) for k in range(n + 1))
+        pts = a + (b - a) * (np.arange(n + 1) / n)[:, None]
+        if relaxed is None:
+            near = np.minimum(np.abs(pts - self.start).max(axis=1), np.abs(pts - self.goal).max(axis=1))
+            floor = np.where(near < self.cfg.approach_radius, self.relax, self.cfg.margin)
+        else:
+            floor = np.full(n + 1, self.relax if relaxed else self.cfg.margin)
+
+        def fails(lo: int, hi: int) -> np.ndarray:
+            q = np.hstack([np.broadcast_to(self.q_obj, (hi - lo, len(self.q_obj))), pts[lo:hi]])
+            return min_clearances(self.cm, q) < floor[lo:hi]
+
+        return first_failure(fails, n + 1) is None
 
     def path(self, path, leave: int = 0, arrive: int = 0) -> bool:
         """The first `leave` and last `arrive` legs are relaxed; the rest keep the margin (or, with
