@@ -98,6 +98,7 @@ def client_main(argv=None) -> int:
         "time_limit": rc.time_limit,
         "execute": args.execute or md["execute_horizon"],
         "warm_start": args.warm_start,
+        "ensemble": args.ensemble,
         "dataset_version": md["dataset_version"],
         "checkpoint_sha256": md["checkpoint_sha256"],
     }

@@ -24,6 +24,13 @@ def add_eval_args(p: Parser) -> None:
         help="actions executed per chunk before replanning (default: the policy's execute horizon)",
     )
     p.add_argument("--warm-start", action="store_true", help="denoise each chunk from the rest of the previous one")
+    p.add_argument(
+        "--ensemble",
+        type=float,
+        default=0.0,
+        help="temporal ensembling: blend each new chunk's first actions with the unexecuted rest of "
+        "the previous chunk, weight W on the old falling linearly to 0 across the overlap (W in [0, 1); needs --execute below h_a)",
+    )
     p.add_argument("--json", action="store_true", help="last line: one JSON object of the metrics")
 
 
@@ -35,15 +42,18 @@ def check_eval_args(p: Parser, args, h_a: int | None = None, execute_default: in
         p.error("--seed must be non-negative")
     if args.time_limit is not None and not 0 < args.time_limit <= 3600:
         p.error("--time-limit must be in (0, 3600] seconds")
+    if not 0 <= args.ensemble < 1:
+        p.error(f"--ensemble must be in [0, 1), got {args.ensemble}")
     if h_a is None:
         return None
     from factory.evaluation import TIME_LIMIT, BadEvalConfig, EvalConfig, check_rollout
 
     if args.execute is not None and not 1 <= args.execute <= h_a:
         p.error(f"--execute must be in [1, {h_a}] (the policy's h_a)")
-    rc = EvalConfig(args.time_limit or TIME_LIMIT, args.execute, args.warm_start)
+    rc = EvalConfig(args.time_limit or TIME_LIMIT, args.execute, args.warm_start, ensemble=args.ensemble)
     try:
         check_rollout(rc, h_a, execute_default or h_a)
     except BadEvalConfig as e:
-        p.error(f"--warm-start: {e}" if args.warm_start else str(e))
+        flag = "--warm-start" if args.warm_start else "--ensemble" if args.ensemble else None
+        p.error(f"{flag}: {e}" if flag else str(e))
     return rc

@@ -163,6 +163,10 @@ class EvalConfig:
     # rad: tilt beyond which an upright task's episode fails; None: the data generator's default
     # (`trainer eval` passes the limit its checkpoint's dataset recorded).
     max_tilt: float | None = None
+    # Temporal ensembling: the first h_a - execute actions of a new chunk are blended with the
+    # previous chunk's unexecuted rest, weight `ensemble` on the old at the first action falling
+    # linearly to 0 at the end of the overlap (`ensemble_chunk`). 0: off.
+    ensemble: float = 0.0
 
     def __post_init__(self):
         if not 0 < self.time_limit <= 3600:
@@ -171,6 +175,8 @@ class EvalConfig:
             raise BadEvalConfig(f"max_tilt must be positive, got {self.max_tilt}")
         if self.execute is not None and self.execute < 1:
             raise BadEvalConfig(f"execute must be at least 1, got {self.execute}")
+        if not 0 <= self.ensemble < 1:
+            raise BadEvalConfig(f"ensemble must be in [0, 1), got {self.ensemble}")
 
 
 def check_rollout(cfg: EvalConfig, h_a: int, execute_default: int) -> int:
@@ -182,7 +188,21 @@ def check_rollout(cfg: EvalConfig, h_a: int, execute_default: int) -> int:
         raise BadEvalConfig(
             f"warm start needs an unexecuted rest of the chunk: execute ({execute}) must be below h_a ({h_a})"
         )
+    if cfg.ensemble and execute == h_a:
+        raise BadEvalConfig(f"ensembling needs chunks that overlap: execute ({execute}) must be below h_a ({h_a})")
     return execute
+
+
+def ensemble_chunk(new: np.ndarray, previous: np.ndarray, execute: int, weight: float) -> np.ndarray:
+    """`new` (h_a, A) with its first h_a - execute actions blended with the unexecuted rest of
+    `previous` (the same time steps): weight `weight` on the old at the first, falling linearly
+    to 0 after the overlap, so a chunk that changes its mind does so gradually."""
+    rest = previous[execute:]
+    m = len(rest)
+    w = (weight * (1.0 - np.arange(m) / m))[:, None]
+    out = np.array(new, copy=True)
+    out[:m] = w * rest + (1.0 - w) * new[:m]
+    return out
 
 
 def warm_start_init(chunk: np.ndarray, execute: int) -> np.ndarray:
@@ -241,6 +261,10 @@ def rollout(
         actions = act(obs, np.tile(goal, (len(live), 1)), chunk_seed(seed, chunk), init)
         chunk_times.append((time.perf_counter() - t0) * 1e3)
         chunk += 1
+        if cfg.ensemble and last_chunk:
+            actions = np.array(
+                [ensemble_chunk(actions[j], last_chunk[i], execute, cfg.ensemble) for j, i in enumerate(live)]
+            )
         last_chunk = {i: actions[j] for j, i in enumerate(live)}
         for k in range(min(execute, steps - t)):
             for j, i in enumerate(live):

@@ -281,6 +281,34 @@ def test_warm_start_continues_the_chunk_and_needs_an_unexecuted_rest():
         check_rollout(EvalConfig(warm_start=True), 8, 8)
 
 
+def test_ensembling_blends_the_overlap_with_the_previous_chunk_and_needs_one(tiny_checkpoint):
+    from factory.evaluation import EvalConfig, check_rollout, ensemble_chunk
+
+    old = np.zeros((8, 2), np.float32)
+    new = np.ones((8, 2), np.float32)
+    out = ensemble_chunk(new, old, 4, 0.5)  # overlap: the old chunk's steps 4..7 = the new one's 0..3
+    np.testing.assert_allclose(out[:4, 0], [0.5, 0.625, 0.75, 0.875])  # weight on the old: 0.5 falling to 0
+    np.testing.assert_array_equal(out[4:], new[4:])
+    assert check_rollout(EvalConfig(execute=4, ensemble=0.5), 8, 8) == 4
+    with pytest.raises(ValueError, match="chunks that overlap"):
+        check_rollout(EvalConfig(ensemble=0.5), 8, 8)
+    # The tiny preset executes its whole chunk: nothing overlaps, so the option is refused.
+    cmd = [sys.executable, "-m", "trainer.cli", "eval", "--checkpoint", str(tiny_checkpoint), "--episodes", "1"]
+    r = subprocess.run([*cmd, "--ensemble", "0.5"], capture_output=True, text=True)
+    assert r.returncode == 2 and r.stderr.strip().splitlines() == [
+        "trainer eval: error: --ensemble: ensembling needs chunks that overlap: execute (60) must be below h_a (60)"
+    ]
+    r = subprocess.run([*cmd, "--ensemble", "1.0"], capture_output=True, text=True)
+    assert r.returncode == 2 and "--ensemble must be in [0, 1), got 1.0" in r.stderr
+    r = subprocess.run(
+        [*cmd, "--ensemble", "0.5", "--execute", "30", "--time-limit", "3", "--json", "--threads", "1"],
+        capture_output=True,
+        text=True,
+    )
+    assert r.returncode == 0, r.stderr
+    assert json.loads(r.stdout.strip().splitlines()[-1])["ensemble"] == 0.5  # recorded with the metrics
+
+
 def test_timeouts_that_turned_the_object_are_counted():
     from factory.evaluation import EvalResult
 

@@ -230,6 +230,7 @@ def _eval(argv) -> int:
         "time_limit": rc.time_limit,
         "execute": args.execute or policy.cfg.execute,
         "warm_start": args.warm_start,
+        "ensemble": args.ensemble,
         "dataset_version": policy.meta.get("dataset_version"),
     }
     if args.video:
