@@ -1,15 +1,18 @@
 """Trainer speed: training samples/s at batch 256, sampler windows/s, and the latency of one
 20-step action chunk at batch 1 and batch 100, against a reference 1D U-Net of the same widths.
 
-    python bench/trainer.py [--preset cpu|paper|tiny] [--threads N] [--steps 5] [--compile]
+    python bench/trainer.py [--preset cpu|paper|tiny] [--threads N] [--steps 5] [--rounds 3] [--compile]
 
 The reference is written here from the Diffusion Policy paper's description of its CNN denoiser:
 residual blocks of Conv1d-GroupNorm-Mish with FiLM from one global condition (the diffusion-step
 embedding concatenated with the flattened observations and goal), two blocks and a stride-2
 convolution per level, transposed convolutions up. It has no encoder: the condition is the raw
 vector. `ratio_vs_reference` is our training rate over its training rate, timed in the same
-process; with `--compile` ours is also timed under torch.compile (`trainer --compile`) and
-`compiled_ratio_vs_reference` compares that with the eager reference.
+process, alternating, at batch 256 (`preset_batch_ratio_vs_reference`: at the preset's batch). A
+training step includes the optimiser and the EMA: ours as trainer/train.py runs them (fused
+AdamW, one-call EMA), the reference's as a plain implementation would (torch's default AdamW, a
+per-tensor EMA loop). With `--compile` ours is also timed under torch.compile (`trainer
+--compile`) and `compiled_ratio_vs_reference` compares that with the eager reference.
 
 Uses synthetic episodes shaped like IiwaBimanual data (100 demos' worth of steps, 9-dim state,
 6-dim action) so it needs no dataset. Last line: one JSON object.
@@ -18,6 +21,7 @@ Uses synthetic episodes shaped like IiwaBimanual data (100 demos' worth of steps
 from __future__ import annotations
 
 import argparse
+import copy
 import json
 import sys
 import time
@@ -33,7 +37,7 @@ from trainer.config import preset  # noqa: E402
 from trainer.data import Episodes, Normalizer, WindowSampler, delta_range  # noqa: E402
 from trainer.model import DDPM  # noqa: E402
 from trainer.policy import Policy, build_model  # noqa: E402
-from trainer.train import diffusion_loss, make_batch  # noqa: E402
+from trainer.train import EMA, diffusion_loss, make_batch, make_optimizer  # noqa: E402
 
 
 def synthetic(n_steps: int = 200_000, n_episodes: int = 2000, seed: int = 0) -> Episodes:
@@ -114,9 +118,25 @@ class ReferenceUnet(nn.Module):
         return self.out(h).transpose(1, 2)
 
 
-def train_rate(model, sampler, norm, ddpm, batch: int, steps: int, rounds: int = 3) -> float:
-    """Median samples/s over `rounds` timings of `steps` optimiser steps (one warm-up step first)."""
-    opt = torch.optim.AdamW(model.parameters(), lr=1e-4)
+def reference_ema_update(ema: nn.Module, model: nn.Module, decay: float) -> None:
+    """The EMA step as Diffusion Policy's EMAModel writes it: one update per parameter tensor."""
+    with torch.no_grad():
+        for e, p in zip(ema.parameters(), model.parameters()):
+            e.mul_(decay).add_(p.detach(), alpha=1 - decay)
+
+
+def train_rate(model, sampler, norm, ddpm, batch: int, steps: int, rounds: int = 3, ours: bool = True) -> float:
+    """Median samples/s over `rounds` timings of `steps` training steps (one warm-up step first).
+    A step is what the trainer runs: batch, loss, backward, AdamW, EMA. `ours`: the trainer's
+    optimiser and EMA (trainer/train.py); otherwise the reference's (torch's default AdamW and a
+    per-tensor EMA loop)."""
+    cfg = preset("cpu")
+    if ours:
+        opt = make_optimizer(model, cfg)
+        ema = EMA(model, cfg.ema_power, cfg.ema_max_decay)
+    else:
+        opt = torch.optim.AdamW(model.parameters(), lr=1e-4)
+        ref_ema = copy.deepcopy(model).requires_grad_(False)
     rng, gen = np.random.default_rng(0), torch.Generator().manual_seed(0)
 
     def step():
@@ -124,6 +144,10 @@ def train_rate(model, sampler, norm, ddpm, batch: int, steps: int, rounds: int =
         opt.zero_grad()
         loss.backward()
         opt.step()
+        if ours:
+            ema.update(model)
+        else:
+            reference_ema_update(ref_ema, model, 0.999)
 
     step()
     rates = []
@@ -139,7 +163,8 @@ def main() -> int:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--preset", default="cpu")
     ap.add_argument("--threads", type=int, default=None)
-    ap.add_argument("--steps", type=int, default=5, help="timed training steps")
+    ap.add_argument("--steps", type=int, default=5, help="timed training steps at batch 256")
+    ap.add_argument("--rounds", type=int, default=3, help="alternating timings of ours and the reference (median)")
     ap.add_argument("--compile", action="store_true", help="also time our U-Net under torch.compile")
     args = ap.parse_args()
     if args.threads:
@@ -169,8 +194,17 @@ def main() -> int:
     ref_params = sum(p.numel() for p in ref.parameters())
     ddpm = DDPM(cfg.train_steps)
     b = 256
-    train_per_s = train_rate(model, sampler, norm, ddpm, b, args.steps)
-    ref_per_s = train_rate(ref, sampler, norm, ddpm, b, args.steps)
+    # Ours and the reference alternate, so a change in the machine's load hits both alike.
+    ours_r, ref_r, ours_p, ref_p = [], [], [], []
+    for _ in range(args.rounds):
+        ours_r.append(train_rate(model, sampler, norm, ddpm, b, args.steps, 1))
+        ref_r.append(train_rate(ref, sampler, norm, ddpm, b, args.steps, 1, ours=False))
+        if cfg.batch_size != b:
+            k = args.steps * b // cfg.batch_size
+            ours_p.append(train_rate(model, sampler, norm, ddpm, cfg.batch_size, k, 1))
+            ref_p.append(train_rate(ref, sampler, norm, ddpm, cfg.batch_size, k, 1, ours=False))
+    train_per_s, ref_per_s = float(np.median(ours_r)), float(np.median(ref_r))
+    preset_rates = (float(np.median(ours_p)), float(np.median(ref_p))) if ours_p else (train_per_s, ref_per_s)
     compiled_per_s = (
         train_rate(torch.compile(build_model(cfg, 9, 6)), sampler, norm, ddpm, b, args.steps) if args.compile else None
     )
@@ -208,6 +242,10 @@ def main() -> int:
         "train_samples_per_s": round(train_per_s, 1),
         "reference_train_samples_per_s": round(ref_per_s, 1),
         "ratio_vs_reference": round(train_per_s / ref_per_s, 3),
+        "preset_batch": cfg.batch_size,
+        "preset_batch_train_samples_per_s": round(preset_rates[0], 1),
+        "preset_batch_reference_samples_per_s": round(preset_rates[1], 1),
+        "preset_batch_ratio_vs_reference": round(preset_rates[0] / preset_rates[1], 3),
         **(
             {
                 "compiled_train_samples_per_s": round(compiled_per_s, 1),
@@ -226,6 +264,10 @@ def main() -> int:
     print(
         f"  reference U-Net: {ref_params / 1e6:.2f} M parameters, {ref_per_s:.0f} samples/s, "
         f"{ref_lat:.1f} ms per batch-1 chunk; ours/reference {out['ratio_vs_reference']}x"
+    )
+    print(
+        f"  at the preset's batch {cfg.batch_size}: {preset_rates[0]:.0f} against {preset_rates[1]:.0f} samples/s, "
+        f"{out['preset_batch_ratio_vs_reference']}x"
     )
     print(
         f"  training: {train_per_s:.0f} samples/s at batch 256; sampler: {windows_per_s:.0f} windows/s "

@@ -9,7 +9,7 @@ moving body that carries them.
 
 from __future__ import annotations
 
-from dataclasses import dataclass
+from dataclasses import dataclass, field
 
 import numpy as np
 import pinocchio as pin
@@ -61,6 +61,8 @@ class PlanningModel:
     boxes: BoxTable | None = None  # robot boxes, met by the object's contact points
     box_slot: np.ndarray | None = None  # (K,) index of each box's joint in `moving_joints`
     obj_points: np.ndarray | None = None  # (N, 3) the object's contact points in its frame
+    # Index tables that queries derive from the fields above once (factory/planning/collision.py).
+    cache: dict = field(default_factory=dict, repr=False, compare=False)
 
     @property
     def nq(self) -> int:

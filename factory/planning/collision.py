@@ -2,11 +2,13 @@
 
 from __future__ import annotations
 
+from dataclasses import dataclass
+
 import numpy as np
 
 from factory.contact import ContactModel, clearance
 from factory.contact.geometry import object_distance_local
-from factory.planning_model import sphere_positions_many
+from factory.planning_model import PlanningModel, sphere_positions_many
 
 
 def min_clearance(cm: ContactModel, q: np.ndarray, robot: int | None = None) -> float:
@@ -20,6 +22,30 @@ def object_clearance(cm: ContactModel, q: np.ndarray, robot: int) -> float:
     return float(phi_o[cm.pm.spheres.robot == robot].min())
 
 
+@dataclass(frozen=True)
+class _Pairs:
+    """What one clearance query of a robot (or of all) reads: the object-sphere mask and the
+    sphere pairs with their radii, gathered once per planning model."""
+
+    spheres: np.ndarray  # (S,) bool
+    a: np.ndarray  # (P,) first sphere of each pair
+    b: np.ndarray
+    r_a: np.ndarray  # (P,) their radii
+    r_b: np.ndarray
+
+
+def _pairs(pm: PlanningModel, robot: int | None) -> _Pairs:
+    key = ("clearance_pairs", robot)
+    if key not in pm.cache:
+        sp, pr = pm.spheres, pm.robot_pairs
+        mask = np.ones(len(sp.radius), bool) if robot is None else sp.robot == robot
+        if robot is not None:
+            pr = pr[(sp.robot[pr[:, 0]] == robot) | (sp.robot[pr[:, 1]] == robot)]
+        a, b = np.ascontiguousarray(pr[:, 0]), np.ascontiguousarray(pr[:, 1])
+        pm.cache[key] = _Pairs(mask, a, b, sp.radius[a], sp.radius[b])
+    return pm.cache[key]
+
+
 def min_clearances(cm: ContactModel, qs: np.ndarray, robot: int | None = None) -> np.ndarray:
     """`min_clearance` of each configuration in qs (n, nq): forward kinematics one configuration at
     a time, then the distances of all of them in one pass of array arithmetic, with no normals or
@@ -27,17 +53,16 @@ def min_clearances(cm: ContactModel, qs: np.ndarray, robot: int | None = None) -
     time (tested), so plans do not change; a line check's points cost a quarter as much."""
     pm = cm.pm
     qs = np.asarray(qs, float)
-    n, sp = len(qs), pm.spheres
+    n = len(qs)
+    pairs = _pairs(pm, robot)
     centers, T = sphere_positions_many(pm, qs)
     R, t = T[:, pm.obj_slot, :3, :3], T[:, pm.obj_slot, None, :3, 3]
     local = np.matmul(centers - t, R).reshape(-1, 3)
-    phi_o = object_distance_local(local, pm.scene.obj.shape).reshape(n, -1) - sp.radius
-    pr = pm.robot_pairs
+    phi_o = object_distance_local(local, pm.scene.obj.shape).reshape(n, -1) - pm.spheres.radius
     if robot is not None:
-        phi_o = phi_o[:, sp.robot == robot]
-        pr = pr[(sp.robot[pr[:, 0]] == robot) | (sp.robot[pr[:, 1]] == robot)]
-    d = (centers[:, pr[:, 0]] - centers[:, pr[:, 1]]).reshape(-1, 3)
-    gap = (np.sqrt(np.einsum("ij,ij->i", d, d)).reshape(n, -1) - sp.radius[pr[:, 0]]) - sp.radius[pr[:, 1]]
+        phi_o = phi_o[:, pairs.spheres]
+    d = (centers[:, pairs.a] - centers[:, pairs.b]).reshape(-1, 3)
+    gap = (np.sqrt(np.einsum("ij,ij->i", d, d)).reshape(n, -1) - pairs.r_a) - pairs.r_b
     return np.minimum(phi_o.min(axis=1, initial=np.inf), gap.min(axis=1, initial=np.inf))
 
 
