@@ -113,7 +113,7 @@ def main() -> int:
             if ev["type"] == "progress":
                 print(
                     f"  {d['accepted']}/{args.num_demos} accepted, {d['attempted']} done, {d['rejected']} rejected, "
-                    f"{d['demos_per_minute']:.1f} demos/min",
+                    f"{d['demos_per_minute']:.1f} attempts/min",
                     flush=True,
                 )
             elif "state" in d:
