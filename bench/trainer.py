@@ -213,7 +213,7 @@ def main() -> int:
     policy = Policy(model, norm, cfg, {})
     lat = {}
     for batch in (1, 100):
-        o, _, g, _ = sampler.sample(rng, batch)
+        o, _, g, _ = sampler.sample(rng, batch, raw=True)
         policy.act(o, g)  # warm-up
         times = []
         for _ in range(5 if batch == 1 else 2):
@@ -223,7 +223,7 @@ def main() -> int:
         lat[batch] = float(np.median(times))
     ref.eval()
     with torch.no_grad():
-        o, _, g, _ = sampler.sample(rng, 1)
+        o, _, g, _ = sampler.sample(rng, 1, raw=True)
         ot, gt = (
             torch.from_numpy(norm.normalize("state", o)).float(),
             torch.from_numpy(norm.normalize("goal", g)).float(),

@@ -5,12 +5,17 @@ from __future__ import annotations
 import json
 import sys
 
-from factory.cliargs import Parser, add_eval_args, check_eval_args
+from factory.cliargs import Parser, add_eval_args, check_eval_args, hybrid_or_exit
 
 
 def server_main(argv=None) -> int:
     p = Parser(prog="policy-server", description="serve a trained checkpoint over REST and a msgpack WebSocket")
     p.add_argument("--checkpoint", required=True, help="a checkpoint file, or its s3:// URL")
+    p.add_argument(
+        "--adjust-checkpoint",
+        default=None,
+        help="serve a hybrid pair: this checkpoint answers requests with policy=adjust",
+    )
     p.add_argument("--host", default="127.0.0.1")
     p.add_argument("--port", type=int, default=8100)
     p.add_argument("--threads", type=int, default=None, help="torch CPU threads for inference")
@@ -26,6 +31,7 @@ def server_main(argv=None) -> int:
     from trainer.runs import checkpoint_or_exit
 
     checkpoint = checkpoint_or_exit(p, args.checkpoint)  # an s3:// URL is fetched into the cache
+    adjust = checkpoint_or_exit(p, args.adjust_checkpoint) if args.adjust_checkpoint else None
     device = device_or_exit(p, args.device)
 
     import torch
@@ -36,7 +42,7 @@ def server_main(argv=None) -> int:
     if args.threads:
         torch.set_num_threads(args.threads)
     try:
-        app = create_app(checkpoint, args.host, device=device)
+        app = create_app(checkpoint, args.host, device=device, adjust=adjust)
     except (RuntimeError, ValueError, KeyError) as e:
         p.error(str(e))
     print(f"policy-server: {args.checkpoint} on http://{args.host}:{args.port} (WebSocket /ws)", flush=True)
@@ -59,7 +65,7 @@ def client_main(argv=None) -> int:
     import os
 
     from deploy.client import PolicyServerError, connect
-    from factory.evaluation import format_metrics, rollout
+    from factory.evaluation import Actor, format_metrics, rollout
     from factory.tasks import TASKS
 
     if args.sim not in TASKS:
@@ -75,10 +81,20 @@ def client_main(argv=None) -> int:
         if md["task"] != args.sim:
             p.error(f"--sim {args.sim}: the server's policy is for {md['task']}")
         rc = check_eval_args(p, args, md["action_horizon"], md["execute_horizon"])
+        adj = md.get("adjust")
+        hybrid = hybrid_or_exit(p, args, adj is not None, args.sim)
+        if adj is not None:
+            check_eval_args(p, args, adj["action_horizon"], adj["execute_horizon"])
 
         def act(obs, goal, seed, init):
             return client.act(obs, goal, seed, init)[0]
 
+        def act_adjust(obs, goal, seed, init):
+            return client.act(obs, goal, seed, init, policy="adjust")[0]
+
+        second = None
+        if adj is not None:
+            second = Actor(act_adjust, adj["obs_horizon"], adj["action_horizon"], adj["execute_horizon"])
         res = rollout(
             act,
             args.sim,
@@ -89,18 +105,33 @@ def client_main(argv=None) -> int:
             args.seed,
             rc,
             execute_default=md["execute_horizon"],
+            adjust=second,
+            hybrid=hybrid,
         )
     m = {
         **res.metrics(),
         "server": args.server,
         "transport": args.transport,
         "seed": args.seed,
-        "time_limit": rc.time_limit,
+        "time_limit": res.time_limit,
         "execute": args.execute or md["execute_horizon"],
         "warm_start": args.warm_start,
         "ensemble": args.ensemble,
         "dataset_version": md["dataset_version"],
         "checkpoint_sha256": md["checkpoint_sha256"],
+        **(
+            {
+                "adjust_checkpoint_sha256": adj["checkpoint_sha256"],
+                "adjust_dataset_version": adj["dataset_version"],
+                "hybrid": {
+                    "tolerance": hybrid.tolerance,
+                    "settle_time": hybrid.settle_time,
+                    "open_time": hybrid.open_time,
+                },
+            }
+            if adj is not None and hybrid is not None
+            else {}
+        ),
     }
     if not args.json:
         print(format_metrics(m))

@@ -48,9 +48,12 @@ class PolicyClient:
             raise PolicyServerError("frame", "the server sent a text frame; this client speaks msgpack")
         return frame
 
-    def act(self, obs, goal, seed: int | None = None, init=None) -> tuple[np.ndarray, dict]:
-        """Action chunk (h_a, A) or (B, h_a, A) and the reply's timing and seed."""
+    def act(self, obs, goal, seed: int | None = None, init=None, policy: str = "main") -> tuple[np.ndarray, dict]:
+        """Action chunk (h_a, A) or (B, h_a, A) and the reply's timing and seed; `policy` "adjust"
+        asks a served hybrid pair's adjustment policy. The goal is an absolute object pose."""
         req: dict[str, Any] = {"obs": np.asarray(obs, np.float32), "goal": np.asarray(goal, np.float32)}
+        if policy != "main":
+            req["policy"] = policy
         if seed is not None:
             req["seed"] = int(seed)
         if init is not None:
@@ -89,8 +92,13 @@ class RestPolicyClient:
             raise PolicyServerError("http", f"GET {path}: {r.status_code} {r.text[:200]}", r.status_code)
         return r.json()
 
-    def act(self, obs, goal, seed: int | None = None, init=None) -> tuple[np.ndarray, dict]:
-        body = {"obs": np.asarray(obs, np.float32).tolist(), "goal": np.asarray(goal, np.float32).tolist()}
+    def act(self, obs, goal, seed: int | None = None, init=None, policy: str = "main") -> tuple[np.ndarray, dict]:
+        body: dict[str, Any] = {
+            "obs": np.asarray(obs, np.float32).tolist(),
+            "goal": np.asarray(goal, np.float32).tolist(),
+        }
+        if policy != "main":
+            body["policy"] = policy
         if seed is not None:
             body["seed"] = int(seed)
         if init is not None:

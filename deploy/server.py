@@ -26,7 +26,7 @@ from api.security import TokenGuard
 from deploy.codec import CodecError, packb, unpackb
 from deploy.validation import MAX_BATCH, ActInput, InputError, Spaces, check_request
 from factory.store import sha256_file
-from schemas.policy import ActRequest, ActResponse, Health, Metadata, Space
+from schemas.policy import ActRequest, ActResponse, AdjustMetadata, Health, Metadata, Space
 from trainer.policy import Policy
 
 TOKEN_ENV = "POLICY_SERVER_TOKEN"
@@ -43,26 +43,49 @@ def max_act_body(spaces: Spaces) -> int:
     return MAX_BATCH * per_item * JSON_BYTES_PER_NUMBER + 64 * 1024
 
 
+# The names and units of an object pose in each layout (trainer/pose_features.py).
+POSE_NAMES = {
+    "planar": (["x", "y", "yaw"], "m, m, rad (yaw unwrapped)"),
+    "se3": (["x", "y", "z", "qx", "qy", "qz", "qw"], "m, m, m, unit quaternion (x, y, z, w; either sign)"),
+}
+
+
 @dataclass
 class Served:
-    """A loaded policy and what the server says about it."""
+    """The loaded policies (one, or a hybrid pair: "main" and "adjust") and what the server says about them."""
 
-    policy: Policy
-    spaces: Spaces
+    policies: dict[str, Policy]
+    spaces: dict[str, Spaces]
     metadata: Metadata
     lock: threading.Lock
+
+    @property
+    def policy(self) -> Policy:
+        return self.policies["main"]
 
     def infer(self, x: ActInput) -> tuple[np.ndarray, int, float]:
         """(actions (B, h_a, A), seed used, inference ms) for a validated request."""
         seed = x.seed if x.seed is not None else secrets.randbelow(2**53)
         with self.lock:  # one inference at a time: on a few CPU cores parallel calls only slow each other
             t0 = time.perf_counter()
-            a = self.policy.act(x.obs, x.goal, torch.Generator().manual_seed(seed), x.init)
+            a = self.policies[x.policy].act(x.obs, x.goal, torch.Generator().manual_seed(seed), x.init)
             ms = (time.perf_counter() - t0) * 1e3
         return a.astype(np.float32), seed, ms
 
 
-def load_served(checkpoint: str | Path, device: str | torch.device = "cpu") -> Served:
+def _spaces(policy: Policy) -> Spaces:
+    cfg = policy.cfg
+    return Spaces(cfg.obs_horizon, policy.state_dim, cfg.action_horizon, policy.action_dim, policy.goal_dim)
+
+
+def _observation(policy: Policy, joints: list[str]) -> Space:
+    names, unit = POSE_NAMES[policy.features.name]
+    return Space(shape=[policy.cfg.obs_horizon, policy.state_dim], names=[*names, *joints], unit=f"{unit}, rad")
+
+
+def load_served(checkpoint: str | Path, device: str | torch.device = "cpu", adjust: str | Path | None = None) -> Served:
+    """The server's policies: `checkpoint`, and with `adjust` the hybrid pair's adjustment policy
+    (of the same task and step; ValueError otherwise)."""
     from factory.tasks import get_task
     from trainer.policy import load_policy
 
@@ -71,16 +94,35 @@ def load_served(checkpoint: str | Path, device: str | torch.device = "cpu") -> S
     cfg, meta = policy.cfg, policy.meta
     scene = get_task(meta["task"]).scene
     joints = list(scene.joint_names())[: policy.action_dim]
-    spaces = Spaces(cfg.obs_horizon, policy.state_dim, cfg.action_horizon, policy.action_dim)
+    spaces = _spaces(policy)
+    policies, all_spaces = {"main": policy}, {"main": spaces}
+    adjust_md = None
+    if adjust is not None:
+        second = load_policy(Path(adjust), device)
+        if (second.meta["task"], second.meta["dt"]) != (meta["task"], meta["dt"]):
+            raise ValueError(
+                f"--adjust-checkpoint: trained on {second.meta['task']} at {second.meta['dt']} s, "
+                f"--checkpoint on {meta['task']} at {meta['dt']} s: a hybrid pair is of one task"
+            )
+        policies["adjust"], all_spaces["adjust"] = second, _spaces(second)
+        adjust_md = AdjustMetadata(
+            observation=_observation(second, joints),
+            obs_horizon=second.cfg.obs_horizon,
+            action_horizon=second.cfg.action_horizon,
+            execute_horizon=second.cfg.execute,
+            dataset_version=second.meta["dataset_version"],
+            manifest_sha256=second.meta["manifest_sha256"],
+            checkpoint_sha256=sha256_file(Path(adjust)),
+            training_seed=int(second.meta["seed"]),
+        )
+    pose_names, pose_unit = POSE_NAMES[policy.features.name]
     md = Metadata(
         task=meta["task"],
         planner=meta.get("planner", ""),
-        observation=Space(
-            shape=[spaces.h_o, spaces.state_dim],
-            names=["x", "y", "yaw", *joints],
-            unit="m, m, rad (yaw unwrapped), rad",
-        ),
-        goal=Space(shape=[3], names=["x", "y", "yaw"], unit="m, m, rad"),
+        observation=_observation(policy, joints),
+        goal=Space(shape=[policy.goal_dim], names=pose_names, unit=pose_unit.replace(" (yaw unwrapped)", "")),
+        pose_layout=policy.features.name,
+        adjust=adjust_md,
         action=Space(shape=[spaces.h_a, spaces.action_dim], names=joints, unit="rad (position commands)"),
         obs_horizon=spaces.h_o,
         action_horizon=spaces.h_a,
@@ -97,21 +139,26 @@ def load_served(checkpoint: str | Path, device: str | torch.device = "cpu") -> S
         preset=cfg.preset,
         device=policy.device.type,
     )
-    return Served(policy, spaces, md, threading.Lock())
+    return Served(policies, all_spaces, md, threading.Lock())
 
 
 def create_app(
-    checkpoint: str | Path, host: str = "127.0.0.1", token: str | None = None, device: str | torch.device = "cpu"
+    checkpoint: str | Path,
+    host: str = "127.0.0.1",
+    token: str | None = None,
+    device: str | torch.device = "cpu",
+    adjust: str | Path | None = None,
 ) -> FastAPI:
-    """The app for one checkpoint; refuses to build without a token when it will listen beyond loopback."""
+    """The app for one checkpoint (or a hybrid pair with `adjust`); refuses to build without a
+    token when it will listen beyond loopback."""
     require_token = TokenGuard(host, token, TOKEN_ENV)
-    served = load_served(checkpoint, device)
+    served = load_served(checkpoint, device, adjust)
     app = FastAPI(title="contact-factory policy server", version="1")
     app.state.served = served
     # Counts body bytes as they arrive (chunked bodies too) and refuses NaN, Infinity and
     # overflowing numbers (a 400-digit integer would overflow numpy's float conversion) with a 422
     # naming the field, before the model or pydantic sees them (api/limits.py).
-    app.state.max_body = max_act_body(served.spaces)
+    app.state.max_body = max(max_act_body(sp) for sp in served.spaces.values())
     app.add_middleware(RequestLimits, max_body=app.state.max_body)
 
     @app.get("/healthz", response_model=Health)

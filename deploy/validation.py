@@ -33,10 +33,14 @@ class Spaces:
 @dataclass(frozen=True)
 class ActInput:
     obs: np.ndarray  # (B, h_o, S) float32
-    goal: np.ndarray  # (B, 3) float32
+    goal: np.ndarray  # (B, G) float32: an absolute object pose in the task's layout
     init: np.ndarray | None  # (B, h_a, A) float32
     seed: int | None
     batched: bool
+    policy: str = "main"  # which policy of a served pair answers ("main" or "adjust")
+
+
+POLICIES = ("main", "adjust")
 
 
 def _leaves_are_numbers(x) -> bool:
@@ -75,13 +79,21 @@ def as_array(field: str, value, tail: tuple[int, ...]) -> tuple[np.ndarray, bool
     return a, batched
 
 
-def check_request(req: dict, spaces: Spaces) -> ActInput:
-    """Validate a decoded request {obs, goal, [seed], [init]}; raises InputError."""
+def check_request(req: dict, spaces: Spaces | dict[str, Spaces]) -> ActInput:
+    """Validate a decoded request {obs, goal, [seed], [init], [policy]} against the spaces of the
+    policy it names (a served pair: "main" or "adjust"); raises InputError."""
     if not isinstance(req, dict):
         raise InputError("body", "must be a map with fields obs and goal")
-    unknown = sorted(set(map(str, req)) - {"obs", "goal", "seed", "init"})
+    unknown = sorted(set(map(str, req)) - {"obs", "goal", "seed", "init", "policy"})
     if unknown:
-        raise InputError(unknown[0], "unknown field (known: obs, goal, seed, init)")
+        raise InputError(unknown[0], "unknown field (known: obs, goal, seed, init, policy)")
+    served = spaces if isinstance(spaces, dict) else {"main": spaces}
+    policy = req.get("policy") or "main"
+    if policy not in POLICIES:
+        raise InputError("policy", f"must be one of {', '.join(POLICIES)}, got {policy!r}")
+    if policy not in served:
+        raise InputError("policy", "this server serves one policy (start it with --adjust-checkpoint for a pair)")
+    spaces = served[policy]
     for f in ("obs", "goal"):
         if f not in req or req[f] is None:
             raise InputError(f, "field required")
@@ -102,4 +114,4 @@ def check_request(req: dict, spaces: Spaces) -> ActInput:
         isinstance(seed, bool) or not isinstance(seed, (int, np.integer)) or not 0 <= seed < 2**53
     ):
         raise InputError("seed", "must be an integer in [0, 2^53)")  # exact in JSON
-    return ActInput(obs, goal, init, None if seed is None else int(seed), batched)
+    return ActInput(obs, goal, init, None if seed is None else int(seed), batched, policy)

@@ -20,28 +20,30 @@ from __future__ import annotations
 
 import time
 from collections.abc import Callable
-from dataclasses import dataclass
+from dataclasses import dataclass, replace
 
 import numpy as np
+from scipy.spatial.transform import Rotation
 
+from factory import se3
 from factory.contact import ContactModel
 from factory.demo import start_state
 from factory.errors import FactoryError
 from factory.mujoco_model import build_mujoco_world, object_tilt
 from factory.rollout import RolloutConfig
-from factory.se3 import unwrap_near
+from factory.se3 import nearest_canonical
 from factory.tasks import get_task
 
 TEST_BOX = (0.3, 0.6)  # m, side lengths of the evaluation start region (x, y)
-# s per episode: the greedy demos of the seed-31 dataset take 68 s (median) and 106 s (longest),
-# from a start region wider than the test region: the limit leaves them more than 2.5 times that.
-TIME_LIMIT = 300.0
+TIME_LIMIT = 300.0  # s per episode where a result does not say (the IiwaBimanual task's, Task.eval_time_limit)
 PARTLY_TURNED = (
     0.75  # a timeout "partly turned" the object if it ended within this fraction of its initial orientation error
 )
 DATA_MAX_TILT = RolloutConfig().max_tilt  # rad: the limit the data generator accepts executions with
 # How an episode ended (EvalResult.outcome).
 SUCCESS, TIMEOUT, TIPPED_OVER, LEFT_BOUNDS = "success", "timeout", "tipped_over", "left_bounds"
+# A free object (the AllegroHand's cube) outside its pose bounds has fallen off the hand.
+DROPPED = "dropped"
 # What an episode must do to count as a success; results cached under another rule (earlier code
 # counted a tipped-over cylinder near the goal) are not this rule's (bench/learning_curve.py).
 SUCCESS_RULE = "goal thresholds met, upright within the tilt limit, never outside the pose bounds"
@@ -60,6 +62,9 @@ class EvalResult:
     outcome: np.ndarray | None = None  # (N,) str: SUCCESS, TIMEOUT, TIPPED_OVER or LEFT_BOUNDS
     max_tilt: np.ndarray | None = None  # (N,) rad, the object's largest tilt during the episode
     tilt_limit: float | None = None  # rad, the tilt beyond which an episode failed (None: not judged)
+    pose_size: int = 3  # numbers of the object pose at the start of each state
+    switch_step: np.ndarray | None = None  # (N,) hybrid: the step the main policy handed over at (-1: never)
+    goals: np.ndarray | None = None  # (N, pose_size) each episode's goal
 
     def metrics(self) -> dict:
         def ms(x):
@@ -77,6 +82,7 @@ class EvalResult:
             timeout = self.outcome == TIMEOUT
         tipped = self.outcome == TIPPED_OVER if self.outcome is not None else np.zeros(len(ok), bool)
         left = self.outcome == LEFT_BOUNDS if self.outcome is not None else np.zeros(len(ok), bool)
+        dropped = self.outcome == DROPPED if self.outcome is not None else np.zeros(len(ok), bool)
         o0 = self.orientation_error if self.initial_orientation_error is None else self.initial_orientation_error
         partly = timeout & (self.orientation_error <= PARTLY_TURNED * o0)
         return {
@@ -87,6 +93,8 @@ class EvalResult:
             "timeouts_partly_turned": int(np.count_nonzero(partly)),
             "tipped_over": int(np.count_nonzero(tipped)),
             "left_bounds": int(np.count_nonzero(left)),
+            **({"dropped": int(np.count_nonzero(dropped))} if self.pose_size == 7 else {}),
+            **({"switched": int(np.count_nonzero(self.switch_step >= 0))} if self.switch_step is not None else {}),
             "tilt_rad_max": float(np.max(self.max_tilt)) if self.max_tilt is not None and len(ok) else None,
             "tilt_limit_rad": self.tilt_limit,
             "position_error_mean": pm,
@@ -97,7 +105,9 @@ class EvalResult:
             "success_position_error_std": sps,
             "success_orientation_error_mean": som,
             "success_orientation_error_std": sos,
-            "yaw_sign_changes_mean": float(np.mean([yaw_sign_changes(s, self.dt) for s in self.trajectories])),
+            "yaw_sign_changes_mean": float(
+                np.mean([yaw_sign_changes(s, self.dt, pose_size=self.pose_size) for s in self.trajectories])
+            ),
             "duration_s_mean": float(np.mean(durations)),
             "success_duration_s_mean": float(np.mean(durations[ok])) if ok.any() else None,
             "chunk_ms": round(self.chunk_ms, 2),
@@ -126,26 +136,59 @@ def format_metrics(m: dict) -> str:
     )
 
 
-def yaw_sign_changes(states: np.ndarray, dt: float, dead_band: float = 0.05) -> int:
+def yaw_sign_changes(states: np.ndarray, dt: float, dead_band: float = 0.05, pose_size: int = 3) -> int:
     """Chattering: how often the object's yaw velocity flips sign (ignoring |w| < dead_band rad/s)."""
-    w = np.diff(states[:, 2]) / dt
+    yaw = states[:, 2] if pose_size == 3 else np.unwrap([se3.yaw(p) for p in np.asarray(states, float)[:, :7]])
+    w = np.diff(yaw) / dt
     s = np.sign(w[np.abs(w) >= dead_band])
     return int(np.count_nonzero(s[1:] != s[:-1]))
 
 
 def initial_states(task, n: int, seed: int) -> np.ndarray:
     """n start configurations [object, robots] drawn from `seed` (the same for every checkpoint)."""
-    cm = ContactModel(task.scene)
+    return initial_episodes(task, n, seed)[0]
+
+
+def initial_episodes(task, n: int, seed: int) -> tuple[np.ndarray, np.ndarray]:
+    """n start configurations [object, robots] and goals drawn from `seed` (the same for every
+    checkpoint).
+
+    A task that draws each demo's goal (AllegroHand-Easy and -Hard) is evaluated as the paper
+    does: the open hand, the cube face-down at a uniformly random canonical orientation at the
+    palm's centre (within the task's 1 cm initial box), the goal from the task's own sampler.
+    Other tasks keep their fixed goal; a planar task starts in the test region (TEST_BOX)."""
     rng = np.random.default_rng(seed)
-    return np.array([start_state(cm, task, rng, box=TEST_BOX) for _ in range(n)])
+    if getattr(task, "goal_sampler", None) is None:
+        cm = ContactModel(task.scene)
+        box = TEST_BOX if task.pose_size == 3 else None
+        q0 = np.array([start_state(cm, task, rng, box=box) for _ in range(n)])
+        return q0, np.tile(task.goal, (n, 1))
+    starts, goals = [], []
+    for _ in range(n):
+        canon = se3.canonical_rotations()
+        r = canon[int(rng.integers(len(canon)))]
+        pos = np.array(task.init_pose[:3], float)
+        pos[:2] += (rng.random(2) - 0.5) * task.init_size
+        starts.append(np.concatenate([se3.resting_pose(pos, r, task.half_sizes), task.park]))
+        goals.append(task.sample_goal(rng))
+    return np.array(starts), np.array(goals)
 
 
-def chunk_seed(seed: int, chunk: int) -> int:
-    """The sampler seed of the chunk-th policy call of an evaluation (the same local or remote)."""
-    return int(np.random.SeedSequence([seed, chunk]).generate_state(1)[0])
+def task_goals(task, n: int, goals=None) -> np.ndarray:
+    """(n, pose_size) goals: the given ones (one for all, or one each), else the task's goal."""
+    g = np.asarray(task.goal if goals is None else goals, np.float64)
+    return np.tile(g, (n, 1)) if g.ndim == 1 else g
 
 
-# (obs (B, h_o, S), goal (B, 3), seed, init (B, h_a, A) or None) -> actions (B, h_a, A)
+def chunk_seed(seed: int, chunk: int, stream: int = 0) -> int:
+    """The sampler seed of the chunk-th policy call of an evaluation (the same local or remote);
+    stream 1 is the adjustment policy's of a hybrid evaluation."""
+    key = [seed, chunk] if stream == 0 else [seed, chunk, stream]
+    return int(np.random.SeedSequence(key).generate_state(1)[0])
+
+
+# (obs (B, h_o, S), goal (B, P), seed, init (B, h_a, A) or None) -> actions (B, h_a, A); P the
+# task's pose size, goals absolute
 ActFn = Callable[[np.ndarray, np.ndarray, int, "np.ndarray | None"], np.ndarray]
 
 
@@ -157,7 +200,7 @@ class BadEvalConfig(FactoryError, ValueError):
 class EvalConfig:
     """How the policy is run: episode time limit, actions executed per chunk, warm start."""
 
-    time_limit: float = TIME_LIMIT  # s
+    time_limit: float | None = None  # s; None: the task's (Task.eval_time_limit)
     execute: int | None = None  # actions executed before replanning (default: the policy's execute horizon)
     warm_start: bool = False  # start each chunk's denoising from the unexecuted rest of the previous one
     # rad: tilt beyond which an upright task's episode fails; None: the data generator's default
@@ -169,7 +212,7 @@ class EvalConfig:
     ensemble: float = 0.0
 
     def __post_init__(self):
-        if not 0 < self.time_limit <= 3600:
+        if self.time_limit is not None and not 0 < self.time_limit <= 3600:
             raise BadEvalConfig(f"time_limit must be in (0, 3600] s, got {self.time_limit}")
         if self.max_tilt is not None and not self.max_tilt > 0:
             raise BadEvalConfig(f"max_tilt must be positive, got {self.max_tilt}")
@@ -213,6 +256,50 @@ def warm_start_init(chunk: np.ndarray, execute: int) -> np.ndarray:
     return np.concatenate([rest, rest[-1] + v * np.arange(1, execute + 1)[:, None]]).astype(np.float32)
 
 
+@dataclass(frozen=True)
+class Actor:
+    """One policy as the loop drives it: its chunk function and horizons."""
+
+    act: ActFn
+    h_o: int
+    h_a: int
+    execute: int  # actions executed before replanning
+
+
+@dataclass(frozen=True)
+class HybridConfig:
+    """The paper's hybrid AllegroHand policy: run the main policy until the cube has rested at the
+    canonical orientation nearest the goal (within `tolerance` for `settle_time`), then open the
+    hand over `open_time`, forget the observation history and run the adjustment policy to the
+    true goal."""
+
+    tolerance: float = 0.3  # rad: how near the nearest canonical orientation counts as there
+    settle_time: float = 0.5  # s the cube must stay there
+    open_time: float = 1.0  # s over which the fingers move back to the open hand
+
+    def __post_init__(self):
+        if not 0 < self.tolerance < np.pi:
+            raise BadEvalConfig(f"hybrid tolerance must be in (0, pi) rad, got {self.tolerance}")
+        if not self.settle_time >= 0 or not self.open_time >= 0:
+            raise BadEvalConfig("hybrid settle_time and open_time must be non-negative")
+
+
+def switch_target(task, goal) -> np.ndarray:
+    """The unit quaternion of the canonical orientation nearest the goal's (a cube's task only)."""
+    if task.pose_size != 7:
+        raise BadEvalConfig(
+            f"a hybrid policy switches at a cube's canonical orientations: task {task.name} has a planar object"
+        )
+    return nearest_canonical(Rotation.from_quat(np.asarray(goal, float)[3:7])).as_quat()
+
+
+def at_switch(pose, target: np.ndarray, tolerance: float) -> bool:
+    """Whether the cube's orientation lies within `tolerance` rad of the switch target."""
+    q = np.asarray(pose, float)[3:7]
+    c = float(np.clip(abs(float(q @ target)) / float(np.linalg.norm(q)), 0.0, 1.0))
+    return bool(2.0 * np.arccos(c) <= tolerance)
+
+
 def rollout(
     act: ActFn,
     task_name: str,
@@ -224,63 +311,93 @@ def rollout(
     cfg: EvalConfig = EvalConfig(),
     starts=None,
     execute_default: int | None = None,
+    goals=None,
+    adjust: Actor | None = None,
+    hybrid: HybridConfig | None = None,
 ) -> EvalResult:
     """Run `episodes` closed-loop episodes; `act` is called once per chunk for every episode still running.
 
     An episode ends at its first state that `episode_end` judges final (the goal reached upright,
     the object tipped over or out of the pose bounds) or at the time limit; only the first is a
     success. Both `trainer eval` and the policy client drive this loop, so a local policy and a
-    served one see exactly the same calls."""
+    served one see exactly the same calls. Starts and goals are the task's evaluation episodes
+    (`initial_episodes`) unless given. With `adjust` (and `hybrid`'s switch rule) an episode runs
+    the main policy until the switch, then the adjustment policy (HybridConfig)."""
     task = get_task(task_name)
     max_tilt = DATA_MAX_TILT if cfg.max_tilt is None else cfg.max_tilt
-    q0 = initial_states(task, episodes, seed) if starts is None else np.asarray(starts)
+    if starts is None:
+        q0, goal = initial_episodes(task, episodes, seed)
+        if goals is not None:
+            goal = task_goals(task, episodes, goals)
+    else:
+        q0, goal = np.asarray(starts), task_goals(task, episodes, goals)
+    goal = np.asarray(goal, np.float64)
+    n_p = task.pose_size
     worlds = [build_mujoco_world(task.scene) for _ in range(episodes)]
     n_o = worlds[0].n_obj_q
     for w, q in zip(worlds, q0):
         w.set_plan_state(q)
-    states = [[_observe(w, q[2])] for w, q in zip(worlds, q0)]
+    states = [[_observe(w, task, q)] for w, q in zip(worlds, q0)]
     prev = [q[n_o:].copy() for q in q0]
-    goal = task.goal.astype(np.float32)
     tilt = np.array([object_tilt(w) for w in worlds])
-    ends = [episode_end(task, s[0][:3], t, max_tilt) for s, t in zip(states, tilt)]
+    ends = [episode_end(task, s[0][:n_p], t, max_tilt, g) for s, t, g in zip(states, tilt, goal)]
     running = np.array([e is None for e in ends])
     outcome = np.array([e or TIMEOUT for e in ends], object)  # an episode still running at the limit timed out
-    steps = int(round(cfg.time_limit / dt))
-    execute = check_rollout(cfg, h_a, execute_default or h_a)
-    initial_error = np.array([task.pose_errors(s[0][:3])[1] for s in states])
-    last_chunk: dict[int, np.ndarray] = {}
+    time_limit = cfg.time_limit or task.eval_time_limit
+    steps = int(round(time_limit / dt))
+    main = Actor(act, h_o, h_a, check_rollout(cfg, h_a, execute_default or h_a))
+    if adjust is not None:
+        hybrid = hybrid or HybridConfig()
+        check_rollout(replace(cfg, execute=None), adjust.h_a, adjust.execute)
+    initial_error = np.array([task.pose_errors(s[0][:n_p], g)[1] for s, g in zip(states, goal)])
+    # Per episode: its phase (0 main, 1 opening the hand, 2 adjusting), the actions it has still
+    # to execute, where its observation history starts, the chunk it last planned, and how long
+    # the cube has been at the switch target.
+    phase = np.zeros(episodes, np.int64)
+    queue: list[list[np.ndarray]] = [[] for _ in range(episodes)]
+    history = np.zeros(episodes, np.int64)
+    last_chunk: list[dict[int, np.ndarray]] = [{}, {}]
+    settled = np.zeros(episodes, np.int64)
+    switch_at = np.full(episodes, -1, np.int64)
+    targets = [switch_target(task, g) for g in goal] if adjust is not None else None
+    park = np.asarray(task.park, np.float64) if task.park is not None else None
+    calls = [0, 0]
     chunk_times: list[float] = []
-    t, chunk = 0, 0
-    while t < steps and running.any():
-        live = np.flatnonzero(running).tolist()
-        obs = np.array([[states[i][max(0, len(states[i]) - h_o + j)] for j in range(h_o)] for i in live], np.float32)
-        init = None
-        if cfg.warm_start and last_chunk:
-            init = np.array([warm_start_init(last_chunk[i], execute) for i in live], np.float32)
-        t0 = time.perf_counter()
-        actions = act(obs, np.tile(goal, (len(live), 1)), chunk_seed(seed, chunk), init)
-        chunk_times.append((time.perf_counter() - t0) * 1e3)
-        chunk += 1
-        if cfg.ensemble and last_chunk:
-            actions = np.array(
-                [ensemble_chunk(actions[j], last_chunk[i], execute, cfg.ensemble) for j, i in enumerate(live)]
-            )
-        last_chunk = {i: actions[j] for j, i in enumerate(live)}
-        for k in range(min(execute, steps - t)):
-            for j, i in enumerate(live):
-                if not running[i]:
-                    continue
-                cmd = actions[j, k].astype(np.float64)
-                worlds[i].track(prev[i], cmd, dt)
-                prev[i] = cmd
-                states[i].append(_observe(worlds[i], states[i][-1][2]))
-                tilt[i] = max(tilt[i], object_tilt(worlds[i]))
-                end = episode_end(task, states[i][-1][:3], tilt[i], max_tilt)
-                if end:
-                    outcome[i], running[i] = end, False
-            t += 1
-    final = np.array([s[-1][:3] for s in states])
-    errs = np.array([task.pose_errors(p) for p in final])
+    for t in range(steps):
+        if not running.any():
+            break
+        for p, actor in ((0, main), (2, adjust)):
+            need = [i for i in np.flatnonzero(running & (phase == p)).tolist() if not queue[i]]
+            if not need or actor is None:
+                continue
+            k = 0 if p == 0 else 1
+            chunk = _plan(actor, cfg, task, states, history, goal, need, seed, calls[k], k, last_chunk[k], chunk_times)
+            calls[k] += 1
+            for j, i in enumerate(need):
+                last_chunk[k][i] = chunk[j]
+                queue[i] = list(chunk[j, : min(actor.execute, steps - t)])
+        for i in np.flatnonzero(running).tolist():
+            cmd = queue[i].pop(0).astype(np.float64)
+            worlds[i].track(prev[i], cmd, dt)
+            prev[i] = cmd
+            states[i].append(_observe(worlds[i], task, states[i][-1]))
+            tilt[i] = max(tilt[i], object_tilt(worlds[i]))
+            end = episode_end(task, states[i][-1][:n_p], tilt[i], max_tilt, goal[i])
+            if end:
+                outcome[i], running[i] = end, False
+                continue
+            if targets is not None and hybrid is not None and park is not None:
+                if phase[i] == 0:
+                    settled[i] = settled[i] + 1 if at_switch(states[i][-1], targets[i], hybrid.tolerance) else 0
+                    if settled[i] * dt >= hybrid.settle_time - 1e-9:
+                        phase[i], switch_at[i] = 1, len(states[i]) - 1
+                        n_open = max(1, int(round(hybrid.open_time / dt)))
+                        a = np.linspace(0.0, 1.0, n_open + 1)[1:, None]
+                        queue[i] = list(((1 - a) * prev[i] + a * park).astype(np.float32))
+                elif phase[i] == 1 and not queue[i]:
+                    phase[i], history[i] = 2, len(states[i]) - 1  # the adjustment policy sees only what follows
+    final = np.array([s[-1][:n_p] for s in states])
+    errs = np.array([task.pose_errors(p, g) for p, g in zip(final, goal)])
     return EvalResult(
         outcome == SUCCESS,
         errs[:, 0],
@@ -289,29 +406,59 @@ def rollout(
         float(np.mean(chunk_times)) if chunk_times else 0.0,
         dt,
         initial_error,
-        cfg.time_limit,
+        time_limit,
         outcome.astype(str),
         tilt,
         max_tilt if task.upright else None,
+        pose_size=n_p,
+        switch_step=switch_at if adjust is not None else None,
+        goals=goal,
     )
 
 
-def episode_end(task, pose, max_tilt_so_far: float, max_tilt: float = DATA_MAX_TILT) -> str | None:
+def _plan(actor: Actor, cfg: EvalConfig, task, states, history, goal, live, seed, call, stream, last, times):
+    """One batched chunk of `actor` for the episodes `live` (warm start and ensembling as configured)."""
+    h_o = actor.h_o
+
+    def window(i):
+        s = states[i][history[i] :]
+        return [s[max(0, len(s) - h_o + j)] for j in range(h_o)]
+
+    obs = np.array([window(i) for i in live], np.float32)
+    init = None
+    if cfg.warm_start and all(i in last for i in live):
+        init = np.array([warm_start_init(last[i], actor.execute) for i in live], np.float32)
+    t0 = time.perf_counter()
+    actions = actor.act(obs, goal[live].astype(np.float32), chunk_seed(seed, call, stream), init)
+    times.append((time.perf_counter() - t0) * 1e3)
+    if cfg.ensemble:
+        actions = np.array(
+            [
+                ensemble_chunk(actions[j], last[i], actor.execute, cfg.ensemble) if i in last else actions[j]
+                for j, i in enumerate(live)
+            ]
+        )
+    return actions
+
+
+def episode_end(task, pose, max_tilt_so_far: float, max_tilt: float = DATA_MAX_TILT, goal=None) -> str | None:
     """How an episode whose object is now at `pose`, having tilted at most `max_tilt_so_far` rad,
     ends: LEFT_BOUNDS, TIPPED_OVER (tasks whose object must stay upright), SUCCESS, or None (not
     yet). The bounds and tilt are the tests a demo's execution must pass (factory/rollout.py), so
-    the policy is held to what its data was."""
+    the policy is held to what its data was. A free object out of its bounds has been DROPPED."""
     if not task.within_bounds(pose):
-        return LEFT_BOUNDS
+        return LEFT_BOUNDS if task.upright else DROPPED
     if task.upright and max_tilt_so_far > max_tilt:
         return TIPPED_OVER
-    if task.is_success(pose):
+    if task.is_success(pose, goal):
         return SUCCESS
     return None
 
 
-def _observe(world, prev_yaw: float) -> np.ndarray:
-    """[x, y, yaw, joints] with yaw unwrapped next to the previous yaw, as the recorded data is."""
+def _observe(world, task, prev) -> np.ndarray:
+    """[object pose, joints], the pose continued from the previous state's as the recorded data
+    is (yaw unwrapped; a quaternion on the previous one's side)."""
     q = world.plan_state().astype(np.float64)
-    q[2] = unwrap_near(q[2], prev_yaw)
+    n = task.pose_size
+    q[:n] = task.continue_pose(q[:n], np.asarray(prev, np.float64)[:n])
     return q.astype(np.float32)

@@ -2,7 +2,7 @@
 
 from __future__ import annotations
 
-from typing import Any
+from typing import Any, Literal
 
 from pydantic import BaseModel, ConfigDict, Field
 
@@ -16,13 +16,28 @@ class Space(BaseModel):
     unit: str = ""
 
 
+class AdjustMetadata(BaseModel):
+    """The adjustment policy of a served hybrid pair (the main policy's fields are Metadata's)."""
+
+    observation: Space
+    obs_horizon: int
+    action_horizon: int
+    execute_horizon: int
+    dataset_version: str
+    manifest_sha256: str
+    checkpoint_sha256: str
+    training_seed: int
+
+
 class Metadata(BaseModel):
     """What a client needs to drive the policy, and what it was trained from."""
 
     task: str
     planner: str
     observation: Space  # (h_o, state_dim): the last h_o states, oldest first
-    goal: Space  # (3,): object pose x, y, yaw
+    goal: Space  # (P,): an absolute object pose in the task's layout (x, y, yaw; or x, y, z, quaternion)
+    # "planar" (x, y, yaw unwrapped) or "se3" (x, y, z, qx, qy, qz, qw; either quaternion sign)
+    pose_layout: str = "planar"
     action: Space  # (h_a, action_dim): joint position commands, one per step
     obs_horizon: int
     action_horizon: int
@@ -39,19 +54,28 @@ class Metadata(BaseModel):
     training_seed: int
     preset: str
     device: str = "cpu"  # where the server runs the network
+    # Served with --adjust-checkpoint: the hybrid pair's adjustment policy (requests name it with
+    # policy="adjust"); None for one policy.
+    adjust: AdjustMetadata | None = None
 
 
 class ActRequest(BaseModel):
-    """An observation history and a goal, single (h_o, S) and (3,) or batched (B, h_o, S) and (B, 3)."""
+    """An observation history and a goal, single (h_o, S) and (P,) or batched (B, h_o, S) and (B, P)."""
 
     model_config = ConfigDict(extra="forbid")
     obs: list[Any] = Field(description="(h_o, state_dim) or (B, h_o, state_dim) numbers, oldest state first")
-    goal: list[Any] = Field(description="(3,) or (B, 3): target object pose x [m], y [m], yaw [rad]")
+    goal: list[Any] = Field(
+        description="(P,) or (B, P): the absolute target object pose in the metadata's pose layout "
+        "(planar: x [m], y [m], yaw [rad]; se3: x, y, z [m], qx, qy, qz, qw)"
+    )
     seed: int | None = Field(None, ge=0, lt=2**53, description="sampler seed; random (and returned) when absent")
     init: list[Any] | None = Field(
         None,
         description="warm start: (h_a, action_dim) or (B, h_a, action_dim) actions "
         "to start the denoising from, e.g. the rest of the last chunk",
+    )
+    policy: Literal["main", "adjust"] = Field(
+        "main", description="which policy of a served hybrid pair answers (adjust: the adjustment policy)"
     )
 
 

@@ -71,6 +71,33 @@ def tiny_dataset(ray_info, tmp_path_factory):
 
 
 @pytest.fixture(scope="session")
+def tiny_hand_dataset(ray_info, tmp_path_factory):
+    """A published 2-demo AllegroHand-Yaw dataset (SE(3) object poses): (store, version)."""
+    from factory.store import Store
+    from schemas.job import JobSpec
+    from workers.job import run_job
+
+    store = Store(tmp_path_factory.mktemp("handds"))
+    res = run_job(JobSpec(task="allegro_hand_yaw", num_demos=2, seed=3, shard_size=1, workers=2), store.home)
+    return store, res.version
+
+
+@pytest.fixture(scope="session")
+def hand_checkpoint(tiny_hand_dataset, tmp_path_factory):
+    """latest.pt of a tiny-preset run on the tiny hand dataset, with the task's horizons (10, 40)."""
+    from factory.tasks import get_task
+    from trainer.config import preset, with_task_horizons
+    from trainer.train import Trainer
+
+    store, version = tiny_hand_dataset
+    task = get_task(store.manifest(version)["task"])
+    cfg = with_task_horizons(preset("tiny", seed=3, epochs=1), False, task.obs_horizon, task.action_horizon)
+    out = tmp_path_factory.mktemp("handck")
+    Trainer(store, version, cfg, out, {"code_version": {"git_commit": "test"}}).run()
+    return out / "latest.pt"
+
+
+@pytest.fixture(scope="session")
 def tiny_checkpoint(tiny_dataset, tmp_path_factory):
     """best.pt of a tiny-preset run on the tiny dataset (seconds to train)."""
     from trainer.config import preset

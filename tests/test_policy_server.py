@@ -27,8 +27,8 @@ def free_port() -> int:
         return s.getsockname()[1]
 
 
-@pytest.fixture(scope="module")
-def server(tiny_checkpoint):
+def start_server(checkpoint, *extra) -> tuple[str, subprocess.Popen]:
+    """A policy-server process on a free loopback port, once it answers /healthz: (url, process)."""
     port = free_port()
     proc = subprocess.Popen(
         [
@@ -36,11 +36,12 @@ def server(tiny_checkpoint):
             "-m",
             "deploy.cli",
             "--checkpoint",
-            str(tiny_checkpoint),
+            str(checkpoint),
             "--port",
             str(port),
             "--threads",
             "1",
+            *extra,
         ],
         env=ENV,
         stdout=subprocess.PIPE,
@@ -51,7 +52,7 @@ def server(tiny_checkpoint):
     deadline = time.time() + 120
     while time.time() < deadline:
         if proc.poll() is not None:
-            raise RuntimeError(f"policy-server exited: {proc.stdout.read()}")
+            raise RuntimeError(f"policy-server exited: {proc.stdout.read() if proc.stdout else ''}")
         try:
             if httpx.get(url + "/healthz", timeout=2).status_code == 200:
                 break
@@ -60,6 +61,12 @@ def server(tiny_checkpoint):
     else:
         proc.kill()
         raise RuntimeError("policy-server did not start")
+    return url, proc
+
+
+@pytest.fixture(scope="module")
+def server(tiny_checkpoint):
+    url, proc = start_server(tiny_checkpoint)
     yield url
     proc.terminate()
     proc.wait(30)

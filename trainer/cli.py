@@ -6,7 +6,7 @@ import json
 import os
 import sys
 
-from factory.cliargs import Parser, add_eval_args, check_eval_args
+from factory.cliargs import Parser, add_eval_args, check_eval_args, eval_task_or_exit, hybrid_or_exit
 from trainer.device import add_device_arg, device_or_exit
 
 os.environ.setdefault("MUJOCO_GL", "egl")
@@ -14,7 +14,18 @@ os.environ.setdefault("MUJOCO_GL", "egl")
 
 def _train(argv) -> int:
     p = Parser(prog="trainer", description="train a goal-conditioned diffusion policy on a dataset version")
-    p.add_argument("--dataset", required=True, help="dataset version, e.g. v3")
+    p.add_argument(
+        "--dataset",
+        required=True,
+        action="append",
+        help="dataset version, e.g. v3; repeat it to train on several versions of one task",
+    )
+    p.add_argument(
+        "--mix",
+        default=None,
+        help="weights of the --dataset versions, e.g. 1:5 (each window drawn from a version in that "
+        "ratio; default: their windows pooled)",
+    )
     p.add_argument("--preset", default="paper", help="paper, cpu or tiny")
     p.add_argument("--epochs", type=int, default=None)
     p.add_argument(
@@ -86,13 +97,18 @@ def _train(argv) -> int:
 
     from factory.provenance import code_version
     from factory.store import StoreError, open_store
-    from trainer.config import preset
+    from factory.tasks import get_task
+    from schemas.manifest import load_manifest
+    from trainer.config import preset, with_task_horizons
     from trainer.errors import TrainerError
+    from trainer.mix import DataMix, parse_mix
+    from trainer.pose_features import for_pose_dim
     from trainer.resume import check_resume, read_checkpoint
     from trainer.runs import run_folder
     from trainer.train import Trainer
 
     try:
+        mix = DataMix(tuple(args.dataset), parse_mix(args.mix, len(args.dataset)))
         cfg = preset(
             args.preset,
             epochs=args.epochs,
@@ -108,7 +124,12 @@ def _train(argv) -> int:
         p.error(f"--workers {args.workers} does not divide the preset's batch size {cfg.batch_size}")
     try:
         store = open_store(args.home)
-        folder = run_folder(store, f"{args.dataset}-{cfg.preset}-seed{cfg.seed}", args.out)
+        man = load_manifest(store, mix.versions[0])
+        task = get_task(man.task)
+        cfg = with_task_horizons(
+            cfg, for_pose_dim(len(man.goal)).name == "planar", task.obs_horizon, task.action_horizon
+        )
+        folder = run_folder(store, f"{mix.name}-{cfg.preset}-seed{cfg.seed}", args.out)
         if args.resume and not folder.has("latest.pt"):
             print(f"trainer: error: --resume: no latest.pt in {folder.where}", file=sys.stderr)
             return 2
@@ -123,14 +144,15 @@ def _train(argv) -> int:
             # Before any worker starts or any file is written: a resume with another config would
             # continue the checkpoint's schedule and split under other settings (trainer/resume.py).
             ck = read_checkpoint(latest)
-            check_resume(ck, folder.where, cfg, args.dataset, store.manifest_sha256(args.dataset), args.workers)
+            shas = [store.manifest_sha256(v) for v in mix.versions]
+            check_resume(ck, folder.where, cfg, mix.name, mix.manifest_sha256(shas), args.workers)
             del ck
         meta = {"code_version": code_version()}
         if args.workers > 1:
-            return _train_distributed(args, store, folder, cfg, meta, snapshots)
+            return _train_distributed(args, mix, store, folder, cfg, meta, snapshots)
         out = folder.local
         assert device is not None
-        tr = Trainer(store, args.dataset, cfg, out, meta, device, snapshots, args.compile)
+        tr = Trainer(store, mix, cfg, out, meta, device, snapshots, args.compile)
         if latest is not None:
             tr.load(latest)
     except (StoreError, TrainerError, ValueError) as e:
@@ -138,7 +160,8 @@ def _train(argv) -> int:
         return 2
     n_params = sum(p.numel() for p in tr.model.parameters())
     print(
-        f"{args.dataset} ({tr.manifest.planner}, {tr.manifest.num_demos} demos, {tr.train.num_windows} train windows); "
+        f"{mix.name} ({tr.meta['planner']}, {sum(m.num_demos for m in tr.manifests)} demos, "
+        f"{tr.train.num_windows} train windows); "
         f"preset {cfg.preset}, {n_params / 1e6:.2f} M parameters, {cfg.epochs} epochs x {tr.steps_per_epoch} steps "
         f"on {device.type}; "
         f"run folder {folder.where}",
@@ -167,13 +190,14 @@ def _train(argv) -> int:
     return 0
 
 
-def _train_distributed(args, store, folder, cfg, meta, snapshots) -> int:
+def _train_distributed(args, mix, store, folder, cfg, meta, snapshots) -> int:
     """`--workers N`: the loop under Ray Train (trainer/distributed.py)."""
     from trainer.distributed import DistributedRun, fit
 
     run = DistributedRun(
         home=str(store.home),
-        version=args.dataset,
+        version=mix.name,
+        weights=mix.weights,
         cfg=cfg.to_dict(),
         local=str(folder.local),
         remote=folder.remote,
@@ -183,7 +207,7 @@ def _train_distributed(args, store, folder, cfg, meta, snapshots) -> int:
         snapshots=snapshots,
     )
     print(
-        f"{args.dataset}: preset {cfg.preset}, {cfg.epochs} epochs on {args.workers} workers "
+        f"{mix.name}: preset {cfg.preset}, {cfg.epochs} epochs on {args.workers} workers "
         f"(--device {args.device}, batch {cfg.batch_size // args.workers} each); run folder {folder.where}",
         file=sys.stderr,
     )
@@ -195,7 +219,19 @@ def _train_distributed(args, store, folder, cfg, meta, snapshots) -> int:
 def _eval(argv) -> int:
     p = Parser(prog="trainer eval", description="closed-loop evaluation of a checkpoint in MuJoCo")
     p.add_argument("--checkpoint", required=True, help="a checkpoint file, or its s3:// URL")
+    p.add_argument(
+        "--adjust-checkpoint",
+        default=None,
+        help="the hybrid policy: this checkpoint's policy adjusts the cube from the canonical "
+        "orientation nearest the goal, after --checkpoint's brought it there",
+    )
     add_eval_args(p)
+    p.add_argument(
+        "--task",
+        default=None,
+        help="evaluate on another task of the policy's scene and pose layout (e.g. allegro_hand_hard "
+        "goals for a policy trained on allegro_hand_easy data; default: the policy's task)",
+    )
     p.add_argument("--video", default=None, help="MP4 of the first episode")
     p.add_argument("--threads", type=int, default=None, help="torch CPU threads (1 on a loaded machine)")
     add_device_arg(p)
@@ -206,6 +242,7 @@ def _eval(argv) -> int:
     from trainer.runs import checkpoint_or_exit
 
     checkpoint = checkpoint_or_exit(p, args.checkpoint)  # an s3:// URL is fetched into the cache
+    adjust_ck = checkpoint_or_exit(p, args.adjust_checkpoint) if args.adjust_checkpoint else None
     device = device_or_exit(p, args.device)
 
     import torch
@@ -218,27 +255,52 @@ def _eval(argv) -> int:
         torch.set_num_threads(args.threads)
     try:
         policy = load_policy(checkpoint, device)
+        adjust = load_policy(adjust_ck, device) if adjust_ck else None
     except ValueError as e:
         p.error(str(e))
+    task = eval_task_or_exit(p, args, policy.meta["task"])
+    hybrid = hybrid_or_exit(p, args, adjust is not None, task)
+    if adjust is not None and (adjust.meta["task"], adjust.meta["dt"]) != (policy.meta["task"], policy.meta["dt"]):
+        p.error(
+            f"--adjust-checkpoint: trained on {adjust.meta['task']} at {adjust.meta['dt']} s, --checkpoint on "
+            f"{policy.meta['task']} at {policy.meta['dt']} s: a hybrid pair is of one task"
+        )
     rc = check_eval_args(p, args, policy.cfg.action_horizon, policy.cfg.execute)
-    res = evaluate(policy, args.episodes, args.seed, rc)
+    if adjust is not None:
+        check_eval_args(p, args, adjust.cfg.action_horizon, adjust.cfg.execute)
+    res = evaluate(policy, args.episodes, args.seed, rc, task=task, adjust=adjust, hybrid=hybrid)
     m = {
         **res.metrics(),
         "checkpoint": str(args.checkpoint),
         "seed": args.seed,
         "device": device.type,
-        "time_limit": rc.time_limit,
+        "time_limit": res.time_limit,
         "execute": args.execute or policy.cfg.execute,
         "warm_start": args.warm_start,
         "ensemble": args.ensemble,
         "dataset_version": policy.meta.get("dataset_version"),
+        "task": task,
+        **(
+            {
+                "adjust_checkpoint": str(args.adjust_checkpoint),
+                "adjust_dataset_version": adjust.meta.get("dataset_version"),
+                "hybrid": {
+                    "tolerance": hybrid.tolerance,
+                    "settle_time": hybrid.settle_time,
+                    "open_time": hybrid.open_time,
+                },
+            }
+            if adjust is not None and hybrid is not None
+            else {}
+        ),
     }
     if args.video:
         from factory.render import Recorded, write_video
         from factory.tasks import get_task
 
         s = res.trajectories[0]
-        write_video(get_task(policy.meta["task"]), Recorded(s[:, :3], s[:, 3:]), args.video, stride=2)
+        n = res.pose_size
+        write_video(get_task(task), Recorded(s[:, :n], s[:, n:]), args.video, stride=2)
     if not args.json:
         print(format_metrics(m))
     print(json.dumps(m))

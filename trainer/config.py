@@ -140,6 +140,16 @@ PRESETS = {
 }
 
 
+def with_task_horizons(cfg: TrainConfig, planar: bool, obs_horizon: int, action_horizon: int) -> TrainConfig:
+    """The horizons a run on a task's data trains with. The presets' horizons were chosen for the
+    planar IiwaBimanual pushes (h_a 32 executed 16 at a time on `cpu`) and stay theirs; a task
+    whose object moves in SE(3) brings its own (the AllegroHand tasks: the paper's h_o 10 and
+    h_a 40 at 0.05 s, the whole chunk executed: 2 s between replans)."""
+    if planar:
+        return cfg
+    return replace(cfg, obs_horizon=obs_horizon, action_horizon=action_horizon, execute_horizon=None)
+
+
 def preset(name: str, **overrides) -> TrainConfig:
     if name not in PRESETS:
         raise BadTrainConfig(f"unknown preset {name!r}; known presets: {', '.join(PRESETS)}")

@@ -1,6 +1,7 @@
 """A published dataset in memory, its normalisation, and hindsight-relabelled training windows.
 
-The state is [object pose (x, y, yaw), robot joints]. Chunks of a demo that continue one another
+The state is [object pose, robot joints], the pose as the task stores it ((x, y, yaw) or
+[x, y, z, quaternion]); what the network sees of poses is the layout's (trainer/pose_features.py). Chunks of a demo that continue one another
 (the next chunk starts where the last one ended, within `RunTolerance`) are joined into one run:
 execution resets each chunk to its planned start, and where that reset moved nothing the two
 chunks are one continuous stretch of motion. A window at step t of a run holds the observation
@@ -19,6 +20,7 @@ import numpy as np
 from factory.store import DatasetStore, StoreError
 from schemas.manifest import Manifest, load_manifest
 from trainer.errors import BadTrainConfig, TrainerError
+from trainer.pose_features import PoseFeatures, for_pose_dim
 
 
 class DatasetRefused(TrainerError, StoreError):
@@ -31,7 +33,7 @@ class RunTolerance:
     two to count as one run (the reset between them moved the object and robot by at most this)."""
 
     position: float = 0.01  # m
-    yaw: float = 0.05  # rad
+    yaw: float = 0.05  # rad: of yaw (planar) or the rotation angle (SE(3))
     joints: float = 0.05  # rad, largest joint
 
     def __post_init__(self):
@@ -68,9 +70,14 @@ class Episodes:
         """The episodes of the given demo indices."""
         return self.subset(np.flatnonzero(np.isin(self.demo, demos)))
 
+    @property
+    def features(self) -> PoseFeatures:
+        """The pose layout of these states (from the pose size)."""
+        return for_pose_dim(self.states.shape[1] - self.actions.shape[1])
+
     def runs(self, tol: RunTolerance = RunTolerance()) -> tuple[np.ndarray, np.ndarray]:
         """(starts, ends) of the runs: consecutive chunks of one demo that continue without a reset."""
-        n_obj = self.states.shape[1] - self.actions.shape[1]
+        features = self.features
         starts: list[int] = []
         ends: list[int] = []
         for i, (s, e) in enumerate(zip(self.starts, self.ends)):
@@ -78,7 +85,7 @@ class Episodes:
                 ends
                 and ends[-1] == s
                 and self.demo[i - 1] == self.demo[i]
-                and _continues(self.states[s - 1], self.states[s], n_obj, tol)
+                and features.continues(self.states[s - 1], self.states[s], tol)
             ):
                 ends[-1] = e
             else:
@@ -87,20 +94,13 @@ class Episodes:
         return np.array(starts, np.int64), np.array(ends, np.int64)
 
 
-def _continues(last: np.ndarray, first: np.ndarray, n_obj: int, tol: RunTolerance) -> bool:
-    d = np.abs(first - last)
-    return bool(np.linalg.norm(d[:2]) <= tol.position and d[2] <= tol.yaw and d[n_obj:].max() <= tol.joints)
-
-
 def load_version(store: DatasetStore, version: str) -> tuple[Episodes, Manifest, str]:
     """Verify a version's hashes, then load its arrays; returns (episodes, manifest, manifest sha256)."""
     manifest = load_manifest(store, version)  # refuses an unreadable format before any array is read
-    if len(manifest.goal) != 3:
-        # The policy's goal conditioning, relabelling tolerances and evaluation read (x, y, yaw).
-        raise DatasetRefused(
-            f"dataset {version} (task {manifest.task}) has SE(3) object poses; the trainer "
-            "supports planar-object tasks (x, y, yaw) only so far"
-        )
+    try:
+        for_pose_dim(len(manifest.goal))
+    except ValueError as e:
+        raise DatasetRefused(f"dataset {version} (task {manifest.task}): {e}") from None
     problems = store.verify(version)
     if problems:
         raise DatasetRefused(f"dataset {version} failed verification ({len(problems)} problems, first: {problems[0]})")
@@ -127,12 +127,23 @@ class Normalizer:
     @staticmethod
     def from_manifest(man: Manifest, delta: tuple[np.ndarray, np.ndarray] | None = None) -> Normalizer:
         """State, goal and action ranges from the manifest; `delta` adds the range of action offsets."""
-        f = man.fields
-        pose, q, act = f["data/object_pose"], f["data/robot_q"], f["data/action"]
-        if pose.min is None or pose.max is None or q.min is None or q.max is None or act.min is None or act.max is None:
-            raise DatasetRefused("the manifest has no ranges for data/object_pose, data/robot_q or data/action")
-        lo = {"state": np.array(pose.min + q.min), "action": np.array(act.min), "goal": np.array(pose.min)}
-        hi = {"state": np.array(pose.max + q.max), "action": np.array(act.max), "goal": np.array(pose.max)}
+        return Normalizer.from_manifests([man], delta)
+
+    @staticmethod
+    def from_manifests(mans: list[Manifest], delta: tuple[np.ndarray, np.ndarray] | None = None) -> Normalizer:
+        """Ranges that cover every manifest's (the union of their boxes), in the network's
+        features of the pose layout (trainer/pose_features.py)."""
+        bounds = []
+        for man in mans:
+            f = man.fields
+            pose, q, act = f["data/object_pose"], f["data/robot_q"], f["data/action"]
+            if None in (pose.min, pose.max, q.min, q.max, act.min, act.max):
+                raise DatasetRefused("the manifest has no ranges for data/object_pose, data/robot_q or data/action")
+            bounds.append([np.array(x, np.float64) for x in (pose.min, pose.max, q.min, q.max, act.min, act.max)])
+        b = [np.min([x[i] for x in bounds], 0) if i % 2 == 0 else np.max([x[i] for x in bounds], 0) for i in range(6)]
+        s_lo, s_hi, g_lo, g_hi = for_pose_dim(len(b[0])).ranges(b[0], b[1], b[2], b[3])
+        lo = {"state": s_lo, "action": b[4], "goal": g_lo}
+        hi = {"state": s_hi, "action": b[5], "goal": g_hi}
         if delta is not None:
             lo["delta"], hi["delta"] = delta
         return Normalizer(
@@ -213,13 +224,19 @@ class WindowSampler:
 
     def __init__(self, episodes: Episodes, h_o: int, h_a: int, tol: RunTolerance = RunTolerance()):
         self.ep, self.h_o, self.h_a = episodes, h_o, h_a
+        self.features = episodes.features
+        self.pose_dim = self.features.pose_dim
+        # The observed states as the network sees them, computed once (planar: the same array).
+        self.obs_states = self.features.state_features(episodes.states)
         self.run_starts, self.run_ends = episodes.runs(tol)
         self.t = window_starts(self.run_starts, self.run_ends, h_a)
         self._run = np.searchsorted(self.run_ends, self.t, side="right")  # run of each window
         self.num_windows = len(self.t)
 
-    def sample(self, rng: np.random.Generator, batch: int, index: np.ndarray | None = None):
-        """(obs (B, h_o, S), actions (B, h_a, A), goal (B, 3), step indices (B,)), unnormalised."""
+    def sample(self, rng: np.random.Generator, batch: int, index: np.ndarray | None = None, raw: bool = False):
+        """(obs (B, h_o, S), actions (B, h_a, A), goal (B, G), step indices (B,)), unnormalised, in
+        the layout's features (the goal seen from the last observed pose); `raw`: the stored
+        states and the goal pose instead (what a Policy is given)."""
         k = rng.integers(0, self.num_windows, batch) if index is None else np.asarray(index)
         t, r = self.t[k], self._run[k]
         s, last = self.run_starts[r], self.run_ends[r] - 1
@@ -227,4 +244,8 @@ class WindowSampler:
         act_i = t[:, None] + np.arange(self.h_a)
         rest = last - (t + self.h_a)  # >= 1 by construction of the windows
         h_g = 1 + (rng.random(len(t)) * rest).astype(np.int64)  # uniform in [1, rest]
-        return self.ep.states[obs_i], self.ep.actions[act_i], self.ep.states[t + self.h_a + h_g, :3], t
+        goal = self.ep.states[t + self.h_a + h_g, : self.pose_dim]
+        if raw:
+            return self.ep.states[obs_i], self.ep.actions[act_i], goal, t
+        goal = self.features.goal_features(goal, self.ep.states[t, : self.pose_dim])
+        return self.obs_states[obs_i], self.ep.actions[act_i], goal, t

@@ -28,6 +28,7 @@ class DistributedRun:
     threads: int
     resume: bool
     snapshots: tuple[int, ...] = ()
+    weights: tuple[float, ...] | None = None  # of the versions in `version` ("v5+v6"), trainer/mix.py
 
 
 def _train_func(config: dict) -> None:
@@ -37,6 +38,7 @@ def _train_func(config: dict) -> None:
 
     from factory.store import open_store
     from trainer.config import TrainConfig
+    from trainer.mix import DataMix
     from trainer.runs import RunFolder
     from trainer.train import Trainer
 
@@ -48,7 +50,7 @@ def _train_func(config: dict) -> None:
     device = ray.train.torch.get_device()
     tr = Trainer(
         open_store(run.home),
-        run.version,
+        DataMix(DataMix.of(run.version).versions, tuple(run.weights) if run.weights else None),
         TrainConfig.from_dict(run.cfg),
         folder.local,
         run.meta,

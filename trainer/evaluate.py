@@ -1,4 +1,5 @@
-"""Closed-loop evaluation of a local checkpoint: its sampler driven by `factory.evaluation.rollout`."""
+"""Closed-loop evaluation of a local checkpoint (or a hybrid pair): its sampler driven by
+`factory.evaluation.rollout`."""
 
 from __future__ import annotations
 
@@ -7,26 +8,42 @@ from dataclasses import replace
 import numpy as np
 import torch
 
-from factory.evaluation import EvalConfig, EvalResult, rollout
+from factory.evaluation import Actor, EvalConfig, EvalResult, HybridConfig, rollout
 from trainer.policy import Policy
 
 
+def _act(policy: Policy):
+    def act(obs, goal, s, init):
+        return policy.act(obs, goal, torch.Generator().manual_seed(s), init)
+
+    return act
+
+
 def evaluate(
-    policy: Policy, episodes: int, seed: int, cfg: EvalConfig = EvalConfig(), starts: np.ndarray | None = None
+    policy: Policy,
+    episodes: int,
+    seed: int,
+    cfg: EvalConfig = EvalConfig(),
+    starts: np.ndarray | None = None,
+    task: str | None = None,
+    adjust: Policy | None = None,
+    hybrid: HybridConfig | None = None,
 ) -> EvalResult:
-    """Closed-loop episodes of a local policy (all running episodes batched in one network call)."""
+    """Closed-loop episodes of a local policy (all running episodes batched in one network call)
+    on its own task, or on `task` (another task of the same scene and pose layout: AllegroHand-Hard
+    goals for a policy trained on Easy data). With `adjust`, the hybrid policy: `policy` until the
+    switch, then `adjust` (HybridConfig)."""
 
     if cfg.max_tilt is None and "max_tilt" in policy.meta:
         # The tilt limit the checkpoint's dataset was generated with (older checkpoints do not
         # record it: the evaluation then uses the generator's default).
         cfg = replace(cfg, max_tilt=float(policy.meta["max_tilt"]))
-
-    def act(obs, goal, s, init):
-        return policy.act(obs, goal, torch.Generator().manual_seed(s), init)
-
+    second = None
+    if adjust is not None:
+        second = Actor(_act(adjust), adjust.cfg.obs_horizon, adjust.cfg.action_horizon, adjust.cfg.execute)
     return rollout(
-        act,
-        policy.meta["task"],
+        _act(policy),
+        task or policy.meta["task"],
         float(policy.meta["dt"]),
         policy.cfg.obs_horizon,
         policy.cfg.action_horizon,
@@ -35,4 +52,6 @@ def evaluate(
         cfg,
         starts,
         policy.cfg.execute,
+        adjust=second,
+        hybrid=hybrid,
     )

@@ -79,20 +79,23 @@ class FiLMResBlock(nn.Module):
 class ConditionEncoder(nn.Module):
     """Embeds each observed state and the goal with MLPs; the goal token attends to all tokens.
 
-    The goal MLP sees the goal and its offset from the current object pose (the first goal_dim
-    entries of the last state, normalised alike): the offset is what the pushing depends on."""
+    With `goal_offset` the goal MLP sees the goal and its offset from the current object pose (the
+    first goal_dim entries of the last state, normalised alike): the offset is what the pushing
+    depends on. Without it the goal is already relative to the current pose (the SE(3) layout,
+    trainer/pose_features.py) and is embedded alone."""
 
-    def __init__(self, state_dim: int, goal_dim: int, h_o: int, dim: int, heads: int):
+    def __init__(self, state_dim: int, goal_dim: int, h_o: int, dim: int, heads: int, goal_offset: bool = True):
         super().__init__()
-        self.goal_dim = goal_dim
+        self.goal_dim, self.goal_offset = goal_dim, goal_offset
         self.obs = nn.Sequential(nn.Linear(state_dim, dim), Mish(), nn.Linear(dim, dim))
-        self.goal = nn.Sequential(nn.Linear(2 * goal_dim, dim), Mish(), nn.Linear(dim, dim))
+        self.goal = nn.Sequential(nn.Linear((2 if goal_offset else 1) * goal_dim, dim), Mish(), nn.Linear(dim, dim))
         self.pos = nn.Parameter(torch.zeros(1, h_o + 1, dim))  # which history slot (or the goal) a token is
         self.attn = nn.MultiheadAttention(dim, heads, batch_first=True)
         self.norm = nn.LayerNorm(dim)
 
     def forward(self, obs: torch.Tensor, goal: torch.Tensor) -> torch.Tensor:
-        g = self.goal(torch.cat([goal, goal - obs[:, -1, : self.goal_dim]], dim=-1)).unsqueeze(1)
+        x = torch.cat([goal, goal - obs[:, -1, : self.goal_dim]], dim=-1) if self.goal_offset else goal
+        g = self.goal(x).unsqueeze(1)
         tokens = torch.cat([self.obs(obs), g], dim=1) + self.pos
         fused, _ = self.attn(tokens[:, -1:], tokens, tokens)
         return self.norm(fused[:, 0] + g[:, 0])
@@ -101,9 +104,11 @@ class ConditionEncoder(nn.Module):
 class GoalConditionedUnet(nn.Module):
     """Predicts the noise in an action sequence (B, h_a, A) given step k, observations and goal."""
 
-    def __init__(self, action_dim: int, state_dim: int, goal_dim: int, h_o: int, cfg: ModelConfig):
+    def __init__(
+        self, action_dim: int, state_dim: int, goal_dim: int, h_o: int, cfg: ModelConfig, goal_offset: bool = True
+    ):
         super().__init__()
-        self.encoder = ConditionEncoder(state_dim, goal_dim, h_o, cfg.cond_dim, cfg.attn_heads)
+        self.encoder = ConditionEncoder(state_dim, goal_dim, h_o, cfg.cond_dim, cfg.attn_heads, goal_offset)
         self.step = StepEmbedding(cfg.step_embed_dim)
         cond = cfg.cond_dim + cfg.step_embed_dim
         k, g = cfg.kernel_size, cfg.n_groups

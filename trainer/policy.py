@@ -13,6 +13,7 @@ from trainer.data import Normalizer, compand, expand
 from trainer.device import autocast
 from trainer.errors import CheckpointRefused
 from trainer.model import DDPM, GoalConditionedUnet
+from trainer.pose_features import PLANAR, PoseFeatures, by_name
 
 # 2: actions are predicted as offsets from the current joints; 3: windows and goals span runs of
 # continuing chunks, the split is by demo, the config carries run_tolerance and execute_horizon.
@@ -20,13 +21,26 @@ CHECKPOINT_FORMAT = 3
 WARM_STRENGTH = 0.5  # a warm start re-noises the previous chunk halfway up the schedule
 
 
-def build_model(cfg: TrainConfig, state_dim: int, action_dim: int) -> GoalConditionedUnet:
-    return GoalConditionedUnet(action_dim, state_dim, 3, cfg.obs_horizon, cfg.model)
+def build_model(
+    cfg: TrainConfig, state_dim: int, action_dim: int, features: PoseFeatures = PLANAR
+) -> GoalConditionedUnet:
+    """The denoiser for stored states of `state_dim` numbers (the pose as `features` stores it)."""
+    net_state = state_dim - features.pose_dim + features.feature_dim
+    return GoalConditionedUnet(
+        action_dim, net_state, features.goal_dim, cfg.obs_horizon, cfg.model, features.goal_offset
+    )
+
+
+def checkpoint_features(meta: dict) -> PoseFeatures:
+    """The pose layout a checkpoint records (format-3 checkpoints written before SE(3) existed
+    record none: they are planar)."""
+    return by_name(meta.get("pose_features", PLANAR.name))
 
 
 @dataclass
 class Policy:
-    """Observation history and goal in (physical units), an action chunk out (physical units)."""
+    """Observation history and goal in (physical units, poses as the task stores them), an action
+    chunk out (physical units)."""
 
     model: GoalConditionedUnet
     normalizer: Normalizer
@@ -35,8 +49,19 @@ class Policy:
     device: torch.device = torch.device("cpu")
 
     @property
+    def features(self) -> PoseFeatures:
+        return checkpoint_features(self.meta)
+
+    @property
     def state_dim(self) -> int:
-        return len(self.normalizer.lo["state"])
+        """Numbers of an observed state as stored: the object pose (the task's layout) and joints."""
+        f = self.features
+        return len(self.normalizer.lo["state"]) - f.feature_dim + f.pose_dim
+
+    @property
+    def goal_dim(self) -> int:
+        """Numbers of a goal: an object pose as the task stores it."""
+        return self.features.pose_dim
 
     @property
     def action_dim(self) -> int:
@@ -51,16 +76,18 @@ class Policy:
         init: np.ndarray | None = None,
         strength: float = WARM_STRENGTH,
     ) -> np.ndarray:
-        """obs (B, h_o, S), goal (B, 3) -> actions (B, h_a, A); `init` (B, h_a, A) warm-starts the denoising
-        (its offsets are clipped to the trained range [-1, 1] first)."""
-        n, dev = self.normalizer, self.device
+        """obs (B, h_o, S), goal (B, P) -> actions (B, h_a, A); `init` (B, h_a, A) warm-starts the denoising
+        (its offsets are clipped to the trained range [-1, 1] first). Poses are stored poses (P: the
+        task's pose size); the goal is absolute."""
+        n, dev, f = self.normalizer, self.device, self.features
 
         def t(x):
             return torch.as_tensor(np.ascontiguousarray(x, np.float32)).to(dev)
 
-        o = t(n.normalize("state", np.asarray(obs, np.float32)))
-        g = t(n.normalize("goal", np.asarray(goal, np.float32)))
-        q = np.asarray(obs, np.float32)[:, -1:, self.state_dim - self.action_dim :]  # actions are offsets from q
+        obs = np.asarray(obs, np.float32)
+        o = t(n.normalize("state", f.state_features(obs)))
+        g = t(n.normalize("goal", f.goal_features(np.asarray(goal, np.float32), obs[:, -1, : f.pose_dim])))
+        q = obs[:, -1:, self.state_dim - self.action_dim :]  # actions are offsets from q
         p = self.cfg.delta_power
         x0 = (
             None
@@ -85,7 +112,9 @@ def load_policy(path: str | Path, device: torch.device | str = "cpu") -> Policy:
         )
     cfg = TrainConfig.from_dict(ck["config"])
     norm = Normalizer.from_dict(ck["normalizer"])
-    model = build_model(cfg, len(norm.lo["state"]), len(norm.lo["action"]))
+    features = checkpoint_features(ck["meta"])
+    state_dim = len(norm.lo["state"]) - features.feature_dim + features.pose_dim
+    model = build_model(cfg, state_dim, len(norm.lo["action"]), features)
     model.load_state_dict(ck["ema"])
     device = torch.device(device)
     return Policy(model.to(device).eval(), norm, cfg, ck["meta"], device)

@@ -19,6 +19,8 @@ from factory.store import DatasetStore
 from trainer.config import TrainConfig
 from trainer.data import Normalizer, WindowSampler, compand, delta_range, load_version, split_demos
 from trainer.device import autocast
+from trainer.errors import BadTrainConfig
+from trainer.mix import DataMix, MixedSampler, combined_sha256
 from trainer.model import DDPM, GoalConditionedUnet
 from trainer.policy import CHECKPOINT_FORMAT, Policy, build_model
 from trainer.resume import check_resume
@@ -66,7 +68,7 @@ class Batch:
 
 
 def make_batch(
-    sampler: WindowSampler,
+    sampler: WindowSampler | MixedSampler,
     norm: Normalizer,
     rng: np.random.Generator,
     size: int,
@@ -111,13 +113,25 @@ def _cpu(tree):
     return tree
 
 
+def _check_same_task(mix: DataMix, manifests: list) -> None:
+    """Versions trained together must be of one task, with the same step (one line otherwise)."""
+    first = manifests[0]
+    for v, m in zip(mix.versions[1:], manifests[1:]):
+        if m.task != first.task or m.dt != first.dt:
+            raise BadTrainConfig(
+                f"--dataset {v} is task {m.task} at dt {m.dt} s, {mix.versions[0]} is {first.task} at "
+                f"{first.dt} s: versions trained together must be of one task"
+            )
+
+
 class Trainer:
-    """One training run of one dataset version into one output folder."""
+    """One training run of one dataset version (or a mix of several, trainer/mix.py) into one
+    output folder."""
 
     def __init__(
         self,
         store: DatasetStore,
-        version: str,
+        version: str | DataMix,
         cfg: TrainConfig,
         out: Path,
         meta: dict,
@@ -129,29 +143,53 @@ class Trainer:
     ):
         if cfg.batch_size % world:
             raise ValueError(f"batch size {cfg.batch_size} does not split evenly over {world} workers")
-        self.cfg, self.out, self.device, self.version = cfg, Path(out), torch.device(device), version
+        self.cfg, self.out, self.device = cfg, Path(out), torch.device(device)
         # Under DDP (trainer/distributed.py) each of `world` workers draws batch_size / world
         # windows a step from its own generators; gradients are averaged, so a step sees the
         # configured batch. Only rank 0 evaluates and writes checkpoints.
         self.rank, self.world = rank, world
         self.batch = cfg.batch_size // world
         self.snapshot_steps = frozenset(snapshot_steps)
-        episodes, self.manifest, self.manifest_sha = load_version(store, version)
-        # Offsets are not in the manifest: their range is computed once from the whole dataset.
-        self.norm = Normalizer.from_manifest(
-            self.manifest, delta_range(episodes, cfg.action_horizon, cfg.run_tolerance)
-        )
-        train_ep, val_ep = split_demos(episodes, cfg.val_fraction, cfg.seed)
-        self.train = WindowSampler(train_ep, cfg.obs_horizon, cfg.action_horizon, cfg.run_tolerance)
-        self.val = (
-            WindowSampler(val_ep, cfg.obs_horizon, cfg.action_horizon, cfg.run_tolerance)
-            if val_ep is not None
-            else None
-        )
-        if self.val is not None and not self.val.num_windows:
-            self.val = None
+        mix = DataMix.of(version)
+        loaded = [load_version(store, v) for v in mix.versions]
+        self.manifest, self.manifests = loaded[0][1], [m for _, m, _ in loaded]
+        _check_same_task(mix, self.manifests)
+        everything = [e for e, _, _ in loaded]
+        # Offsets are not in the manifest: their range is computed once from the whole data.
+        deltas = [delta_range(e, cfg.action_horizon, cfg.run_tolerance) for e in everything]
+        delta = (np.min([d[0] for d in deltas], 0), np.max([d[1] for d in deltas], 0))
+        self.norm = Normalizer.from_manifests(self.manifests, delta)
+        splits = [split_demos(e, cfg.val_fraction, cfg.seed) for e in everything]
+        trains = [WindowSampler(t, cfg.obs_horizon, cfg.action_horizon, cfg.run_tolerance) for t, _ in splits]
+        vals = [
+            WindowSampler(v, cfg.obs_horizon, cfg.action_horizon, cfg.run_tolerance) for _, v in splits if v is not None
+        ]
+        vals = [v for v in vals if v.num_windows]
+        parts = [
+            {
+                "version": v,
+                "manifest_sha256": sha,
+                "data_identity_sha256": m.data_identity_sha256,
+                "weight": None if mix.weights is None else mix.weights[i],
+                "demos": m.num_demos,
+            }
+            for i, (v, (_, m, sha)) in enumerate(zip(mix.versions, loaded))
+        ]
+        if mix.single:
+            self.train: WindowSampler | MixedSampler = trains[0]
+            self.val: WindowSampler | MixedSampler | None = vals[0] if vals else None
+            identity = self.manifest.data_identity_sha256
+        else:
+            self.train = MixedSampler(trains, mix.probabilities([t.num_windows for t in trains]))
+            self.val = MixedSampler(vals, np.full(len(vals), 1.0 / len(vals))) if vals else None
+            identity = combined_sha256([{k: p[k] for k in ("data_identity_sha256", "weight")} for p in parts])
+        self.version = mix.name
+        self.manifest_sha = mix.manifest_sha256([sha for _, _, sha in loaded])
+        episodes = everything[0]
+        train_demos = sum(int(len(np.unique(t.demo))) for t, _ in splits)
         torch.manual_seed(cfg.seed)
-        self.model = build_model(cfg, episodes.states.shape[1], episodes.actions.shape[1]).to(self.device)
+        features = episodes.features
+        self.model = build_model(cfg, episodes.states.shape[1], episodes.actions.shape[1], features).to(self.device)
         self.ema = EMA(self.model, cfg.ema_power, cfg.ema_max_decay)
         # torch.compile fuses the U-Net's small GroupNorm/Mish/FiLM kernels (about 1.4x the training
         # rate on one CPU core, docs/trainer.md, "Speed") for a compile of a few minutes; it shares the
@@ -172,12 +210,14 @@ class Trainer:
         self.step, self.epoch, self.best = 0, 0, math.inf
         self.meta = {
             **meta,
-            "dataset_version": version,
+            "dataset_version": self.version,
             "manifest_sha256": self.manifest_sha,
-            "data_identity_sha256": self.manifest.data_identity_sha256,
+            "data_identity_sha256": identity,
+            "datasets": parts,
             "task": self.manifest.task,
-            "planner": self.manifest.planner,
+            "planner": "+".join(dict.fromkeys(m.planner for m in self.manifests)),
             "dt": self.manifest.dt,
+            "pose_features": features.name,
             # The tilt beyond which the data's executions were rejected: the evaluation's success
             # test holds the policy to the same limit (factory/evaluation.py).
             "max_tilt": float(self.manifest.config.rollout.max_tilt),
@@ -186,7 +226,7 @@ class Trainer:
             "compiled": compile,
             "workers": world,
             "train_windows": self.train.num_windows,
-            "train_demos": int(len(np.unique(train_ep.demo))),
+            "train_demos": train_demos,
         }
 
     # --- checkpoints -------------------------------------------------------------------------
@@ -288,7 +328,7 @@ class Trainer:
         policy on fixed held-out windows (whole demos the training never saw), `samples` draws each."""
         sampler = self.val or self.train
         rng = np.random.default_rng(54321)
-        o, a, g, _ = sampler.sample(rng, n, rng.integers(0, sampler.num_windows, n))
+        o, a, g, _ = sampler.sample(rng, n, rng.integers(0, sampler.num_windows, n), raw=True)
         policy = Policy(cast(GoalConditionedUnet, self.ema.model), self.norm, self.cfg, self.meta, self.device)
         k = self.cfg.execute
         return float(

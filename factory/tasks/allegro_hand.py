@@ -239,6 +239,8 @@ def make_task(name: str = "allegro_hand_yaw", goal_sampler: str | None = None) -
         success_position=SUCCESS_POSITION,
         success_orientation=SUCCESS_ORIENTATION,
         data_dt=0.05,
+        # Roadmap demos of AllegroHand-Yaw last about 70 s (1,400 steps at 0.05 s, median of 10).
+        eval_time_limit=120.0,
         # The paper's AllegroHand horizons: h_o = 10 observed states, h_a = 40 actions.
         action_horizon=40,
         obs_horizon=10,

@@ -73,6 +73,9 @@ class Task:
     # weight), so without the rule a plan may turn the cube in the air where MuJoCo drops it.
     support_points: int = 0
     support_gap: float = 0.003  # m
+    # s: a closed-loop evaluation episode's time limit (factory/evaluation.py). IiwaBimanual's greedy
+    # demos take 68 s (median) and 106 s (longest): 300 s leaves them more than 2.5 times that.
+    eval_time_limit: float = 300.0
 
     @property
     def pose_size(self) -> int:
@@ -120,14 +123,16 @@ class Task:
         dp, dr = self.pose_errors(pose)
         return dp + 0.2 * dr
 
-    def pose_errors(self, pose) -> tuple[float, float]:
-        """Position error (m) and orientation error (rad) of an object pose to the goal."""
+    def pose_errors(self, pose, goal=None) -> tuple[float, float]:
+        """Position error (m) and orientation error (rad) of an object pose to the goal (the
+        task's own unless one is given: an episode's drawn goal)."""
         pose = np.asarray(pose, dtype=float)
-        return (float(np.linalg.norm(pose[:2] - self.goal[:2])), float(abs(wrap_angle(pose[2] - self.goal[2]))))
+        g = self.goal if goal is None else np.asarray(goal, dtype=float)
+        return (float(np.linalg.norm(pose[:2] - g[:2])), float(abs(wrap_angle(pose[2] - g[2]))))
 
-    def is_success(self, pose) -> bool:
-        """Whether a pose meets the task's position and orientation thresholds."""
-        dp, dr = self.pose_errors(pose)
+    def is_success(self, pose, goal=None) -> bool:
+        """Whether a pose meets the task's position and orientation thresholds (to `goal`, else the task's)."""
+        dp, dr = self.pose_errors(pose, goal)
         return dp < self.success_position and dr < self.success_orientation
 
     def within_bounds(self, pose) -> bool:
@@ -217,8 +222,8 @@ class FreeObjectTask(Task):
             return se3.adjustment_uniform_episode(centre, rng, half, self.init_size)
         raise BadConfig(f"unknown data split {split!r}; known: {', '.join(SPLITS)}")
 
-    def pose_errors(self, pose) -> tuple[float, float]:
-        return se3.pose_errors(pose, self.goal)
+    def pose_errors(self, pose, goal=None) -> tuple[float, float]:
+        return se3.pose_errors(pose, self.goal if goal is None else goal)
 
     def within_bounds(self, pose) -> bool:
         p = np.asarray(pose, dtype=float)[:3]
