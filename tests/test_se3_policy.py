@@ -230,3 +230,9 @@ def test_trainer_eval_runs_a_hand_policy_and_its_hybrid_pair(hand_checkpoint, ca
 def test_trainer_eval_refuses_options_a_hand_policy_cannot_run(hand_checkpoint, capsys, extra, needle):
     rc, _, err = _eval(capsys, "--checkpoint", str(hand_checkpoint), "--episodes", "1", *extra)
     assert rc == 2 and needle in err and len(err.strip().splitlines()) <= 3  # usage line(s) and one error
+
+
+def test_a_hybrid_pair_of_planar_policies_is_refused(tiny_checkpoint, capsys):
+    ck = str(tiny_checkpoint)
+    rc, _, err = _eval(capsys, "--checkpoint", ck, "--adjust-checkpoint", ck, "--episodes", "1")
+    assert rc == 2 and "task iiwa_bimanual has a planar object" in err
