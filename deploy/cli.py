@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import json
 import sys
+from dataclasses import asdict
 
 from factory.cliargs import Parser, add_eval_args, check_eval_args, hybrid_or_exit
 
@@ -119,15 +120,12 @@ def client_main(argv=None) -> int:
         "ensemble": args.ensemble,
         "dataset_version": md["dataset_version"],
         "checkpoint_sha256": md["checkpoint_sha256"],
+        "task": args.sim,
         **(
             {
                 "adjust_checkpoint_sha256": adj["checkpoint_sha256"],
                 "adjust_dataset_version": adj["dataset_version"],
-                "hybrid": {
-                    "tolerance": hybrid.tolerance,
-                    "settle_time": hybrid.settle_time,
-                    "open_time": hybrid.open_time,
-                },
+                "hybrid": asdict(hybrid),
             }
             if adj is not None and hybrid is not None
             else {}

@@ -2,13 +2,11 @@
 the adjustment policy on request, and the client's hybrid closed loop equal to `trainer eval`'s."""
 
 import json
-import subprocess
-import sys
 
 import numpy as np
 import pytest
 from fastapi.testclient import TestClient
-from test_policy_server import ENV, run_cli, start_server
+from test_policy_server import run_cli, run_eval, start_server
 
 from deploy.server import create_app
 
@@ -59,19 +57,14 @@ def test_the_client_runs_the_hybrid_pair_as_trainer_eval_does(hand_checkpoint):
     url, proc = start_server(ck, "--adjust-checkpoint", ck)
     try:
         common = ["--episodes", "2", "--seed", "4", "--time-limit", "3", "--settle-time", "0.2", "--json"]
-        ev = subprocess.run(
-            [sys.executable, "-m", "trainer.cli", "eval", "--checkpoint", ck, "--adjust-checkpoint", ck, *common],
-            capture_output=True,
-            text=True,
-            env=ENV,
-            timeout=600,
-        )
+        ev = run_eval("--checkpoint", ck, "--adjust-checkpoint", ck, *common)
         assert ev.returncode == 0, ev.stderr
         cl = run_cli("--sim", "allegro_hand_yaw", "--server", url.replace("http", "ws"), *common)
         assert cl.returncode == 0, cl.stderr
         m_ev, m_cl = json.loads(ev.stdout.splitlines()[-1]), json.loads(cl.stdout.splitlines()[-1])
         keys = ["episodes", "success_rate", "position_error_mean", "orientation_error_mean", "switched", "dropped"]
         assert {k: m_cl[k] for k in keys} == {k: m_ev[k] for k in keys}
+        assert m_cl["task"] == m_ev["task"] == "allegro_hand_yaw"
         assert m_cl["hybrid"] == m_ev["hybrid"] == {"tolerance": 0.3, "settle_time": 0.2, "open_time": 1.0}
         # the client is torch-free: hybrid options on a single-policy server are refused by it too
         r = run_cli("--sim", "iiwa_bimanual", "--server", url, "--open-time", "1")

@@ -224,15 +224,16 @@ def run_cli(*args):
     )
 
 
+def run_eval(*args):
+    """`trainer eval` in a subprocess with the same thread settings as the server."""
+    return subprocess.run(
+        [sys.executable, "-m", "trainer.cli", "eval", *args], capture_output=True, text=True, env=ENV, timeout=600
+    )
+
+
 def test_client_closed_loop_metrics_equal_trainer_eval(server, tiny_checkpoint):
     common = ["--episodes", "3", "--seed", "5", "--time-limit", "12", "--json"]
-    ev = subprocess.run(
-        [sys.executable, "-m", "trainer.cli", "eval", "--checkpoint", str(tiny_checkpoint), *common],
-        capture_output=True,
-        text=True,
-        env=ENV,
-        timeout=600,
-    )
+    ev = run_eval("--checkpoint", str(tiny_checkpoint), *common)
     assert ev.returncode == 0, ev.stderr
     cl = run_cli("--sim", "iiwa_bimanual", "--server", server.replace("http", "ws"), *common)
     assert cl.returncode == 0, cl.stderr
@@ -251,13 +252,7 @@ def test_client_closed_loop_metrics_equal_trainer_eval(server, tiny_checkpoint):
     assert m_cl["episodes"] == 3 and np.isfinite(m_cl["position_error_mean"])
     # REST gives the same episodes, with a warm start too (the two paths share one rollout loop).
     warm = ["--execute", "30", "--warm-start"]
-    ev_w = subprocess.run(
-        [sys.executable, "-m", "trainer.cli", "eval", "--checkpoint", str(tiny_checkpoint), *common, *warm],
-        capture_output=True,
-        text=True,
-        env=ENV,
-        timeout=600,
-    )
+    ev_w = run_eval("--checkpoint", str(tiny_checkpoint), *common, *warm)
     cl_w = run_cli("--sim", "iiwa_bimanual", "--server", server, "--transport", "rest", *common, *warm)
     assert ev_w.returncode == 0 and cl_w.returncode == 0, (ev_w.stderr, cl_w.stderr)
     m_ev, m_cl = json.loads(ev_w.stdout.splitlines()[-1]), json.loads(cl_w.stdout.splitlines()[-1])

@@ -5,6 +5,7 @@ from __future__ import annotations
 import json
 import os
 import sys
+from dataclasses import asdict
 
 from factory.cliargs import Parser, add_eval_args, check_eval_args, eval_task_or_exit, hybrid_or_exit
 from trainer.device import add_device_arg, device_or_exit
@@ -284,11 +285,7 @@ def _eval(argv) -> int:
             {
                 "adjust_checkpoint": str(args.adjust_checkpoint),
                 "adjust_dataset_version": adjust.meta.get("dataset_version"),
-                "hybrid": {
-                    "tolerance": hybrid.tolerance,
-                    "settle_time": hybrid.settle_time,
-                    "open_time": hybrid.open_time,
-                },
+                "hybrid": asdict(hybrid),
             }
             if adjust is not None and hybrid is not None
             else {}
