@@ -128,8 +128,14 @@ def format_metrics(m: dict) -> str:
             f"  successful: position error {f(m['success_position_error_mean'], m['success_position_error_std'])} m, "
             f"orientation error {f(m['success_orientation_error_mean'], m['success_orientation_error_std'])} rad",
             f"  failures {m['failures']}: {m['timeouts']} ran to the time limit, {m['timeouts_partly_turned']} of them with "
-            f"the object at least a quarter turned; {m.get('tipped_over', 0)} tipped the object over, "
-            f"{m.get('left_bounds', 0)} pushed it out of the pose bounds",
+            f"the object at least a quarter turned; "
+            + (
+                f"{m['dropped']} dropped the cube"
+                if "dropped" in m
+                else f"{m.get('tipped_over', 0)} tipped the object over, "
+                f"{m.get('left_bounds', 0)} pushed it out of the pose bounds"
+            )
+            + (f"; {m['switched']} switched to the adjustment policy" if "switched" in m else ""),
             f"  mean duration {m['duration_s_mean']:.1f} s, yaw-velocity sign changes per episode "
             f"{m['yaw_sign_changes_mean']:.1f}, {m['chunk_ms']:.0f} ms per batched chunk",
         ]

@@ -70,6 +70,7 @@ def test_the_hybrid_switch_fires_at_the_nearest_canonical_orientation_and_never_
     settle = int(round(hyb.settle_time / task.data_dt))
     assert res.switch_step.tolist() == [settle, -1]
     assert res.metrics()["switched"] == 1
+    assert "1 switched to the adjustment policy" in ev.format_metrics(res.metrics())
     # the main policy planned for both until the switch, then for episode 1 alone
     assert all(len(o) == 2 for o, _ in calls["main"][:2]) and len(calls["main"][-1][0]) == 1
     # the adjustment policy: episode 0 only, its history begins after the hand opened

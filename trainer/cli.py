@@ -163,7 +163,8 @@ def _train(argv) -> int:
     print(
         f"{mix.name} ({tr.meta['planner']}, {sum(m.num_demos for m in tr.manifests)} demos, "
         f"{tr.train.num_windows} train windows); "
-        f"preset {cfg.preset}, {n_params / 1e6:.2f} M parameters, {cfg.epochs} epochs x {tr.steps_per_epoch} steps "
+        f"preset {cfg.preset} (h_o {cfg.obs_horizon}, h_a {cfg.action_horizon}, {tr.train.features.name} poses), "
+        f"{n_params / 1e6:.2f} M parameters, {cfg.epochs} epochs x {tr.steps_per_epoch} steps "
         f"on {device.type}; "
         f"run folder {folder.where}",
         file=sys.stderr,
