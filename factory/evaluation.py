@@ -4,8 +4,10 @@ The policy is any function from observations to action chunks (`ActFn`): `traine
 a local checkpoint's sampler, `policy-client` a policy server's answers, so both run the same
 loop on the same start states and seeds, and this module needs no torch.
 
-Each episode starts with the object uniform in the paper's 0.3 m x 0.6 m test region around the
-goal (yaw 0) and the arms near their park pose; the policy sees the last h_o states and the goal,
+Each IiwaBimanual episode starts with the object uniform in the paper's 0.3 m x 0.6 m test region
+around the goal (yaw 0) and the arms near their park pose; an AllegroHand-Easy or -Hard episode
+with the open hand and the cube at a random canonical orientation at the palm's centre, and a
+goal of its own drawn from the task (`initial_episodes`). The policy sees the last h_o states and the goal,
 its action chunk is executed step by step (each command tracked for dt, as in data collection),
 then it replans, until the episode ends. It ends as a success when the object meets the success
 thresholds, and as a failure when the object leaves the task's pose bounds or (for a task whose
