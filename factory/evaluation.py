@@ -163,7 +163,8 @@ def initial_episodes(task, n: int, seed: int) -> tuple[np.ndarray, np.ndarray]:
 
     A task that draws each demo's goal (AllegroHand-Easy and -Hard) is evaluated as the paper
     does: the open hand, the cube face-down at a uniformly random canonical orientation at the
-    palm's centre (within the task's 1 cm initial box), the goal from the task's own sampler.
+    palm's centre (within the task's 1 cm initial box), the goal from the task's own sampler,
+    drawn again while the start already meets it.
     Other tasks keep their fixed goal; a planar task starts in the test region (TEST_BOX)."""
     rng = np.random.default_rng(seed)
     if getattr(task, "goal_sampler", None) is None:
@@ -177,8 +178,14 @@ def initial_episodes(task, n: int, seed: int) -> tuple[np.ndarray, np.ndarray]:
         r = canon[int(rng.integers(len(canon)))]
         pos = np.array(task.init_pose[:3], float)
         pos[:2] += (rng.random(2) - 0.5) * task.init_size
-        starts.append(np.concatenate([se3.resting_pose(pos, r, task.half_sizes), task.park]))
-        goals.append(task.sample_goal(rng))
+        start = se3.resting_pose(pos, r, task.half_sizes)
+        goal = task.sample_goal(rng)
+        # A goal the start already meets (the same canonical orientation, the yaw within the
+        # threshold: about 2 % of Easy draws) would count as a success at 0 s: draw again.
+        while task.is_success(start, goal):
+            goal = task.sample_goal(rng)
+        starts.append(np.concatenate([start, task.park]))
+        goals.append(goal)
     return np.array(starts), np.array(goals)
 
 

@@ -27,6 +27,8 @@ def test_hand_episodes_start_open_at_a_canonical_orientation_with_goals_of_the_t
         # Easy goals: a canonical orientation turned about the vertical by at most 45 degrees
         gr = Rotation.from_quat(g[3:7])
         assert min((Rotation.from_euler("z", -se3.yaw(g)) * gr * c.inv()).magnitude() for c in canon) < 0.8
+    many, many_goals = ev.initial_episodes(task, 200, seed=12)
+    assert not any(task.is_success(q[:7], g) for q, g in zip(many, many_goals))  # no episode starts at its goal
     hard = ev.initial_episodes(get_task("allegro_hand_hard"), 6, seed=11)[1]
     assert not np.allclose(hard, goals)
 
