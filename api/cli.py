@@ -114,12 +114,30 @@ def _job_spec(args):
         "execution": args.execution,
         "split": args.split,
     }
+    if getattr(args, "starts", None):
+        starts, problem = _read_starts(args.starts)
+        if problem:
+            return None, f"--starts: {problem}"
+        values["starts"] = starts
     try:
         return JobSpec(**{k: v for k, v in values.items() if v is not None}), None
     except ValidationError as e:
         err = e.errors()[0]
         flag = "--" + str(err["loc"][0]).replace("_", "-") if err["loc"] else "spec"
         return None, f"{flag}: {err['msg']} (got {err.get('input')!r})"
+
+
+def _read_starts(path: str) -> tuple[list | None, str | None]:
+    """Start states from a JSON file: a list of states, or an object with a "starts" list (what
+    `factory dagger` and `trainer eval --starts-out` write)."""
+    try:
+        doc = json.loads(Path(path).read_text())
+    except (OSError, ValueError) as e:
+        return None, f"cannot read {path}: {e}"
+    starts = doc.get("starts") if isinstance(doc, dict) else doc
+    if not isinstance(starts, list) or not starts:
+        return None, f"{path} holds no list of start states (a JSON list, or an object with a 'starts' list)"
+    return starts, None
 
 
 def _libraries_in(home: str | None) -> None:
@@ -231,7 +249,7 @@ def _store(args):
 
 
 def _cmd_datasets(args) -> int:
-    from api.report import format_list, format_table
+    from api.report import format_lineage, format_list, format_table
     from factory.store import StoreError
     from schemas.api import DatasetSummary
     from schemas.manifest import load_all, load_manifest
@@ -263,9 +281,10 @@ def _cmd_datasets(args) -> int:
             man = load_manifest(store, args.version)
             print(f"{man.version}  {store.location(args.version)}")
             print(format_table([DatasetSummary.from_manifest(man)]))
-            print(
-                f"code {man.code_version.git_commit} (dirty: {man.code_version.dirty}), job {man.job.model_dump_json()}"
-            )
+            made = f"job {man.job.model_dump_json()}" if man.job is not None else f"derived ({man.job_id})"
+            print(f"code {man.code_version.git_commit} (dirty: {man.code_version.dirty}), {made}")
+            if man.lineage is not None:
+                print(format_lineage(man))
             print("fields:")
             for name, st in man.fields.items():
                 line = f"  {name:26} {str(tuple(st.shape)):14} {st.dtype}"
@@ -312,6 +331,83 @@ def _cmd_datasets(args) -> int:
     return 0
 
 
+def _derive_rule(args):
+    """The DeriveRule of `datasets derive`'s flags, or a one-line message naming the bad flag."""
+    from pydantic import ValidationError
+
+    from schemas.derive import ChunkFilter, DemoFilter, DeriveRule, parse_condition, parse_keep
+
+    try:
+        where = [DemoFilter(measure=m, op=o, value=v) for m, o, v in map(parse_condition, args.where)]
+    except (ValueError, ValidationError) as e:
+        return None, f"--where: {_first_error(e)}"
+    try:
+        chunks = [ChunkFilter(measure=m, op=o, value=v) for m, o, v in map(parse_condition, args.where_chunk)]
+    except (ValueError, ValidationError) as e:
+        return None, f"--where-chunk: {_first_error(e)}"
+    if args.keep_lowest and args.keep_highest:
+        return None, "--keep-lowest and --keep-highest exclude each other"
+    keep = None
+    try:
+        if args.keep_lowest or args.keep_highest:
+            keep = parse_keep(args.keep_lowest or args.keep_highest, lowest=bool(args.keep_lowest))
+    except (ValueError, ValidationError) as e:
+        return None, f"--keep-{'lowest' if args.keep_lowest else 'highest'}: {_first_error(e)}"
+    try:
+        weights = None if args.weights is None else [float(x) for x in args.weights.split(":")]
+    except ValueError:
+        return None, f"--weights: weights separated by ':' (e.g. 1:5), got {args.weights!r}"
+    try:
+        return DeriveRule(
+            sources=args.versions, where=where, where_chunk=chunks, keep=keep, weights=weights, name=args.name
+        ), None
+    except ValidationError as e:
+        flag = {"sources": "version", "weights": "--weights", "name": "--name"}
+        loc = str(e.errors()[0]["loc"][0]) if e.errors()[0]["loc"] else ""
+        return None, f"{flag.get(loc, 'rule')}: {_first_error(e)}"
+
+
+def _first_error(e) -> str:
+    from pydantic import ValidationError
+
+    if isinstance(e, ValidationError):
+        return e.errors()[0]["msg"].removeprefix("Value error, ")
+    return str(e)
+
+
+def _cmd_derive(args) -> int:
+    from api.report import format_lineage, format_table
+    from factory.store import StoreError
+    from schemas.api import DatasetSummary
+    from workers.derive import derive
+
+    rule, problem = _derive_rule(args)
+    if problem:
+        return _usage_error("datasets derive", problem)
+    try:
+        res = derive(rule, store=_store(args))
+    except StoreError as e:
+        return _usage_error("datasets derive", str(e))
+    man = res.manifest
+    if args.json:
+        print(
+            json.dumps(
+                {
+                    "version": res.version,
+                    "already_published": res.already_published,
+                    **man.lineage.model_dump(mode="json"),
+                }
+            )
+        )
+        return 0
+    said = "already published as" if res.already_published else "published"
+    print(f"{said} {res.version}: {man.num_demos} of {res.candidates} demos, {man.num_steps} steps")
+    print(format_lineage(man))
+    print(format_table([DatasetSummary.from_manifest(man)]))
+    print(res.version)
+    return 0
+
+
 def _cmd_serve(args) -> int:
     import uvicorn
 
@@ -335,6 +431,32 @@ def _cmd_serve(args) -> int:
     finally:
         shutdown_ray()
     return 0
+
+
+def _derive_parser(ds_sub, home_help: str) -> None:
+    from schemas.derive import CHUNK_MEASURES, DEMO_MEASURES
+
+    d = ds_sub.add_parser(
+        "derive",
+        help="a new version from published ones: filter, keep the most consistent, merge, weigh",
+        description="Publish a version derived from one or more versions of one task: its demos pass every "
+        "--where, their chunks every --where-chunk, then --keep-lowest/--keep-highest ranks them. Data is "
+        "copied; the manifest's lineage names the sources, the rule and each demo's source demo. Demo measures: "
+        + "; ".join(f"{k}: {v}" for k, v in DEMO_MEASURES.items())
+        + ". Chunk measures: "
+        + "; ".join(f"{k}: {v}" for k, v in CHUNK_MEASURES.items())
+        + ".",
+    )
+    d.add_argument("versions", nargs="+", metavar="version", help="the source versions (several: a merge)")
+    d.add_argument("--where", action="append", default=[], help="a demo filter, e.g. 'negative_segments == 0'")
+    d.add_argument("--where-chunk", action="append", default=[], help="a chunk filter, e.g. 'progress >= 0'")
+    d.add_argument("--keep-lowest", default=None, metavar="MEASURE:FRACTION", help="e.g. entropy:0.5")
+    d.add_argument("--keep-highest", default=None, metavar="MEASURE:FRACTION")
+    d.add_argument("--weights", default=None, help="training weights of the sources, e.g. 1:5")
+    d.add_argument("--name", default=None, help="an optional label recorded in the rule")
+    d.add_argument("--json", action="store_true", help="machine-readable output")
+    d.add_argument("--home", default=None, help=home_help)
+    d.set_defaults(func=_cmd_derive)
 
 
 def build_parser() -> argparse.ArgumentParser:
@@ -391,6 +513,12 @@ def build_parser() -> argparse.ArgumentParser:
         default=None,
         help="give up after num-demos x this many attempts (default 3)",
     )
+    gen.add_argument(
+        "--starts",
+        default=None,
+        help="a JSON file of start states to plan from instead of the task's sampler (a list, or an "
+        "object with a 'starts' list: each an object pose, or a pose and the robot's joints)",
+    )
     gen.add_argument("--name", default=None, help="an optional label recorded in the manifest")
     gen.add_argument("--home", default=None, help=home_help)
     gen.add_argument("--quiet", action="store_true", help="no progress bar")
@@ -416,8 +544,9 @@ def build_parser() -> argparse.ArgumentParser:
     srv.add_argument("--log-level", default="warning")
     srv.set_defaults(func=_cmd_serve)
 
-    ds = sub.add_parser("datasets", help="list, show, verify and compare published dataset versions")
+    ds = sub.add_parser("datasets", help="list, show, verify, compare and derive published dataset versions")
     ds_sub = ds.add_subparsers(dest="action", required=True, parser_class=Parser)
+    _derive_parser(ds_sub, home_help)
     for name, helptext in (
         ("list", "every published version, one line each"),
         ("show", "one version's manifest, statistics and entropy summary"),

@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 from schemas.api import DatasetSummary
+from schemas.manifest import Manifest
 
 
 def _fmt(v, spec=".3f") -> str:
@@ -62,5 +63,23 @@ def format_list(summaries: list[DatasetSummary]) -> str:
             f"{_fmt(s.velocity_linear_entropy):>6} {_fmt(s.velocity_angular_entropy):>6} "
             f"{_fmt(s.progress_entropy):>6} {_fmt(s.progress_negative_fraction, '.0%'):>6} "
             f"{_fmt(s.regrasp_entropy):>6}  {s.created_at}"
+            + (f"  derived from {' + '.join(s.derived_from)}" if s.derived_from else "")
         )
+    return "\n".join(lines)
+
+
+def format_lineage(man: Manifest) -> str:
+    """A derived version's sources, rule and drops, in a few lines (`datasets show`, `derive`)."""
+    lin = man.lineage
+    if lin is None:
+        return "lineage: made by a job (no sources)"
+    lines = [f"lineage: {lin.rule_text}"]
+    for s in lin.sources:
+        w = "" if s.weight is None else f", weight {s.weight:g}"
+        lines.append(
+            f"  {s.version}: {s.selected} of {s.num_demos} demos kept{w} "
+            f"(manifest sha256 {s.manifest_sha256[:12]}, data {s.data_identity_sha256[:12]})"
+        )
+    for why, n in lin.dropped.items():
+        lines.append(f"  dropped {n}: {why}")
     return "\n".join(lines)

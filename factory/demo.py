@@ -45,6 +45,16 @@ def start_state(
     raise NoStartState("no collision-free start configuration")
 
 
+def given_start(task: Task, start) -> np.ndarray:
+    """A job's explicit start (JobSpec.starts) as a full state: an object pose alone gets the
+    arms at their park pose; a pose with joints is taken as it is."""
+    x = np.asarray(start, float)
+    if len(x) == task.pose_size:
+        assert task.park is not None, f"task {task.name} has no park pose"
+        return np.concatenate([x, task.park])
+    return x
+
+
 class NoStartState(FactoryError, RuntimeError):
     """The start-state sampler found no collision-free configuration."""
 

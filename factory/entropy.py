@@ -205,3 +205,44 @@ def entropy_report(
         "progress": {"values": [round(v, 6) for v in progress], **progress_histogram(progress)},
         "regrasp": regrasp_entropy(events, len(demos)),
     }
+
+
+def demo_surprisal(
+    object_pose: np.ndarray,
+    episode_ends: np.ndarray,
+    episode_demo: np.ndarray,
+    episode_contact_end: np.ndarray,
+    grid: Grid,
+    h_a: int,
+    planar=None,
+) -> np.ndarray:
+    """Each demo's own entropy contribution, in demo order: the mean surprisal -log_B p of its
+    velocity samples under the per-cell direction histograms of all the demos given (linear,
+    B = 16, and angular, B = 3, averaged; a demo without samples scores 0).
+
+    Averaged over every sample of every demo, the surprisal is the sample-weighted mean of the
+    cells' entropies, the quantity the velocity measures report per cell: a demo that moves the
+    object the way the others do where they do scores low, one that pushes against the common
+    direction scores high. `planar` as in `entropy_report`."""
+    pose = np.asarray(object_pose, dtype=float)
+    per_demo = []
+    lin = np.zeros(grid.shape + (LINEAR_BINS,), dtype=np.int64)
+    ang = np.zeros(grid.shape + (ANGULAR_BINS,), dtype=np.int64)
+    for d in demo_events(episode_ends, episode_demo, episode_contact_end):
+        span = pose[d.start : d.end]
+        l_, a_ = velocity_counts(span if planar is None else planar(span), h_a, grid)
+        per_demo.append((l_, a_))
+        lin += l_
+        ang += a_
+
+    def neg_log(counts: np.ndarray, base: int) -> np.ndarray:
+        total = counts.sum(axis=-1, keepdims=True)
+        p = np.divide(counts, total, out=np.ones(counts.shape), where=counts > 0)
+        return -np.log(p) / np.log(base)
+
+    s_lin, s_ang = neg_log(lin, LINEAR_BINS), neg_log(ang, ANGULAR_BINS)
+    out = np.zeros(len(per_demo))
+    for k, (l_, a_) in enumerate(per_demo):
+        parts = [float((c * s).sum() / c.sum()) for c, s in ((l_, s_lin), (a_, s_ang)) if c.sum()]
+        out[k] = float(np.mean(parts)) if parts else 0.0
+    return out

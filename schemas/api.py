@@ -54,7 +54,8 @@ class DatasetSummary(BaseModel):
             task=man.task,
             planner=man.planner,
             execution=man.execution,
-            split=man.job.split,
+            split=man.job.split if man.job is not None else None,
+            derived_from=[x.version for x in man.lineage.sources] if man.lineage is not None else None,
             seed=man.seed,
             demos=man.num_demos,
             attempted=man.num_demos_attempted,
@@ -80,6 +81,7 @@ class DatasetSummary(BaseModel):
     planner: str
     execution: str
     split: str | None = None  # the job's data split (None: the task's own start and goal rule)
+    derived_from: list[str] | None = None  # a derived version's sources (None: made by a job)
     seed: int
     demos: int
     attempted: int

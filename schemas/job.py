@@ -8,21 +8,49 @@ import uuid
 from enum import StrEnum
 from typing import Annotated, Literal
 
+import numpy as np
 from pydantic import AfterValidator, BaseModel, ConfigDict, Field, ValidationInfo, field_validator, model_validator
 
 from factory.planning.registry import PLANNERS
 from factory.registry import Registry
 from factory.rollout import EXECUTION_MODES
-from factory.tasks import TASKS, check_pair, check_split
+from factory.tasks import TASKS, check_pair, check_split, get_task
 from factory.tasks.base import Split
 
 MAX_DEMOS = 100_000
 MAX_WORKERS = 256
+MAX_STARTS = 10_000
 JOB_ID_PATTERN = r"^job-[0-9a-f]{12}$"
 # Seeds travel in JSON (job specs, manifests, API answers), whose numbers are exact only up to
 # 2^53 in most clients: job seeds and the demo seeds spawned from them stay below it.
 SEED_BITS = 53
 DEMO_SEED_BITS = SEED_BITS  # the one job-id format, for the CLI and the service alike
+
+
+def check_starts(task, starts) -> None:
+    """ValueError naming the first start that does not fit the task: its size (an object pose, or
+    a pose and the robot's joints), the pose bounds, the joint limits."""
+    n_pose = task.pose_size
+    lower, upper = task.scene.joint_limits()
+    n_full = n_pose + len(lower)
+    for i, s in enumerate(starts):
+        x = np.asarray(s, float)
+        if len(x) not in (n_pose, n_full):
+            raise ValueError(
+                f"starts[{i}] has {len(x)} numbers; a {task.name} start is an object pose ({n_pose}) "
+                f"or a pose and the robot's joints ({n_full})"
+            )
+        if not np.all(np.isfinite(x)):
+            raise ValueError(f"starts[{i}] is not finite")
+        if not task.within_bounds(x[:n_pose]):
+            raise ValueError(
+                f"starts[{i}]: the object pose {np.round(x[:n_pose], 4).tolist()} lies outside the task's pose "
+                f"bounds [{np.round(task.pose_lb, 4).tolist()}, {np.round(task.pose_ub, 4).tolist()}]"
+            )
+        q = x[n_pose:]
+        if len(q) and np.any((q < lower - 1e-9) | (q > upper + 1e-9)):
+            k = int(np.flatnonzero((q < lower - 1e-9) | (q > upper + 1e-9))[0])
+            raise ValueError(f"starts[{i}]: joint {k} = {q[k]:.4f} lies outside [{lower[k]:.4f}, {upper[k]:.4f}]")
 
 
 def new_job_id() -> str:
@@ -76,6 +104,14 @@ class JobSpec(BaseModel):
         "identity when set)",
     )
     num_demos: int = Field(ge=1, le=MAX_DEMOS, description="accepted demos to publish")
+    starts: list[list[float]] | None = Field(
+        default=None,
+        max_length=MAX_STARTS,
+        description="explicit start states instead of the task's start sampler: attempt j starts from "
+        "starts[j mod len(starts)]; each an object pose (the arms at their park pose) or an "
+        "object pose and the robot's joints (a closed-loop state); recorded per demo (part of the data's "
+        "identity when set)",
+    )
     # JSON numbers are exact only up to 2^53: above it a client's float rounding can push a valid seed
     # past the bound (the fuzz test found 2^63 - 1 arriving as 2^63).
     seed: int = Field(default=0, ge=0, le=2**SEED_BITS - 1)
@@ -115,6 +151,17 @@ class JobSpec(BaseModel):
             check_split(task, split)
         return split
 
+    @field_validator("starts")
+    @classmethod
+    def _starts_fit_the_task(cls, starts: list[list[float]] | None, info: ValidationInfo):
+        task_name = info.data.get("task")
+        if starts is None or task_name is None:
+            return starts
+        if info.data.get("split") is not None:
+            raise ValueError("a job with explicit starts has no split (a split draws its own starts and goals)")
+        check_starts(get_task(task_name), starts)
+        return starts
+
     @property
     def max_attempts(self) -> int:
         return max(self.num_demos, int(round(self.num_demos * self.max_attempts_factor)))
@@ -125,11 +172,20 @@ class JobSpec(BaseModel):
         fields = ("task", "planner", "execution", "num_demos", "seed", "shard_size")
         # The demo-seed width is part of the seed rule: shards made under another rule differ.
         identity = {k: v for k, v in self.model_dump().items() if k in fields} | {"demo_seed_bits": DEMO_SEED_BITS}
-        # A split only when set: the identity of every job without one is what it was before splits.
-        return identity if self.split is None else identity | {"split": self.split}
+        # A split or starts only when set: the identity of every job without them is what it was before.
+        if self.split is not None:
+            identity |= {"split": self.split}
+        if self.starts is not None:
+            identity |= {"starts": self.starts}
+        return identity
+
+    def start_of(self, attempt: int) -> list[float] | None:
+        """The explicit start of an attempt (None: the task's sampler draws it)."""
+        return None if self.starts is None else self.starts[attempt % len(self.starts)]
 
     def sha256(self) -> str:
         """Hash of the canonical JSON of the whole spec (without `split` when it is None, so that a
         job's hash is what it was before splits, as its stored Idempotency-Key record expects)."""
-        spec = self.model_dump(exclude={"split"} if self.split is None else None)
+        none = {k for k in ("split", "starts") if getattr(self, k) is None}
+        spec = self.model_dump(exclude=none or None)
         return hashlib.sha256(json.dumps(spec, sort_keys=True).encode()).hexdigest()

@@ -22,6 +22,7 @@ from factory.rollout import RolloutConfig
 from factory.scene import ContactParams
 from factory.store import READABLE_FORMATS, VERSION_PATTERN, VIEWS, BadDocument, DatasetStore, StoreError
 from factory.tasks import Task
+from schemas.derive import DeriveRule
 from schemas.job import ExecutionMode, JobSpec, PlannerName, TaskName
 
 
@@ -95,6 +96,10 @@ class DemoRecord(_Frozen):
     plan_seconds: float
     rollout_seconds: float
     goal: list[float] | None = None  # the demo's goal pose (tasks that draw one per demo differ here)
+    start: list[float] | None = None  # the start state a job was given for it (JobSpec.starts); None: drawn
+    # A derived version's demo: the index of its source in `lineage.sources` and its index there.
+    source: int | None = None
+    source_demo: int | None = None
 
 
 class Generation(_Frozen):
@@ -109,6 +114,29 @@ class Generation(_Frozen):
 class CodeVersion(_Frozen):
     git_commit: str | None
     dirty: bool | None
+
+
+class SourceVersion(_Frozen):
+    """A version a derived version was made from, as it was when derived."""
+
+    version: str = Field(pattern=VERSION_PATTERN)
+    manifest_sha256: str = Field(pattern=r"^[0-9a-f]{64}$")
+    data_identity_sha256: str = Field(pattern=r"^[0-9a-f]{64}$")
+    num_demos: int  # the source's demos (the candidates it offered)
+    selected: int  # of them, kept by the rule
+    weight: float | None = None  # the rule's training weight of this source
+
+
+class Lineage(_Frozen):
+    """Where a derived version's demos came from: its sources, the rule, and (per demo, in
+    `ManifestBody.demos`) the source and source demo of each. Its data were copied, so the
+    version stays valid whatever happens to its sources."""
+
+    sources: list[SourceVersion]
+    rule: DeriveRule
+    rule_text: str
+    # Demos dropped, by the first condition they failed ("negative_segments == 0": 12, ...).
+    dropped: dict[str, int]
 
 
 class DemoSettings(_Frozen):
@@ -135,7 +163,7 @@ class ManifestBody(_Frozen):
     packages: dict[str, str]
     python: str
     platform: str
-    job: JobSpec
+    job: JobSpec | None  # None: a derived version (see `lineage`)
     job_sha256: str
     job_id: str
     seed: int
@@ -155,6 +183,7 @@ class ManifestBody(_Frozen):
     rejected: dict[str, int]
     demos: list[DemoRecord]
     generation: Generation
+    lineage: Lineage | None = None  # a derived version's sources and rule (workers/derive.py)
 
     @model_validator(mode="after")
     def _settings_fit_the_planner(self):
@@ -271,6 +300,8 @@ def load_views(store: DatasetStore, version: str) -> DatasetViews:
 
 
 __all__ = [
+    "Lineage",
+    "SourceVersion",
     "Manifest",
     "ManifestBody",
     "DatasetViews",

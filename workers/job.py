@@ -339,6 +339,47 @@ def _assemble(spec: JobSpec, staging, taken: list[dict]) -> tuple[dict, dict, di
     return data, meta, plan, extra
 
 
+@dataclass(frozen=True)
+class Layout:
+    """A version's arrays as the store lays them out (factory.store.write_layout)."""
+
+    data: dict[str, np.ndarray]
+    meta: dict[str, np.ndarray]  # the episode index
+    plan: dict[str, np.ndarray]
+    extra: dict[str, np.ndarray]  # per-demo arrays (meta/demo_*)
+
+    def arrays(self) -> dict[str, np.ndarray]:
+        """ "group/name" -> array (what count_problems reads)."""
+        out = {f"data/{k}": v for k, v in self.data.items()}
+        out.update({f"meta/{k}": v for k, v in {**self.meta, **self.extra}.items()})
+        out.update({f"plan/{k}": v for k, v in self.plan.items()})
+        return out
+
+
+def write_version(
+    staging,
+    task,
+    layout: Layout,
+    attempts: list[int],
+    body: Callable[[], ManifestBody],
+    stage: Callable[[str], None] = lambda name: None,
+) -> dict:
+    """Write a version's arrays and views into its staging and return its manifest (JSON), once
+    the manifest's counts agree with the arrays: what a job and a derivation both publish.
+    `stage(name)` runs before each step (a job's cancel and lease checks)."""
+    stage("layout")
+    write_layout(staging.dataset, layout.data, layout.meta, layout.plan, layout.extra)
+    stage("views")
+    views = DatasetViews.model_validate(dataset_views(task, layout.data, layout.meta, layout.plan, attempts))
+    staging.write_document(VIEWS, views.model_dump(mode="json"))
+    stage("manifest")
+    manifest = body().model_dump(mode="json")
+    problems = count_problems(manifest, layout.arrays(), views.model_dump(mode="json"))
+    if problems:  # a bug, not bad luck: never publish a version whose counts lie
+        raise JobFailed(f"the assembled version is inconsistent: {'; '.join(problems)}")
+    return manifest
+
+
 def build_manifest(
     spec: JobSpec,
     task,
@@ -493,21 +534,27 @@ def run_job(
         _stage("assemble", cancel, staging)
         taken, attempted = _select(spec, done)
         data, meta, plan, extra = _assemble(spec, staging, taken)
-        _stage("layout", cancel, staging)
-        write_layout(staging.dataset, data, meta, plan, extra)
-        _stage("views", cancel, staging)
-        views = DatasetViews.model_validate(dataset_views(task, data, meta, plan, [s["attempt"] for s in taken]))
-        staging.write_document(VIEWS, views.model_dump(mode="json"))
-        _stage("manifest", cancel, staging)
-        wall = time.monotonic() - t0
-        body = build_manifest(spec, task, settings, data, meta, plan, extra, taken, attempted, job_id, wall, progress)
-        manifest = body.model_dump(mode="json")
-        arrays = {f"data/{k}": v for k, v in data.items()}
-        arrays.update({f"meta/{k}": v for k, v in {**meta, **extra}.items()})
-        arrays.update({f"plan/{k}": v for k, v in plan.items()})
-        problems = count_problems(manifest, arrays, views.model_dump(mode="json"))
-        if problems:  # a bug, not bad luck: never publish a version whose counts lie
-            raise JobFailed(f"the assembled version is inconsistent: {'; '.join(problems)}")
+        manifest = write_version(
+            staging,
+            task,
+            Layout(data, meta, plan, extra),
+            [s["attempt"] for s in taken],
+            lambda: build_manifest(
+                spec,
+                task,
+                settings,
+                data,
+                meta,
+                plan,
+                extra,
+                taken,
+                attempted,
+                job_id,
+                time.monotonic() - t0,
+                progress,
+            ),
+            lambda name: _stage(name, cancel, staging),
+        )
         _stage("publish", cancel, staging)
 
         def publish() -> str:

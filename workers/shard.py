@@ -79,7 +79,7 @@ def run_shard(spec_json: str, shard: int, shards_dir: str, failpoint: str | None
     """Plan and execute the shard's attempts; write its npz into `shards_dir` (a local folder or
     an s3:// prefix: on a cluster each worker writes straight to the bucket); return the
     per-attempt summaries."""
-    from factory.demo import make_demo
+    from factory.demo import given_start, make_demo
     from factory.rollout import RolloutConfig
 
     spec = JobSpec.model_validate_json(spec_json)
@@ -96,6 +96,8 @@ def run_shard(spec_json: str, shard: int, shards_dir: str, failpoint: str | None
     n = 0
     for j, seed in enumerate(demo_seeds(spec.seed, shard, spec.shard_size)):
         attempt = first + j
+        start = spec.start_of(attempt)
+        q0 = None if start is None else given_start(task, start)
         try:
             demo = make_demo(
                 task,
@@ -105,6 +107,7 @@ def run_shard(spec_json: str, shard: int, shards_dir: str, failpoint: str | None
                 world=world,
                 rollout_cfg=RolloutConfig(execution=spec.execution),
                 split=spec.split,
+                q0=q0,
             )
             s = demo.summary(task)
         except Exception as e:  # a planner failure is a rejected attempt, not a failed job
@@ -118,6 +121,8 @@ def run_shard(spec_json: str, shard: int, shards_dir: str, failpoint: str | None
                 },
             )
         s.update(attempt=attempt, demo_seed=seed)
+        if q0 is not None:
+            s["start"] = [float(x) for x in q0]
         summaries.append(s)
         if j == 0:
             _maybe_die(failpoint, shard, shards)
