@@ -21,6 +21,7 @@ from api.limits import RequestLimits
 from api.security import TokenGuard
 from factory.store import VERSION_PATTERN, StoreError, open_store
 from schemas.api import Catalog, DatasetList, DatasetSummary, DemoTrajectories, Health, Job, JobEvent, JobList
+from schemas.derive import DeriveRule
 from schemas.job import JOB_ID_PATTERN, TERMINAL_STATES, JobSpec, JobState
 from schemas.manifest import DatasetViews, Manifest, load_all, load_manifest, load_views
 
@@ -181,6 +182,41 @@ def create_app(home=None, host: str = "127.0.0.1", token: str | None = None, max
         """Published versions, oldest first, with their headline figures."""
         readable, unreadable = load_all(store)
         return DatasetList(datasets=[DatasetSummary.from_manifest(m) for m in readable], unreadable=unreadable)
+
+    @app.post(
+        "/datasets/derive",
+        status_code=201,
+        response_model=Manifest,
+        dependencies=[Depends(require_token)],
+        responses={
+            200: {"model": Manifest, "description": "the same derivation, published before: its version"},
+            404: {"description": "a source version does not exist"},
+            422: {"description": "a bad rule, sources that do not go together, or a rule that selects nothing"},
+        },
+    )
+    def derive_dataset(rule: DeriveRule, response: Response) -> Manifest:
+        """Publish a version derived from published ones by a rule: demo and chunk filters, a kept
+        fraction by rank, a merge, training weights. Its lineage records the sources and rule."""
+        from workers.derive import DeriveRefused, derive
+
+        try:
+            res = derive(rule, store=store)
+        except DeriveRefused as e:
+            raise HTTPException(
+                422,
+                [
+                    {
+                        "loc": ["body", e.field],
+                        "type": "derive_refused",
+                        "msg": str(e),
+                    }
+                ],
+            ) from None
+        except StoreError as e:
+            raise store_http_error(e) from None
+        if res.already_published:
+            response.status_code = 200
+        return res.manifest
 
     @app.get(
         "/datasets/{version}",

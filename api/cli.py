@@ -408,6 +408,68 @@ def _cmd_derive(args) -> int:
     return 0
 
 
+def _cmd_dagger(args) -> int:
+    from api.dagger import BadDaggerConfig, DaggerConfig, format_rounds, run_dagger
+    from factory.store import StoreError
+    from schemas.manifest import load_manifest
+
+    try:
+        cfg = DaggerConfig(
+            rounds=args.rounds,
+            preset=args.preset,
+            epochs=args.epochs,
+            windows_per_epoch=args.windows_per_epoch,
+            train_seed=args.seed,
+            collect_episodes=args.collect_episodes,
+            collect_seed=args.collect_seed,
+            heldout_episodes=args.episodes,
+            heldout_seed=args.eval_seed,
+            corrections=args.corrections,
+            job_seed=args.job_seed,
+            workers=args.workers,
+            time_limit=args.time_limit,
+        )
+    except BadDaggerConfig as e:
+        return _usage_error("dagger", str(e))
+    if args.checkpoint is not None and not Path(args.checkpoint).is_file():
+        return _usage_error("dagger", f"--checkpoint: no file {args.checkpoint}")
+    try:
+        store = _store(args)
+        man = load_manifest(store, args.dataset)
+    except StoreError as e:
+        return _usage_error("dagger", f"--dataset: {e}")
+    from factory.tasks import get_task
+
+    if get_task(man.task).pose_size != 3:
+        return _usage_error(
+            "dagger",
+            f"--dataset {args.dataset} is task {man.task}: planner-in-the-loop rounds need a planner that plans "
+            "from any state (IiwaBimanual's greedy and rrt); the roadmap planner plans from canonical orientations",
+        )
+    if args.threads:
+        import torch
+
+        torch.set_num_threads(args.threads)
+    out = Path(args.out) if args.out else Path(store.local) / "dagger" / f"{args.dataset}-seed{args.seed}"
+    if (out / "dagger.json").exists():
+        return _usage_error("dagger", f"{out} already holds a DAgger run; pass another --out")
+    _libraries_in(args.home)
+    try:
+        reports = run_dagger(
+            store,
+            args.dataset,
+            cfg,
+            out,
+            Path(args.checkpoint) if args.checkpoint else None,
+            say=lambda line: print(line, file=sys.stderr, flush=True),
+        )
+    except StoreError as e:
+        return _usage_error("dagger", str(e))
+    print(format_rounds(reports))
+    print(out / "dagger.json")
+    return 0
+
+
 def _cmd_serve(args) -> int:
     import uvicorn
 
@@ -543,6 +605,34 @@ def build_parser() -> argparse.ArgumentParser:
     srv.add_argument("--max-jobs", type=int, default=4, help="jobs run at once; more wait queued")
     srv.add_argument("--log-level", default="warning")
     srv.set_defaults(func=_cmd_serve)
+
+    dg = sub.add_parser(
+        "dagger",
+        help="planner-in-the-loop rounds: train, find where the policy stalls, plan from there, merge, retrain",
+        description="DAgger with the planner as the expert (api/dagger.py). Each round trains on the current "
+        "version (the same steps every round), evaluates on the held-out start states of --eval-seed, "
+        "evaluates on collection starts of their own, plans a correction from the state each failed "
+        "collection episode stalled at, and derives current + corrections as the next version.",
+    )
+    dg.add_argument("--dataset", required=True, help="the version round 0 trains on, e.g. v3")
+    dg.add_argument("--rounds", type=int, default=2, help="correction rounds (default 2)")
+    dg.add_argument("--checkpoint", default=None, help="round 0's policy, already trained on --dataset")
+    dg.add_argument("--preset", default="cpu", help="training preset (default cpu)")
+    dg.add_argument("--epochs", type=int, default=None)
+    dg.add_argument("--windows-per-epoch", type=int, default=None)
+    dg.add_argument("--seed", type=int, default=0, help="training seed (every round)")
+    dg.add_argument("--episodes", type=int, default=100, help="held-out evaluation episodes per round")
+    dg.add_argument("--eval-seed", type=int, default=424242, help="held-out start states (the same every round)")
+    dg.add_argument("--collect-episodes", type=int, default=50, help="collection episodes per round")
+    dg.add_argument("--collect-seed", type=int, default=7000, help="round r collects on seed + r")
+    dg.add_argument("--corrections", type=int, default=None, help="corrections per round at most")
+    dg.add_argument("--job-seed", type=int, default=9000, help="round r's correction job has seed + r")
+    dg.add_argument("--workers", type=int, default=2, help="planning workers of the correction jobs")
+    dg.add_argument("--time-limit", type=float, default=None, help="s per evaluation episode (default: the task's)")
+    dg.add_argument("--threads", type=int, default=None, help="torch CPU threads")
+    dg.add_argument("--out", default=None, help="output folder (default <home>/dagger/<version>-seed<S>)")
+    dg.add_argument("--home", default=None, help=home_help)
+    dg.set_defaults(func=_cmd_dagger)
 
     ds = sub.add_parser("datasets", help="list, show, verify, compare and derive published dataset versions")
     ds_sub = ds.add_subparsers(dest="action", required=True, parser_class=Parser)

@@ -477,3 +477,34 @@ def _observe(world, task, prev) -> np.ndarray:
     n = task.pose_size
     q[:n] = task.continue_pose(q[:n], np.asarray(prev, np.float64)[:n])
     return q.astype(np.float32)
+
+
+STALL_RULE = (
+    "each failed episode's state where its distance to the goal (Task.progress_distance) was "
+    "smallest, the first time it was: where the policy stopped making progress, before it stalled "
+    "or diverged (the start itself if it never improved on it)"
+)
+
+
+def stall_states(result: EvalResult, task) -> tuple[np.ndarray, np.ndarray]:
+    """The states the planner should demonstrate from (STALL_RULE): (states (K, S), the episode
+    of each), one per failed episode, in episode order; joints clipped into their limits (the
+    simulator can overshoot them by a hair), and states whose object left the pose bounds
+    skipped (there is nothing to demonstrate from them)."""
+    lower, upper = task.scene.joint_limits()
+    n = task.pose_size
+    goals = task_goals(task, len(result.success), result.goals)
+    out, which = [], []
+    for i, states in enumerate(result.trajectories):
+        if result.success[i]:
+            continue
+        t_goal = replace(task, goal=goals[i])
+        d = np.array([t_goal.progress_distance(s[:n]) for s in states])
+        t = int(np.argmin(d))  # the first time the minimum was reached
+        s = np.array(states[t], np.float64)
+        if not task.within_bounds(s[:n]):
+            continue
+        s[n:] = np.clip(s[n:], lower, upper)
+        out.append(s)
+        which.append(i)
+    return np.array(out).reshape(-1, n + len(lower)), np.array(which, np.int64)

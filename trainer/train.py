@@ -113,6 +113,18 @@ def _cpu(tree):
     return tree
 
 
+def source_parts(episodes, manifest) -> tuple[list, tuple[float, ...]] | None:
+    """A derived version with stated weights (its lineage's rule): its episodes split by source,
+    each drawn with its weight; None for any other version (its windows pooled)."""
+    lin = manifest.lineage
+    if lin is None or lin.rule.weights is None:
+        return None
+    source = np.array([d.source for d in manifest.demos])
+    return [episodes.demo_subset(np.flatnonzero(source == i)) for i in range(len(lin.sources))], tuple(
+        lin.rule.weights
+    )
+
+
 def _check_same_task(mix: DataMix, manifests: list) -> None:
     """Versions trained together must be of one task, with the same step (one line otherwise)."""
     first = manifests[0]
@@ -155,6 +167,10 @@ class Trainer:
         self.manifest, self.manifests = loaded[0][1], [m for _, m, _ in loaded]
         _check_same_task(mix, self.manifests)
         everything = [e for e, _, _ in loaded]
+        weights = mix.weights
+        by_source = source_parts(everything[0], self.manifest) if mix.single else None
+        if by_source is not None:  # a derived version that states its sources' weights
+            everything, weights = by_source
         # Offsets are not in the manifest: their range is computed once from the whole data.
         deltas = [delta_range(e, cfg.action_horizon, cfg.run_tolerance) for e in everything]
         delta = (np.min([d[0] for d in deltas], 0), np.max([d[1] for d in deltas], 0))
@@ -175,13 +191,19 @@ class Trainer:
             }
             for i, (v, (_, m, sha)) in enumerate(zip(mix.versions, loaded))
         ]
-        if mix.single:
+        if len(trains) == 1:
             self.train: WindowSampler | MixedSampler = trains[0]
             self.val: WindowSampler | MixedSampler | None = vals[0] if vals else None
+        else:
+            empty = [i for i, t in enumerate(trains) if not t.num_windows]
+            if empty:
+                raise BadTrainConfig(f"part {empty[0]} of the data mix has no training window (too few demos)")
+            w = np.asarray(weights if weights is not None else [t.num_windows for t in trains], np.float64)
+            self.train = MixedSampler(trains, w / w.sum())
+            self.val = MixedSampler(vals, np.full(len(vals), 1.0 / len(vals))) if vals else None
+        if mix.single:
             identity = self.manifest.data_identity_sha256
         else:
-            self.train = MixedSampler(trains, mix.probabilities([t.num_windows for t in trains]))
-            self.val = MixedSampler(vals, np.full(len(vals), 1.0 / len(vals))) if vals else None
             identity = combined_sha256([{k: p[k] for k in ("data_identity_sha256", "weight")} for p in parts])
         self.version = mix.name
         self.manifest_sha = mix.manifest_sha256([sha for _, _, sha in loaded])

@@ -39,7 +39,12 @@ PLAN = ("object_pose", "robot_q", "action")
 
 
 class DeriveRefused(WorkerError, StoreError):
-    """The rule cannot make a version: sources that do not go together, or nothing selected."""
+    """The rule cannot make a version: sources that do not go together, or nothing selected
+    (`field`: the part of the rule at fault, for the API's 422)."""
+
+    def __init__(self, message: str, field: str = "sources"):
+        super().__init__(message)
+        self.field = field
 
 
 @dataclass(frozen=True)
@@ -368,12 +373,15 @@ def derive(rule: DeriveRule, home=None, store=None) -> DeriveResult:
         why = ", ".join(f"{n} by {r}" for r, n in dropped.most_common())
         raise DeriveRefused(
             f"the rule selects none of the {len(cands)} demos of {' + '.join(rule.sources)} (dropped {why}); "
-            "nothing published"
+            "nothing published",
+            field="where",
         )
     if rule.weights is not None:
         empty = [rule.sources[i] for i in range(len(sources)) if not any(c.source == i for c in chosen)]
         if empty:
-            raise DeriveRefused(f"the rule keeps no demo of {', '.join(empty)}, which it weighs: nothing published")
+            raise DeriveRefused(
+                f"the rule keeps no demo of {', '.join(empty)}, which it weighs: nothing published", field="weights"
+            )
     layout = _layout(sources, chosen)
     attempts = [c.record.attempt for c in chosen]
     staging = store.create_staging(job_id)
