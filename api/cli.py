@@ -363,8 +363,10 @@ def _derive_rule(args):
         ), None
     except ValidationError as e:
         flag = {"sources": "version", "weights": "--weights", "name": "--name"}
-        loc = str(e.errors()[0]["loc"][0]) if e.errors()[0]["loc"] else ""
-        return None, f"{flag.get(loc, 'rule')}: {_first_error(e)}"
+        msg = _first_error(e)
+        # The rule's own checks (model-level: no location) concern the weights or the versions.
+        loc = str(e.errors()[0]["loc"][0]) if e.errors()[0]["loc"] else ("weights" if "weight" in msg else "sources")
+        return None, f"{flag.get(loc, 'rule')}: {msg}"
 
 
 def _first_error(e) -> str:
