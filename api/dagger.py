@@ -94,7 +94,8 @@ def _train(store: DatasetStore, version: str, cfg: DaggerConfig, out: Path) -> P
     out.mkdir(parents=True, exist_ok=True)
     tr = Trainer(store, version, tc, out, {"code_version": code_version(), "dagger": str(out.parent)})
     with open(out / "train_log.jsonl", "a") as log:
-        return tr.run(log=log)
+        tr.run(log=log)
+    return out / "latest.pt"  # the end of the budget, as `trainer eval` is documented to take it
 
 
 def _evaluate(checkpoint: Path, episodes: int, seed: int, time_limit: float | None):

@@ -248,3 +248,44 @@ def test_the_stall_rule_takes_the_closest_state_of_each_failed_episode():
     assert which.tolist() == [0, 2]
     np.testing.assert_allclose(states[0], failed[2])
     np.testing.assert_allclose(states[1], never[0])
+
+
+def test_dagger_rounds_plan_from_stall_states_and_merge_with_lineage(home, ray_info, tmp_path):
+    from api.dagger import DaggerConfig, run_dagger
+    from schemas.manifest import load_manifest
+
+    cfg = DaggerConfig(
+        rounds=1,
+        preset="tiny",
+        epochs=1,
+        collect_episodes=2,
+        heldout_episodes=2,
+        corrections=1,
+        workers=1,
+        time_limit=8.0,
+    )
+    reports = run_dagger(home, "v1", cfg, tmp_path / "dagger", say=lambda line: None)
+    assert [r.round for r in reports] == [0, 1]
+    r0, r1 = reports
+    assert r0.version == "v1" and r0.stall_states == r0.collect_failures == 2  # a 1-epoch policy fails
+    assert r0.corrections == 1 and r1.version == r0.next_version and r1.demos == 3
+    # The corrections were planned from the recorded stall states, and the merge names its sources.
+    corr = load_manifest(home, r0.corrections_version)
+    assert corr.job.starts is not None and corr.demos[0].start == corr.job.starts[0]
+    merged = load_manifest(home, r0.next_version)
+    assert [s.version for s in merged.lineage.sources] == ["v1", r0.corrections_version]
+    assert home.verify(r0.next_version) == []
+    doc = json.loads((tmp_path / "dagger" / "dagger.json").read_text())
+    assert len(doc["rounds"]) == 2 and "smallest" in doc["stall_rule"]
+    # Both rounds were evaluated on the same held-out start states, and trained the same steps.
+    assert all(r["heldout"]["episodes"] == 2 for r in doc["rounds"])
+
+
+def test_dagger_refuses_what_it_cannot_run(home, tiny_hand_dataset, tmp_path):
+    r = cli("dagger", "--dataset", "v1", "--rounds", "0", "--home", str(home.home))
+    assert r.returncode == 2 and "--rounds must be at least 1" in r.stderr
+    r = cli("dagger", "--dataset", "v1", "--eval-seed", "7001", "--home", str(home.home))
+    assert r.returncode == 2 and "held-out seed" in r.stderr
+    hstore, hversion = tiny_hand_dataset
+    r = cli("dagger", "--dataset", hversion, "--home", str(hstore.home))
+    assert r.returncode == 2 and r.stderr.count("\n") == 1 and "plans from any state" in r.stderr
