@@ -63,7 +63,14 @@ def create_app(home=None, host: str = "127.0.0.1", token: str | None = None, max
         version="0.1.0",
         lifespan=lifespan,
         description="Generation jobs for planner-made demonstrations, versioned datasets, dashboard.",
+        # The API page is served below with Swagger UI's assets from the package, not a CDN, so
+        # that it works on a lab machine without internet; ReDoc has no packaged assets: off.
+        docs_url=None,
+        redoc_url=None,
     )
+    from api.dashboard import add_api_page
+
+    add_api_page(app)
     app.state.store = store
 
     # Counts body bytes as they arrive (chunked bodies too) and refuses NaN, Infinity and

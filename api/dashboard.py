@@ -15,7 +15,7 @@ from fastapi.templating import Jinja2Templates
 
 from api.errors import store_http_error
 from api.figures import dataset_figures
-from api.report import ROWS
+from api.report import ROWS, format_lineage
 from factory.fsio import atomic_target
 from factory.store import VERSION_PATTERN, DatasetStore, StoreError
 from schemas.api import Catalog, DatasetSummary
@@ -25,12 +25,23 @@ TEMPLATES = Jinja2Templates(directory=str(Path(__file__).parent / "templates"))
 VersionParam = Annotated[str, PathParam(pattern=VERSION_PATTERN)]
 VersionQuery = Annotated[str, Query(pattern=VERSION_PATTERN)]
 PLOTS = (
-    ("velocity_linear", "Linear velocity-direction entropy per 5 cm cell (white: no data)"),
+    ("velocity_linear", "Linear velocity-direction entropy per 5 cm cell (white: too few samples)"),
     ("velocity_angular", "Angular velocity-direction entropy per 5 cm cell"),
+    ("examples", "Example demos, top view"),
     ("distance", "Normalised distance to goal against completion; dots are regrasps, bars the regrasp entropy"),
     ("progress", "Progress per contact segment"),
-    ("examples", "Example demos, top view"),
 )
+# The top views (the first three) share a row on a version's own page: each is framed on its data
+# at one scale on both axes (api/figures.py), which a whole row of a wide page would leave mostly empty.
+TOP_VIEWS = 3
+
+
+def plot_rows(versions: list[str]) -> list[tuple]:
+    """The rows of plots of a page: one version's top views side by side, then one plot a row;
+    a comparison gives every plot its own row, the versions side by side."""
+    if len(versions) == 1:
+        return [PLOTS[:TOP_VIEWS], *((p,) for p in PLOTS[TOP_VIEWS:])]
+    return [(p,) for p in PLOTS]
 
 
 @functools.lru_cache(maxsize=1)
@@ -118,7 +129,17 @@ def add_dashboard(app: FastAPI, store: DatasetStore) -> None:
         return TEMPLATES.TemplateResponse(
             request,
             "dataset.html",
-            {"versions": versions, "rows": rows, "plots": PLOTS, "figures_json": json.dumps(figs)},
+            {
+                "versions": versions,
+                "rows": rows,
+                "plot_rows": plot_rows(versions),
+                "figures_json": json.dumps(figs),
+                "lineage": {
+                    m.version: {"text": format_lineage(m), "sources": [x.version for x in m.lineage.sources]}
+                    for m in mans
+                    if m.lineage is not None
+                },
+            },
         )
 
     @app.get("/", response_class=HTMLResponse, include_in_schema=False)
@@ -160,4 +181,37 @@ def add_dashboard(app: FastAPI, store: DatasetStore) -> None:
     def plotly():
         return Response(
             plotly_js(), media_type="application/javascript", headers={"Cache-Control": "public, max-age=86400"}
+        )
+
+
+SWAGGER_ASSETS = ("swagger-ui-bundle.js", "swagger-ui.css", "favicon.png")
+ASSET_TYPES = {".js": "application/javascript", ".css": "text/css", ".png": "image/png"}
+
+
+def add_api_page(app: FastAPI) -> None:
+    """`/docs`: Swagger UI on the app's OpenAPI schema, its script and styles from the
+    fastapi-offline package's copy (Swagger UI 5, which reads OpenAPI 3.1), so the page works
+    offline, as the dashboard's Plotly does."""
+    import fastapi_offline
+    from fastapi.openapi.docs import get_swagger_ui_html
+
+    assets = Path(fastapi_offline.__file__).parent / "static"
+
+    @app.get("/docs", include_in_schema=False)
+    def api_page():
+        return get_swagger_ui_html(
+            openapi_url=app.openapi_url or "/openapi.json",
+            title=f"{app.title} API",
+            swagger_js_url="/static/swagger-ui/swagger-ui-bundle.js",
+            swagger_css_url="/static/swagger-ui/swagger-ui.css",
+            swagger_favicon_url="/static/swagger-ui/favicon.png",
+        )
+
+    @app.get("/static/swagger-ui/{name}", include_in_schema=False)
+    def swagger_asset(name: str):
+        if name not in SWAGGER_ASSETS:
+            return JSONResponse({"detail": f"no asset {name!r}"}, status_code=404)
+        path = assets / name
+        return FileResponse(
+            path, media_type=ASSET_TYPES[path.suffix], headers={"Cache-Control": "public, max-age=86400"}
         )

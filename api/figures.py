@@ -30,20 +30,55 @@ def _layout(title: str, **kw) -> dict:
     }
 
 
-def entropy_heatmap(report: GridEntropy, title: str) -> dict:
-    """Cell entropies over the xy grid (white where there is no data), x to the right, y up."""
-    grid = report.grid
+def top_view_axes(x_lo: float, x_hi: float, y_lo: float, y_hi: float) -> tuple[dict, dict, bool]:
+    """Axes of a top view framed on the box [x_lo, x_hi] x [y_lo, y_hi], one metre the same on
+    both axes. A box deeper (x) than wide (y) is drawn as the rendered videos show the scene,
+    from behind: x up the page, y to the left, so that it is wider than tall and fills a wide
+    column (x to the right would make it a narrow one). Returns (xaxis, yaxis, transposed):
+    transposed, a trace's screen x is the world y."""
+    transposed = (y_hi - y_lo) > (x_hi - x_lo)
+    if transposed:
+        horizontal = {"title": {"text": "y (m), to the left"}, "range": [y_hi, y_lo], "constrain": "domain"}
+        vertical = {"title": {"text": "x (m)"}, "range": [x_lo, x_hi], "scaleanchor": "x", "constrain": "domain"}
+    else:
+        horizontal = {"title": {"text": "x (m)"}, "range": [x_lo, x_hi], "constrain": "domain"}
+        vertical = {"title": {"text": "y (m)"}, "range": [y_lo, y_hi], "scaleanchor": "x", "constrain": "domain"}
+    return horizontal, vertical, transposed
+
+
+def _cells_with_data(grid: list[list[float | None]]) -> tuple[range, range]:
+    """The index ranges of the cells that hold a value, one cell more on every side (all cells
+    when none does)."""
     nx, ny = len(grid), len(grid[0]) if grid else 0
+    have = [(i, j) for i in range(nx) for j in range(ny) if grid[i][j] is not None]
+    if not have:
+        return range(nx), range(ny)
+    i0, i1 = min(i for i, _ in have), max(i for i, _ in have)
+    j0, j1 = min(j for _, j in have), max(j for _, j in have)
+    return range(max(i0 - 1, 0), min(i1 + 2, nx)), range(max(j0 - 1, 0), min(j1 + 2, ny))
+
+
+def entropy_heatmap(report: GridEntropy, title: str) -> dict:
+    """Cell entropies over the cells that hold data (white where a cell has too few samples),
+    framed as a top view (top_view_axes)."""
+    grid = report.grid
     ox, oy = report.origin
     c = report.cell_size
-    z = [[grid[i][j] for i in range(nx)] for j in range(ny)]  # rows = y, as Plotly draws them
+    ii, jj = _cells_with_data(grid)
+    xs = [round(ox + (i + 0.5) * c, 4) for i in ii]
+    ys = [round(oy + (j + 0.5) * c, 4) for j in jj]
+    xaxis, yaxis, transposed = top_view_axes(ox + ii.start * c, ox + ii.stop * c, oy + jj.start * c, oy + jj.stop * c)
+    if transposed:  # screen rows are world x, columns world y
+        z, hx, hy = [[grid[i][j] for j in jj] for i in ii], ys, xs
+    else:  # rows = y, as Plotly draws them
+        z, hx, hy = [[grid[i][j] for i in ii] for j in jj], xs, ys
     return {
         "data": [
             {
                 "type": "heatmap",
                 "z": z,
-                "x": [round(ox + (i + 0.5) * c, 4) for i in range(nx)],
-                "y": [round(oy + (j + 0.5) * c, 4) for j in range(ny)],
+                "x": hx,
+                "y": hy,
                 "zmin": 0,
                 "zmax": 1,
                 "colorscale": "Viridis",
@@ -53,8 +88,8 @@ def entropy_heatmap(report: GridEntropy, title: str) -> dict:
         ],
         "layout": _layout(
             f"{title} (mean {report.mean:.3f})" if report.mean is not None else title,
-            xaxis={"title": {"text": "x (m)"}, "constrain": "domain"},
-            yaxis={"title": {"text": "y (m)"}, "scaleanchor": "x"},
+            xaxis=xaxis,
+            yaxis=yaxis,
         ),
     }
 
@@ -130,9 +165,22 @@ def progress_histogram(manifest: Manifest) -> dict:
 
 
 def example_paths(manifest: Manifest, views: DatasetViews) -> dict:
-    """Top view of example demos: executed (solid) against planned (dashed) object paths, the goal as a star."""
+    """Top view of example demos: executed (solid) against planned (dashed) object paths, the goal
+    as a star, framed on the paths and the goal (top_view_axes)."""
     data = []
     palette = ["#1f77b4", "#ff7f0e", "#2ca02c", "#d62728", "#9467bd", "#8c564b"]
+    pts_all = [np.asarray(p)[:, :2] for ex in views.examples for p in (ex.executed, ex.planned) if len(p)]
+    g = manifest.goal
+    if g:
+        pts_all.append(np.asarray([g[:2]], float))
+    box = np.concatenate(pts_all) if pts_all else np.zeros((1, 2))
+    lo, hi = box.min(0), box.max(0)
+    pad = np.maximum(0.08 * (hi - lo).max(), 0.02)
+    xaxis, yaxis, transposed = top_view_axes(lo[0] - pad, hi[0] + pad, lo[1] - pad, hi[1] + pad)
+
+    def xy(x, y) -> dict:
+        return {"x": y, "y": x} if transposed else {"x": x, "y": y}
+
     for k, ex in enumerate(views.examples):
         col = palette[k % len(palette)]
         for key, path, dash in (("executed", ex.executed, "solid"), ("planned", ex.planned, "dash")):
@@ -141,8 +189,7 @@ def example_paths(manifest: Manifest, views: DatasetViews) -> dict:
                 {
                     "type": "scatter",
                     "mode": "lines",
-                    "x": pts[:, 0].tolist(),
-                    "y": pts[:, 1].tolist(),
+                    **xy(pts[:, 0].tolist(), pts[:, 1].tolist()),
                     "line": {"color": col, "dash": dash, "width": 1.5},
                     "name": f"demo {ex.demo} {key}",
                 }
@@ -151,20 +198,17 @@ def example_paths(manifest: Manifest, views: DatasetViews) -> dict:
             {
                 "type": "scatter",
                 "mode": "markers",
-                "x": [ex.executed[0][0]],
-                "y": [ex.executed[0][1]],
+                **xy([ex.executed[0][0]], [ex.executed[0][1]]),
                 "marker": {"color": col, "size": 8, "symbol": "circle-open"},
                 "showlegend": False,
             }
         )
-    g = manifest.goal
     if g:
         data.append(
             {
                 "type": "scatter",
                 "mode": "markers",
-                "x": [g[0]],
-                "y": [g[1]],
+                **xy([g[0]], [g[1]]),
                 "name": "goal",
                 "marker": {"symbol": "star", "size": 14, "color": "black"},
             }
@@ -173,9 +217,9 @@ def example_paths(manifest: Manifest, views: DatasetViews) -> dict:
         "data": data,
         "layout": _layout(
             "example demos, top view (solid executed, dashed planned)",
-            xaxis={"title": {"text": "x (m)"}},
-            yaxis={"title": {"text": "y (m)"}, "scaleanchor": "x"},
-            height=380,
+            xaxis=xaxis,
+            yaxis=yaxis,
+            legend={"orientation": "h", "y": -0.2},
         ),
     }
 

@@ -198,3 +198,41 @@ def test_dashboard_reads_manifests_only(service, tmp_path):
     with TestClient(create_app(home, max_running=0)) as client:
         for path in ("/", "/ui/datasets/v1", "/ui/compare?a=v1&b=v1", "/datasets", "/datasets/v1"):
             assert client.get(path).status_code == 200, path
+
+
+def test_derive_through_the_api_and_the_dashboard_shows_lineage(service):
+    # (Last in this module: it adds a version to the shared service's home.)
+    client, _, store = service
+    r = client.post("/datasets/derive", json={"sources": ["v1", "v2"], "weights": [1, 2], "name": "both"})
+    assert r.status_code == 201, r.text
+    man = r.json()
+    derived = man["version"]
+    assert [s["version"] for s in man["lineage"]["sources"]] == ["v1", "v2"] and man["job"] is None
+    assert [d["source"] for d in man["demos"]] == [0, 1] and store.verify(derived) == []
+    again = client.post("/datasets/derive", json={"sources": ["v1", "v2"], "weights": [1, 2], "name": "both"})
+    assert again.status_code == 200 and again.json()["version"] == derived
+    nothing = {"sources": ["v1"], "where": [{"measure": "success", "op": "==", "value": False}]}
+    r = client.post("/datasets/derive", json=nothing)
+    assert r.status_code == 422 and r.json()["detail"][0]["loc"] == ["body", "where"], r.text
+    r = client.post(
+        "/datasets/derive", json={"sources": ["v1"], "where": [{"measure": "bogus", "op": "==", "value": 1}]}
+    )
+    assert r.status_code == 422 and r.json()["detail"][0]["loc"][:2] == ["body", "where"]
+    assert client.post("/datasets/derive", json={"sources": ["v9"]}).status_code == 404
+    assert [d["version"] for d in client.get("/datasets").json()["datasets"]][-1] == derived
+    page = client.get(f"/ui/datasets/{derived}").text
+    assert f"Lineage of {derived}" in page and 'href="/ui/datasets/v1"' in page and "weights 1:2" in page
+    index = client.get("/").text
+    assert "derived from v1 + v2" in index
+    assert client.get("/datasets").json()["datasets"][-1]["derived_from"] == ["v1", "v2"]
+
+
+def test_the_api_page_needs_no_cdn(service):
+    import re
+
+    client, _, _ = service
+    page = client.get("/docs")
+    assert page.status_code == 200 and re.findall(r"https?://", page.text) == []
+    for src in re.findall(r'(?:src|href)="(/static/swagger-ui/[^"]+)"', page.text):
+        assert client.get(src).status_code == 200, src
+    assert "swagger-ui-bundle.js" in page.text and "/openapi.json" in page.text

@@ -226,6 +226,10 @@ def test_dashboard_renders_its_plots_in_headless_chromium(tmp_path):
             assert 'data-title-overlaps="0"' in dom, dom[:600]
             narrowest = float(dom.split('data-narrowest-plot="')[1].split('"')[0])
             assert narrowest > 0.9, narrowest
+            # ... and each plot's drawing fills its box: the top views are framed on their data
+            # (a whole-bounds heatmap at one scale was a narrow column in a wide page).
+            area = float(dom.split('data-narrowest-area="')[1].split('"')[0])
+            assert area > 0.4, (path, area)
         dom = subprocess.run(
             [
                 CHROMIUM,
@@ -242,5 +246,22 @@ def test_dashboard_renders_its_plots_in_headless_chromium(tmp_path):
             timeout=120,
         ).stdout
         assert job["id"] in dom and "succeeded" in dom  # the live jobs table filled in by its script
+        # The API page renders from the service's own assets (no CDN: an offline lab machine).
+        dom = subprocess.run(
+            [
+                CHROMIUM,
+                "--headless",
+                "--no-sandbox",
+                "--disable-gpu",
+                f"--user-data-dir={tmp_path / 'chrome'}",
+                "--virtual-time-budget=10000",
+                "--dump-dom",
+                svc.url + "/docs",
+            ],
+            capture_output=True,
+            text=True,
+            timeout=120,
+        ).stdout
+        assert "opblock" in dom and "/datasets/derive" in dom, dom[:1000]
     finally:
         svc.stop()
