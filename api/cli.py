@@ -391,6 +391,7 @@ def _cmd_derive(args) -> int:
     except StoreError as e:
         return _usage_error("datasets derive", str(e))
     man = res.manifest
+    assert man.lineage is not None  # every derived version has one
     if args.json:
         print(
             json.dumps(

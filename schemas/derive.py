@@ -13,7 +13,7 @@ import hashlib
 import json
 import math
 import re
-from typing import Literal
+from typing import Literal, get_args
 
 from pydantic import BaseModel, ConfigDict, Field, model_validator
 
@@ -46,9 +46,36 @@ CHUNK_MEASURES: dict[str, str] = {
     "progress": "D(start) - D(end) of the chunk's contact segment",
     "steps": "steps of the chunk",
 }
-DemoMeasure = Literal[tuple(DEMO_MEASURES)]  # type: ignore[valid-type]
-ChunkMeasure = Literal[tuple(CHUNK_MEASURES)]  # type: ignore[valid-type]
-RankMeasure = Literal[tuple(sorted(NUMBER_MEASURES))]  # type: ignore[valid-type]
+DemoMeasure = Literal[
+    "accepted",
+    "plan_success",
+    "success",
+    "segments",
+    "regrasps",
+    "negative_segments",
+    "min_progress",
+    "steps",
+    "chunks",
+    "position_error",
+    "orientation_error",
+    "entropy",
+    "planner",
+]
+ChunkMeasure = Literal["progress", "steps"]
+RankMeasure = Literal[
+    "chunks",
+    "entropy",
+    "min_progress",
+    "negative_segments",
+    "orientation_error",
+    "position_error",
+    "regrasps",
+    "segments",
+    "steps",
+]
+# One list of names: the descriptions above and the types agree.
+assert set(get_args(DemoMeasure)) == set(DEMO_MEASURES) and set(get_args(ChunkMeasure)) == set(CHUNK_MEASURES)
+assert set(get_args(RankMeasure)) == NUMBER_MEASURES
 MAX_SOURCES = 32
 
 

@@ -120,9 +120,8 @@ def source_parts(episodes, manifest) -> tuple[list, tuple[float, ...]] | None:
     if lin is None or lin.rule.weights is None:
         return None
     source = np.array([d.source for d in manifest.demos])
-    return [episodes.demo_subset(np.flatnonzero(source == i)) for i in range(len(lin.sources))], tuple(
-        lin.rule.weights
-    )
+    parts = [episodes.demo_subset(np.flatnonzero(source == i)) for i in range(len(lin.sources))]
+    return parts, tuple(lin.rule.weights)
 
 
 def _check_same_task(mix: DataMix, manifests: list) -> None:

@@ -197,13 +197,14 @@ def select(rule: DeriveRule, cands: list[Candidate]) -> tuple[list[Candidate], C
             dropped[failed.text()] += 1
             continue
         left.append(c)
-    if rule.keep is not None and left:
-        n = rule.keep.count(len(left))
-        sign = 1.0 if rule.keep.lowest else -1.0
-        order = sorted(range(len(left)), key=lambda j: (sign * left[j].measures[rule.keep.measure], j))
+    keep = rule.keep
+    if keep is not None and left:
+        n = keep.count(len(left))
+        sign = 1.0 if keep.lowest else -1.0
+        order = sorted(range(len(left)), key=lambda j: (sign * left[j].measures[keep.measure], j))
         kept = sorted(order[:n])
         if len(left) > n:
-            dropped[rule.keep.text()] += len(left) - n
+            dropped[keep.text()] += len(left) - n
         left = [left[j] for j in kept]
     return left, dropped
 
@@ -211,8 +212,8 @@ def select(rule: DeriveRule, cands: list[Candidate]) -> tuple[list[Candidate], C
 def _layout(sources: list[Source], chosen: list[Candidate]) -> Layout:
     """The chosen demos' kept chunks copied into one layout, demos renumbered in order."""
     extra_names = sorted(set.intersection(*({k for k in s.arrays if k.startswith("meta/demo_")} for s in sources)))
-    data = {k: [] for k in DATA}
-    plan = {k: [] for k in PLAN}
+    data: dict[str, list[np.ndarray]] = {k: [] for k in DATA}
+    plan: dict[str, list[np.ndarray]] = {k: [] for k in PLAN}
     lengths, owner, contact = [], [], []
     extra: dict[str, list] = {k: [] for k in extra_names}
     for new, c in enumerate(chosen):

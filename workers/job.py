@@ -477,7 +477,7 @@ def _published(store, job_id: str, identity: dict, staging=None) -> JobResult | 
         accepted=man.num_demos,
         rejected=man.num_demos_attempted - man.num_demos,
         resumed=man.num_demos_attempted,
-        target=man.job.num_demos,
+        target=man.job.num_demos if man.job is not None else man.num_demos,
     )
     return JobResult(version, man, progress, already_published=True)
 
