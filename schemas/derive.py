@@ -13,7 +13,7 @@ import hashlib
 import json
 import math
 import re
-from typing import Literal, get_args
+from typing import Annotated, Literal, get_args
 
 from pydantic import BaseModel, ConfigDict, Field, model_validator
 
@@ -156,7 +156,9 @@ class DeriveRule(_Frozen):
     """A derived version: its sources (one: a filter; several: a merge), what it keeps, and the
     weights its sources are sampled by in training (None: every window equally likely)."""
 
-    sources: list[str] = Field(min_length=1, max_length=MAX_SOURCES, description="published versions, e.g. [v3, v5]")
+    sources: list[Annotated[str, Field(pattern=VERSION_PATTERN)]] = Field(
+        min_length=1, max_length=MAX_SOURCES, description="published versions, e.g. [v3, v5]"
+    )
     where: list[DemoFilter] = Field(default=[], description="demo filters, all of which a kept demo passes")
     where_chunk: list[ChunkFilter] = Field(default=[], description="chunk filters, all of which a kept chunk passes")
     keep: KeepRule | None = None
@@ -167,10 +169,6 @@ class DeriveRule(_Frozen):
 
     @model_validator(mode="after")
     def _check(self):
-        pattern = re.compile(VERSION_PATTERN)
-        for v in self.sources:
-            if not pattern.match(v):
-                raise ValueError(f"bad dataset version {v!r}: versions are named v1, v2, ...")
         if len(set(self.sources)) != len(self.sources):
             raise ValueError("a source version is named twice")
         if self.weights is not None:

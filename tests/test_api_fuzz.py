@@ -16,14 +16,38 @@ pytestmark = pytest.mark.usefixtures("ray_info")
 def valid_specs_accepted(ctx, response, case):
     """A schema-valid job spec is accepted unless its Idempotency-Key was used for another spec
     (refused with 422 by design, where the generic check expects 409), or it pairs a task with a
-    planner that does not plan it, or asks a data split of a task with a fixed goal (rules across
-    two fields that the schema does not state)."""
+    planner that does not plan it, or asks a data split of a task with a fixed goal, or gives start
+    states that do not fit the task (their size, pose bounds and joint limits are the task's: rules
+    across fields that the schema does not state)."""
     if case.method == "POST" and case.path == "/jobs" and response.status_code == 422:
         err = response.json()["detail"][0]
         pairing = err["loc"] == ["body", "planner"] and "does not plan task" in err["msg"]
         pairing |= err["loc"] == ["body", "split"] and "has a fixed goal, so no data split" in err["msg"]
+        pairing |= err["loc"] == ["body", "starts"] and "starts" in err["msg"]
         if err["loc"] != ["header", "Idempotency-Key"] and not pairing and not _is_negative(case):
             raise AssertionError(f"valid spec refused: {response.text}")
+
+
+# The rule's checks across fields that its schema does not state (schemas/derive.py), and the
+# service's answer for sources that are not there or do not go together.
+DERIVE_RULES = (
+    "weights for",
+    "named twice",
+    "weights must be",
+    "true or false",
+    "is a name",
+    "is a number",
+    "derive_refused",
+)
+
+
+@schemathesis.check
+def valid_rules_accepted(ctx, response, case):
+    """A schema-valid derive rule is answered with a version, a 404 for a source that does not
+    exist (the fuzzed home is empty), or a 422 naming one of the rule's cross-field checks."""
+    if case.method == "POST" and case.path == "/datasets/derive" and response.status_code == 422:
+        if not _is_negative(case) and not any(r in response.text for r in DERIVE_RULES):
+            raise AssertionError(f"valid rule refused: {response.text}")
 
 
 def _is_negative(case) -> bool:
@@ -53,6 +77,8 @@ def test_no_server_errors(api_schema, label):
     def check(case):
         if label == "POST /jobs":
             case.call_and_validate(excluded_checks=[positive_data_acceptance], additional_checks=[valid_specs_accepted])
+        elif label == "POST /datasets/derive":
+            case.call_and_validate(excluded_checks=[positive_data_acceptance], additional_checks=[valid_rules_accepted])
         else:
             case.call_and_validate()
 
