@@ -129,7 +129,7 @@ def _job_spec(args):
 
 def _read_starts(path: str) -> tuple[list | None, str | None]:
     """Start states from a JSON file: a list of states, or an object with a "starts" list (what
-    `factory dagger` and `trainer eval --starts-out` write)."""
+    `trainer eval --starts-out` and `factory dagger`'s round-R-stalls.json hold)."""
     try:
         doc = json.loads(Path(path).read_text())
     except (OSError, ValueError) as e:

@@ -21,7 +21,7 @@ from pathlib import Path
 import numpy as np
 
 from factory.errors import FactoryError
-from factory.evaluation import STALL_RULE, EvalConfig, stall_states
+from factory.evaluation import STALL_RULE, EvalConfig, stall_states, write_stall_states
 from factory.fsio import atomic_write_json
 from factory.store import DatasetStore
 from factory.tasks import get_task
@@ -158,6 +158,9 @@ def run_dagger(
             break
         _, col = _evaluate(ck, cfg.collect_episodes, cfg.collect_seed + r, cfg.time_limit)
         states, _ = stall_states(col, task)
+        write_stall_states(
+            out / f"round-{r}-stalls.json", col, task, {"checkpoint": str(ck), "seed": cfg.collect_seed + r}
+        )
         rep.collect_failures = int(np.count_nonzero(~col.success))
         rep.stall_states = len(states)
         rep.seconds["collect_eval"] = round(time.monotonic() - t2, 1)

@@ -508,3 +508,17 @@ def stall_states(result: EvalResult, task) -> tuple[np.ndarray, np.ndarray]:
         out.append(s)
         which.append(i)
     return np.array(out).reshape(-1, n + len(lower)), np.array(which, np.int64)
+
+
+def write_stall_states(path, result: EvalResult, task, about: dict) -> int:
+    """Write an evaluation's stall states (STALL_RULE) as {"starts": [...], "episodes": [...],
+    "rule": ..., **about}: the file `factory generate --starts` reads. Returns how many."""
+    from pathlib import Path
+
+    from factory.fsio import atomic_write_json
+
+    states, which = stall_states(result, task)
+    doc = {**about, "task": task.name, "rule": STALL_RULE, "episodes": which.tolist(), "starts": states.tolist()}
+    Path(path).parent.mkdir(parents=True, exist_ok=True)
+    atomic_write_json(path, doc)
+    return len(states)

@@ -289,3 +289,24 @@ def test_dagger_refuses_what_it_cannot_run(home, tiny_hand_dataset, tmp_path):
     hstore, hversion = tiny_hand_dataset
     r = cli("dagger", "--dataset", hversion, "--home", str(hstore.home))
     assert r.returncode == 2 and r.stderr.count("\n") == 1 and "plans from any state" in r.stderr
+
+
+def test_trainer_eval_records_stall_states_a_job_accepts(tiny_checkpoint, tmp_path):
+    from api.cli import _read_starts
+    from schemas.job import JobSpec
+
+    out = tmp_path / "stalls.json"
+    r = subprocess.run(
+        [sys.executable, "-m", "trainer.cli", "eval", "--checkpoint", str(tiny_checkpoint), "--episodes", "2"]
+        + ["--seed", "3", "--time-limit", "5", "--json", "--starts-out", str(out)],
+        capture_output=True,
+        text=True,
+        timeout=600,
+    )
+    assert r.returncode == 0, r.stderr
+    m = json.loads(r.stdout.splitlines()[-1])
+    doc = json.loads(out.read_text())
+    assert m["stall_states"] == len(doc["starts"]) == m["failures"] == 2 and doc["episodes"] == [0, 1]
+    assert doc["seed"] == 3 and "smallest" in doc["rule"] and len(doc["starts"][0]) == 9
+    starts, problem = _read_starts(str(out))
+    assert problem is None and JobSpec(num_demos=2, starts=starts).starts == doc["starts"]

@@ -235,6 +235,12 @@ def _eval(argv) -> int:
         "goals for a policy trained on allegro_hand_easy data; default: the policy's task)",
     )
     p.add_argument("--video", default=None, help="MP4 of the first episode")
+    p.add_argument(
+        "--starts-out",
+        default=None,
+        help="write the state each failed episode stalled at (factory.evaluation.STALL_RULE) to this JSON "
+        "file, for `factory generate --starts FILE` (the planner demonstrates from there)",
+    )
     p.add_argument("--threads", type=int, default=None, help="torch CPU threads (1 on a loaded machine)")
     add_device_arg(p)
     args = p.parse_args(argv)
@@ -299,6 +305,14 @@ def _eval(argv) -> int:
         s = res.trajectories[0]
         n = res.pose_size
         write_video(get_task(task), Recorded(s[:, :n], s[:, n:]), args.video, stride=2)
+    if args.starts_out:
+        from factory.evaluation import write_stall_states
+        from factory.tasks import get_task
+
+        n = write_stall_states(
+            args.starts_out, res, get_task(task), {"checkpoint": str(args.checkpoint), "seed": args.seed}
+        )
+        m["stall_states"] = n
     if not args.json:
         print(format_metrics(m))
     print(json.dumps(m))
