@@ -194,6 +194,14 @@ def test_job_on_a_separately_started_ray_cluster(tmp_path):
 CHROMIUM = shutil.which("chromium") or shutil.which("chromium-browser") or shutil.which("google-chrome")
 
 
+def dump_dom(url: str, tmp_path, budget_ms: int, *flags: str) -> str:
+    """The page's DOM after headless Chromium ran its scripts for `budget_ms` of virtual time."""
+    assert CHROMIUM is not None
+    cmd = [CHROMIUM, "--headless", "--no-sandbox", "--disable-gpu", *flags, f"--user-data-dir={tmp_path / 'chrome'}"]
+    cmd += [f"--virtual-time-budget={budget_ms}", "--dump-dom", url]
+    return subprocess.run(cmd, capture_output=True, text=True, timeout=120).stdout
+
+
 @pytest.mark.skipif(CHROMIUM is None, reason="needs Debian's chromium (.ci/run installs it)")
 def test_dashboard_renders_its_plots_in_headless_chromium(tmp_path):
     svc = Service(tmp_path)
@@ -201,23 +209,7 @@ def test_dashboard_renders_its_plots_in_headless_chromium(tmp_path):
         job = http("POST", svc.url + "/jobs", TINY)[1]
         assert svc.wait(job["id"])["state"] == "succeeded"
         for path, n_plots in (("/ui/datasets/v1", 5), ("/ui/compare?a=v1&b=v1", 10)):
-            dom = subprocess.run(
-                [
-                    CHROMIUM,
-                    "--headless",
-                    "--no-sandbox",
-                    "--disable-gpu",
-                    "--no-first-run",
-                    f"--user-data-dir={tmp_path / 'chrome'}",
-                    "--virtual-time-budget=15000",
-                    "--window-size=1600,1000",
-                    "--dump-dom",
-                    svc.url + path,
-                ],
-                capture_output=True,
-                text=True,
-                timeout=120,
-            ).stdout
+            dom = dump_dom(svc.url + path, tmp_path, 15000, "--no-first-run", "--window-size=1600,1000")
             # Plotly replaces each empty plot div with an SVG figure once it has drawn.
             assert dom.count('class="main-svg"') >= n_plots, dom[:2000]
             assert dom.count("plot-container") == n_plots
@@ -230,38 +222,10 @@ def test_dashboard_renders_its_plots_in_headless_chromium(tmp_path):
             # (a whole-bounds heatmap at one scale was a narrow column in a wide page).
             area = float(dom.split('data-narrowest-area="')[1].split('"')[0])
             assert area > 0.4, (path, area)
-        dom = subprocess.run(
-            [
-                CHROMIUM,
-                "--headless",
-                "--no-sandbox",
-                "--disable-gpu",
-                f"--user-data-dir={tmp_path / 'chrome'}",
-                "--virtual-time-budget=8000",
-                "--dump-dom",
-                svc.url + "/",
-            ],
-            capture_output=True,
-            text=True,
-            timeout=120,
-        ).stdout
+        dom = dump_dom(svc.url + "/", tmp_path, 8000)
         assert job["id"] in dom and "succeeded" in dom  # the live jobs table filled in by its script
         # The API page renders from the service's own assets (no CDN: an offline lab machine).
-        dom = subprocess.run(
-            [
-                CHROMIUM,
-                "--headless",
-                "--no-sandbox",
-                "--disable-gpu",
-                f"--user-data-dir={tmp_path / 'chrome'}",
-                "--virtual-time-budget=10000",
-                "--dump-dom",
-                svc.url + "/docs",
-            ],
-            capture_output=True,
-            text=True,
-            timeout=120,
-        ).stdout
+        dom = dump_dom(svc.url + "/docs", tmp_path, 10000)
         assert "opblock" in dom and "/datasets/derive" in dom, dom[:1000]
     finally:
         svc.stop()

@@ -15,23 +15,19 @@ from __future__ import annotations
 
 import hashlib
 import json
-import platform
-import sys
 import time
 from collections import Counter
 from dataclasses import dataclass
-from datetime import UTC, datetime
 
 import numpy as np
 
-from factory.entropy import Grid, demo_surprisal, entropy_report
-from factory.provenance import code_version, package_versions
-from factory.store import StoreError, field_stats, group_arrays, open_store
+from factory.entropy import Grid, demo_surprisal
+from factory.store import StoreError, group_arrays, open_store
 from factory.tasks import Task, get_task
 from schemas.derive import DeriveRule, compare
 from schemas.manifest import DemoRecord, Lineage, Manifest, ManifestBody, SourceVersion, identity_sha256, load_manifest
 from workers.errors import WorkerError
-from workers.job import Layout, write_version
+from workers.job import Layout, layout_figures, provenance, write_version
 
 DERIVE_FORMAT = 1  # of the selection procedure: part of every derived version's data identity
 DATA = ("object_pose", "robot_q", "action")
@@ -273,18 +269,8 @@ def _body(
     wall_s: float,
 ) -> ManifestBody:
     first = sources[0].manifest
-    data, meta, plan, extra = layout.data, layout.meta, layout.plan, layout.extra
-    ent = entropy_report(
-        data["object_pose"],
-        meta["episode_ends"],
-        meta["episode_demo"],
-        meta["episode_contact_end"],
-        task.progress_distance,
-        Grid.covering(task.pose_lb, task.pose_ub, task.entropy_cell_size),
-        task.action_horizon,
-        task.planar,
-    )
-    ends, owner = meta["episode_ends"], meta["episode_demo"]
+    ent, fields = layout_figures(task, layout)
+    ends, owner = layout.meta["episode_ends"], layout.meta["episode_demo"]
     prev = 0
     demos = []
     for i, c in enumerate(chosen):
@@ -296,9 +282,6 @@ def _body(
             )
         )
         prev = end
-    fields = {f"data/{k}": field_stats(v) for k, v in data.items()}
-    fields.update({f"plan/{k}": field_stats(v) for k, v in plan.items()})
-    fields.update({f"meta/{k}": field_stats(v) for k, v in {**meta, **extra}.items()})
     per_source = Counter(c.source for c in chosen)
     n = len(cands)
     return ManifestBody(
@@ -307,11 +290,7 @@ def _body(
         execution=first.execution,
         config=first.config,
         data_identity_sha256=identity_sha256(data_identity(rule, sources)),
-        created_at=datetime.now(UTC).isoformat(timespec="seconds"),
-        code_version=code_version(),
-        packages=package_versions(),
-        python=sys.version.split()[0],
-        platform=platform.platform(),
+        **provenance(),
         job=None,
         job_sha256=rule.sha256(),
         job_id=job_id,
@@ -321,7 +300,7 @@ def _body(
         num_demos=len(chosen),
         num_demos_attempted=n,
         num_episodes=int(len(ends)),
-        num_steps=int(len(data["action"])),
+        num_steps=int(len(layout.data["action"])),
         dt=first.dt,
         h_o=first.h_o,
         h_a=first.h_a,

@@ -380,6 +380,36 @@ def write_version(
     return manifest
 
 
+def layout_figures(task, layout: Layout) -> tuple[dict, dict]:
+    """What every manifest states of its arrays: the entropy report and each array's statistics."""
+    data, meta = layout.data, layout.meta
+    ent = entropy_report(
+        data["object_pose"],
+        meta["episode_ends"],
+        meta["episode_demo"],
+        meta["episode_contact_end"],
+        task.progress_distance,
+        Grid.covering(task.pose_lb, task.pose_ub, task.entropy_cell_size),
+        task.action_horizon,
+        task.planar,
+    )
+    fields = {f"data/{k}": field_stats(v) for k, v in data.items()}
+    fields.update({f"plan/{k}": field_stats(v) for k, v in layout.plan.items()})
+    fields.update({f"meta/{k}": field_stats(v) for k, v in {**meta, **layout.extra}.items()})
+    return ent, fields
+
+
+def provenance() -> dict:
+    """When and by what code, packages and machine a version was made."""
+    return {
+        "created_at": datetime.now(UTC).isoformat(timespec="seconds"),
+        "code_version": code_version(),
+        "packages": package_versions(),
+        "python": sys.version.split()[0],
+        "platform": platform.platform(),
+    }
+
+
 def build_manifest(
     spec: JobSpec,
     task,
@@ -395,23 +425,10 @@ def build_manifest(
     progress: Progress | None = None,
 ) -> ManifestBody:
     """Everything a reader needs to trust and use the version, except what the store adds."""
-    grid = Grid.covering(task.pose_lb, task.pose_ub, task.entropy_cell_size)
-    ent = entropy_report(
-        data["object_pose"],
-        meta["episode_ends"],
-        meta["episode_demo"],
-        meta["episode_contact_end"],
-        task.progress_distance,
-        grid,
-        task.action_horizon,
-        task.planar,
-    )
+    ent, fields = layout_figures(task, Layout(data, meta, plan, extra))
     n_att = len(attempted)
     # Attempts this run made (all it attempted, used or not) and those reused from an earlier run.
     made, resumed = (progress.attempted, progress.resumed) if progress is not None else (n_att, 0)
-    fields = {f"data/{k}": field_stats(v) for k, v in data.items()}
-    fields.update({f"plan/{k}": field_stats(v) for k, v in plan.items()})
-    fields.update({f"meta/{k}": field_stats(v) for k, v in {**meta, **extra}.items()})
     reasons = Counter(_reason_kind(s["reject_reason"]) for s in attempted if not s["accepted"])
     keep = DemoRecord.model_fields
     return ManifestBody(
@@ -421,11 +438,7 @@ def build_manifest(
         # The settings behind the data (with code_version: a change to them is visible here).
         config=settings,
         data_identity_sha256=identity_sha256(data_identity(spec, settings, task)),
-        created_at=datetime.now(UTC).isoformat(timespec="seconds"),
-        code_version=code_version(),
-        packages=package_versions(),
-        python=sys.version.split()[0],
-        platform=platform.platform(),
+        **provenance(),
         job=spec,
         job_sha256=spec.sha256(),
         job_id=job_id,
