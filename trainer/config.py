@@ -114,7 +114,7 @@ PRESETS = {
     # What this 2-core CPU machine can train in under an hour: a U-Net 1/8 as wide (1.25 M
     # parameters instead of 65 M) trained for many small steps (18,750 at batch 64) instead of
     # 50 epochs at batch 256. At this budget steps matter more than width: the 4.3 M model
-    # (64/128/256) managed 1 step/s and its closed loop failed after 1,000 steps (issue-6 note).
+    # (64/128/256) managed 1 step/s on this machine and its closed loop failed after 1,000 steps.
     # h_a = 32 executed 16 at a time (1.6 s between replans) instead of the paper's 60 in one go:
     # half the cost per sample, so twice the samples in the budget, and a policy that sees the
     # pushed object twice as often (docs/trainer.md, "Reproduction").
