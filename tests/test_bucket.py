@@ -125,7 +125,9 @@ def test_unreachable_endpoint_and_bad_names_give_one_line(s3_server, bucket_home
     msg = str(e.value)
     assert "\n" not in msg and "cannot reach s3://factory-test/" in msg and "127.0.0.1:9" in msg
     monkeypatch.setenv("AWS_ENDPOINT_URL", s3_server)
-    with pytest.raises(BucketError, match="does not exist"):
+    # moto answers a missing bucket with 404 NoSuchBucket, and now and then (seen once in a fresh
+    # clone's CI run) with 403 AccessDenied: either way one line naming the home.
+    with pytest.raises(BucketError, match="s3://no-such-bucket/x .*(does not exist|refused the credentials)"):
         open_store("s3://no-such-bucket/x").versions()
     with pytest.raises(BucketError, match="valid S3 bucket name"):
         open_store("s3://A_B/x")
