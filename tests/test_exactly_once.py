@@ -362,9 +362,20 @@ def test_a_job_whose_lease_is_taken_over_fails_without_publishing(s3_server, pla
     _stage_shard(home, job_id, planned_shard)
 
     def taken_over(name):
-        if name == "job:views":  # another owner takes the job over while this one works
-            lease = factory.bucket.read_lease(open_store(home).bucket, job_id)
-            factory.bucket._write_lease(open_store(home).bucket, lease_key, "someone-else", lease.etag)
+        if name != "job:views":
+            return
+        # Another owner takes the job over while this one works. This owner renews every 0.1 s,
+        # so a renewal can land between the read and the conditional write: read again and retry,
+        # as a real second owner would.
+        bucket = open_store(home).bucket
+        for _ in range(100):
+            lease = factory.bucket.read_lease(bucket, job_id)
+            try:
+                factory.bucket._write_lease(bucket, lease_key, "someone-else", lease.etag)
+                return
+            except factory.bucket.LeaseTaken:
+                continue
+        raise AssertionError("the takeover never won against the renewals")
 
     lease_key = open_store(home).bucket.key("staging", job_id, "lease.json")
     monkeypatch.setattr(workers.job, "failpoint", taken_over)
