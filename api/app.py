@@ -19,7 +19,8 @@ from api.errors import store_http_error
 from api.jobs import CancelRefused, JobManager
 from api.limits import RequestLimits
 from api.security import TokenGuard
-from factory.store import VERSION_PATTERN, StoreError, open_store
+from factory.data.format import VERSION_PATTERN, StoreError
+from factory.data.store import open_store
 from schemas.api import Catalog, DatasetList, DatasetSummary, DemoTrajectories, Health, Job, JobEvent, JobList
 from schemas.derive import DeriveRule
 from schemas.job import JOB_ID_PATTERN, TERMINAL_STATES, JobSpec, JobState

@@ -13,7 +13,7 @@ from factory.cliargs import Parser
 
 
 def _cmd_push(args) -> int:
-    from factory.push import run_push
+    from factory.sim.push import run_push
     from factory.tasks import get_task
 
     if args.steps < 1:
@@ -39,9 +39,9 @@ def _cmd_push(args) -> int:
 
 
 def _cmd_plan(args) -> int:
-    from factory.demo import make_demo
-    from factory.render import plot_top_view, write_frames, write_video
-    from factory.rollout import RolloutConfig
+    from factory.sim.demo import make_demo
+    from factory.sim.render import plot_top_view, write_frames, write_video
+    from factory.sim.rollout import RolloutConfig
     from factory.tasks import TASKS, UnsupportedPair, UnsupportedSplit, check_pair, check_split, get_task
 
     planners = TASKS.get(args.task).planners
@@ -151,19 +151,15 @@ def _libraries_in(home: str | None) -> None:
 
 
 def _cmd_roadmap(args) -> int:
-    from factory.planning.registry import PLANNERS, planner_config
-    from factory.planning.roadmap_library import (
-        LibraryBuildFailed,
-        ensure_library,
-        library_dir,
-        library_path,
-        load_library,
-    )
+    from factory.planning.registry import task_settings
+    from factory.planning.roadmap_library import LibraryBuildFailed, library_dir, library_path, load_library
+    from factory.sim.demo import planner_config
+    from factory.sim.primitives import ensure_library
     from factory.tasks import get_task
 
     _libraries_in(args.home)
     task = get_task(args.task)
-    lib_cfg = PLANNERS.get("roadmap").config(task.planner_settings.get("roadmap")).library
+    lib_cfg = task_settings(task, "roadmap").library
     if args.action == "show":
         lib = load_library(task, lib_cfg)
         if lib is None:
@@ -243,14 +239,14 @@ def _cmd_generate(args) -> int:
 
 
 def _store(args):
-    from factory.store import open_store
+    from factory.data.store import open_store
 
     return open_store(args.home)
 
 
 def _cmd_datasets(args) -> int:
     from api.report import format_lineage, format_list, format_table
-    from factory.store import StoreError
+    from factory.data.format import StoreError
     from schemas.api import DatasetSummary
     from schemas.manifest import load_all, load_manifest
 
@@ -304,7 +300,7 @@ def _cmd_datasets(args) -> int:
             print(format_table([summary(v) for v in args.versions]))
         elif args.action == "render":
             from api.demo_data import demo_clips
-            from factory.render import write_video
+            from factory.sim.render import write_video
             from factory.tasks import get_task
 
             if not args.out.endswith(".mp4"):
@@ -315,7 +311,7 @@ def _cmd_datasets(args) -> int:
             n = write_video(task, shown, args.out, width=args.width, height=args.height, stride=args.stride)
             print(f"{args.version} demo {args.demo}: {n} frames to {args.out}")
         elif args.action == "export":
-            from factory.export import export
+            from factory.data.export import export
 
             path = export(store, args.version, args.format, Path(args.out), videos=args.videos)
             print(f"{args.version} exported as {args.format} to {path}")
@@ -379,7 +375,7 @@ def _first_error(e) -> str:
 
 def _cmd_derive(args) -> int:
     from api.report import format_lineage, format_table
-    from factory.store import StoreError
+    from factory.data.format import StoreError
     from schemas.api import DatasetSummary
     from workers.derive import derive
 
@@ -413,7 +409,7 @@ def _cmd_derive(args) -> int:
 
 def _cmd_dagger(args) -> int:
     from api.dagger import BadDaggerConfig, DaggerConfig, format_rounds, run_dagger
-    from factory.store import StoreError
+    from factory.data.format import StoreError
     from schemas.manifest import load_manifest
 
     try:
@@ -480,7 +476,7 @@ def _cmd_serve(args) -> int:
     from cluster.ray_runtime import shutdown_ray
 
     _libraries_in(args.home)
-    from factory.store import StoreError
+    from factory.data.format import StoreError
 
     try:
         app = create_app(args.home, host=args.host, max_running=args.max_jobs)
@@ -526,7 +522,7 @@ def _derive_parser(ds_sub, home_help: str) -> None:
 
 def build_parser() -> argparse.ArgumentParser:
     from factory.planning.registry import PLANNERS
-    from factory.rollout import EXECUTION_MODES
+    from factory.sim.rollout import EXECUTION_MODES
     from factory.tasks import TASKS
     from factory.tasks.base import SPLITS
 
@@ -657,7 +653,7 @@ def build_parser() -> argparse.ArgumentParser:
         if name in ("list", "show"):
             a.add_argument("--json", action="store_true", help="machine-readable output")
         if name == "export":
-            from factory.export import FORMATS
+            from factory.data.export import FORMATS
 
             a.add_argument("--format", required=True, choices=FORMATS)
             a.add_argument("--out", required=True, help="a new or empty folder")

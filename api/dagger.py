@@ -3,7 +3,7 @@
 Round r trains a policy on version V_r (round 0 may start from a given checkpoint), evaluates it
 on the held-out start states (the same every round: `heldout_seed`), then evaluates it on
 collection start states of their own (`collect_seed + r`, never the held-out ones), takes the
-state each failed collection episode stalled or diverged at (factory.evaluation.STALL_RULE),
+state each failed collection episode stalled or diverged at (factory.sim.evaluation.STALL_RULE),
 runs the data's planner from exactly those states as a job (JobSpec.starts), and derives
 V_{r+1} = V_r + the corrections (workers/derive.py, lineage recorded). After the last round the
 final version is trained and evaluated once more. Every round's figures go to `dagger.json`
@@ -20,10 +20,10 @@ from pathlib import Path
 
 import numpy as np
 
+from factory.data.format import DatasetStore
 from factory.errors import FactoryError
-from factory.evaluation import STALL_RULE, EvalConfig, stall_states, write_stall_states
 from factory.fsio import atomic_write_json
-from factory.store import DatasetStore
+from factory.sim.evaluation import STALL_RULE, EvalConfig, stall_states, write_stall_states
 from factory.tasks import get_task
 from schemas.derive import DeriveRule
 from schemas.job import JobSpec
@@ -82,7 +82,7 @@ class RoundReport:
 
 
 def _train(store: DatasetStore, version: str, cfg: DaggerConfig, out: Path) -> Path:
-    from factory.provenance import code_version
+    from factory.data.provenance import code_version
     from trainer.config import preset, with_task_horizons
     from trainer.pose_features import for_pose_dim
     from trainer.train import Trainer

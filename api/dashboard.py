@@ -16,8 +16,8 @@ from fastapi.templating import Jinja2Templates
 from api.errors import store_http_error
 from api.figures import dataset_figures
 from api.report import ROWS, format_lineage
+from factory.data.format import VERSION_PATTERN, DatasetStore, StoreError
 from factory.fsio import atomic_target
-from factory.store import VERSION_PATTERN, DatasetStore, StoreError
 from schemas.api import Catalog, DatasetSummary
 from schemas.manifest import Manifest, load_all, load_manifest, load_views
 
@@ -88,7 +88,7 @@ class Previews:
 
     def _render(self, version: str) -> None:
         from api.demo_data import demo_clips
-        from factory.render import write_video
+        from factory.sim.render import write_video
         from factory.tasks import get_task
 
         try:

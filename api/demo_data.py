@@ -4,7 +4,7 @@ from __future__ import annotations
 
 import numpy as np
 
-from factory.store import BadDocument, DatasetStore, StoreError
+from factory.data.format import BadDocument, DatasetStore, StoreError
 from schemas.api import DemoTrajectories, Trajectory
 from schemas.manifest import Manifest
 
@@ -22,7 +22,7 @@ def demo_span(g, demo: int) -> tuple[int, int, np.ndarray]:
 
 def demo_clips(store: DatasetStore, version: str, demo: int):
     """A published demo as the renderer's clips: (executed, planned), with its chunks and goal."""
-    from factory.render import Clip
+    from factory.sim.render import Clip
 
     g = store.open(version)
     n = int(g["meta/demo_seed"].shape[0])

@@ -4,7 +4,7 @@ from __future__ import annotations
 
 from fastapi import HTTPException
 
-from factory.store import BadDocument, StoreError, UnreadableFormat
+from factory.data.format import BadDocument, StoreError, UnreadableFormat
 
 
 class ApiError(Exception):

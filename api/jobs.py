@@ -9,7 +9,7 @@ import threading
 import time
 
 from api.db import JobDB
-from factory.store import DatasetStore, failpoint
+from factory.data.format import DatasetStore, failpoint
 from schemas.job import TERMINAL_STATES, JobSpec, JobState, new_job_id
 from schemas.manifest import load_manifest
 from workers.job import CancelRefused, CancelToken, JobCancelled, JobFailed, JobResult, final_counts, run_job

@@ -23,8 +23,8 @@ import mujoco  # noqa: E402
 import numpy as np  # noqa: E402
 
 from factory.contact import ContactModel  # noqa: E402
-from factory.mujoco_model import build_mujoco_world  # noqa: E402
-from factory.push import push_start  # noqa: E402
+from factory.sim.mujoco_model import build_mujoco_world  # noqa: E402
+from factory.sim.push import push_start  # noqa: E402
 from factory.tasks import get_task  # noqa: E402
 
 

@@ -22,7 +22,7 @@ from pathlib import Path
 
 sys.path.insert(0, str(Path(__file__).resolve().parent.parent))
 
-from factory.store import Store  # noqa: E402
+from factory.data.store import Store  # noqa: E402
 from schemas.derive import ChunkFilter, DemoFilter, DeriveRule, KeepRule  # noqa: E402
 from schemas.manifest import load_manifest  # noqa: E402
 from workers.derive import derive  # noqa: E402

@@ -34,11 +34,11 @@ SETTLE_STEPS = 5  # planner steps (min_step each) that the last command is held 
 def _one(args):
     seed, table_friction, v_contact, execution, damping, impratio, solref, rot_damping = args
     from factory.contact import ContactModel
-    from factory.demo import start_state
-    from factory.mujoco_model import build_mujoco_world
     from factory.planning.greedy import greedy_search
     from factory.planning.plan import CONTACT
-    from factory.rollout import Chunk, RolloutConfig, execute_segment, knot_samples
+    from factory.sim.demo import start_state
+    from factory.sim.mujoco_model import build_mujoco_world
+    from factory.sim.rollout import Chunk, RolloutConfig, execute_segment, knot_samples
     from factory.tasks import get_task
 
     task = get_task("iiwa_bimanual")

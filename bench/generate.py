@@ -20,7 +20,7 @@ from pathlib import Path
 sys.path.insert(0, str(Path(__file__).resolve().parent.parent))
 
 from cluster.ray_runtime import ensure_ray  # noqa: E402
-from factory.store import Store  # noqa: E402
+from factory.data.store import Store  # noqa: E402
 from schemas.job import JobSpec  # noqa: E402
 from schemas.manifest import Manifest  # noqa: E402
 from workers.job import run_job  # noqa: E402

@@ -25,9 +25,9 @@ def evaluate_run(run: Path, episodes: int, seed: int, time_limit: float) -> list
     """One record per step checkpoint of `run`, oldest first (cached in run/curve.json)."""
     import hashlib
 
-    from factory.evaluation import SUCCESS_RULE, EvalConfig
+    from factory.data.store import sha256_file
     from factory.fsio import atomic_write_json
-    from factory.store import sha256_file
+    from factory.sim.evaluation import SUCCESS_RULE, EvalConfig
     from trainer.evaluate import evaluate
     from trainer.policy import load_policy
 

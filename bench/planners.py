@@ -36,11 +36,10 @@ def _one(args):
     from dataclasses import replace
 
     from factory.contact import ContactModel
-    from factory.demo import make_demo
-    from factory.mujoco_model import build_mujoco_world
     from factory.planning.plan import CONTACT
-    from factory.planning.registry import planner_config
-    from factory.rollout import RolloutConfig, execute_without_resets
+    from factory.sim.demo import make_demo, planner_config
+    from factory.sim.mujoco_model import build_mujoco_world
+    from factory.sim.rollout import RolloutConfig, execute_without_resets
     from factory.tasks import get_task
 
     task = get_task(task_name)

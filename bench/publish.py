@@ -23,7 +23,8 @@ sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 
 import numpy as np  # noqa: E402
 
-from factory.store import FORMAT_VERSION, VIEWS, open_store, write_layout  # noqa: E402
+from factory.data.format import FORMAT_VERSION, VIEWS
+from factory.data.store import open_store, write_layout  # noqa: E402
 
 
 def start_s3() -> str:

@@ -31,10 +31,11 @@ os.environ.setdefault("OMP_NUM_THREADS", "1")
 
 def _primitives(task_name: str, starts: int) -> dict:
     from factory.contact import ContactModel
-    from factory.mujoco_model import build_mujoco_world
     from factory.planning.plan import Plan
-    from factory.planning.registry import planner_config
-    from factory.planning.roadmap_library import load_library, start_pose, validate
+    from factory.planning.roadmap_library import load_library, start_pose
+    from factory.sim.demo import planner_config
+    from factory.sim.mujoco_model import build_mujoco_world
+    from factory.sim.primitives import validate
     from factory.tasks import get_task
 
     task = get_task(task_name)
@@ -56,9 +57,9 @@ def _one(args):
     from dataclasses import replace
 
     from factory.contact import ContactModel
-    from factory.demo import make_demo
-    from factory.mujoco_model import build_mujoco_world
-    from factory.rollout import RolloutConfig, execute_without_resets
+    from factory.sim.demo import make_demo
+    from factory.sim.mujoco_model import build_mujoco_world
+    from factory.sim.rollout import RolloutConfig, execute_without_resets
     from factory.tasks import get_task
 
     task = get_task(task_name)

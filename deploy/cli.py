@@ -66,7 +66,7 @@ def client_main(argv=None) -> int:
     import os
 
     from deploy.client import PolicyServerError, connect
-    from factory.evaluation import Actor, format_metrics, rollout
+    from factory.sim.evaluation import Actor, format_metrics, rollout
     from factory.tasks import TASKS
 
     if args.sim not in TASKS:

@@ -25,7 +25,7 @@ from api.limits import RequestLimits
 from api.security import TokenGuard
 from deploy.codec import CodecError, packb, unpackb
 from deploy.validation import MAX_BATCH, ActInput, InputError, Spaces, check_request
-from factory.store import sha256_file
+from factory.data.store import sha256_file
 from schemas.policy import ActRequest, ActResponse, AdjustMetadata, Health, Metadata, Space
 from trainer.policy import Policy
 

@@ -68,7 +68,7 @@ def eval_task_or_exit(p: Parser, args, policy_task: str) -> str:
 def hybrid_or_exit(p: Parser, args, pair: bool, task: str):
     """The HybridConfig of a policy pair (None without one); exit 2 on hybrid options without a
     pair, or a pair on a task whose cube has no canonical orientations."""
-    from factory.evaluation import BadEvalConfig, HybridConfig
+    from factory.sim.evaluation import BadEvalConfig, HybridConfig
     from factory.tasks import get_task
 
     given = {
@@ -105,7 +105,7 @@ def check_eval_args(p: Parser, args, h_a: int | None = None, execute_default: in
         p.error(f"--ensemble must be in [0, 1), got {args.ensemble}")
     if h_a is None:
         return None
-    from factory.evaluation import BadEvalConfig, EvalConfig, check_rollout
+    from factory.sim.evaluation import BadEvalConfig, EvalConfig, check_rollout
 
     if args.execute is not None and not 1 <= args.execute <= h_a:
         p.error(f"--execute must be in [1, {h_a}] (the policy's h_a)")

@@ -1,4 +1,5 @@
-"""Name -> object registries: the one place each task and each planner is named.
+"""Name -> object registries (the one place each task and each planner is named), and settings
+dataclasses with a task's overrides applied.
 
 CLI choices, job-spec validation, API errors and the dashboard all read their lists from a
 registry, so adding a task or a planner is one `register` call next to its code.
@@ -6,8 +7,9 @@ registry, so adding a task or a planner is one `register` call next to its code.
 
 from __future__ import annotations
 
-from collections.abc import Iterator
-from typing import Generic, TypeVar
+import dataclasses
+from collections.abc import Iterator, Mapping
+from typing import Any, Generic, TypeVar
 
 from factory.errors import FactoryError
 
@@ -46,3 +48,21 @@ class Registry(Generic[T]):
 
     def __iter__(self) -> Iterator[str]:
         return iter(self._items)
+
+
+def overridden(settings: T, overrides: Mapping[str, Any] | None) -> T:
+    """A frozen settings dataclass with `overrides` applied: a field whose value is a dataclass
+    takes a nested mapping (only the named fields change) or a whole dataclass. How a task states
+    the settings a planner should use on it as plain data, without importing the planner."""
+    if not overrides:
+        return settings
+    names = {f.name for f in dataclasses.fields(settings)}  # type: ignore[arg-type]
+    unknown = sorted(set(overrides) - names)
+    if unknown:
+        raise FactoryError(f"{type(settings).__name__} has no setting {', '.join(unknown)}")
+    changes = {}
+    for k, v in overrides.items():
+        cur = getattr(settings, k)
+        nested = dataclasses.is_dataclass(cur) and isinstance(v, Mapping)
+        changes[k] = overridden(cur, v) if nested else v
+    return dataclasses.replace(settings, **changes)  # type: ignore[type-var]

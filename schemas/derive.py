@@ -17,7 +17,7 @@ from typing import Annotated, Literal, get_args
 
 from pydantic import BaseModel, ConfigDict, Field, model_validator
 
-from factory.store import VERSION_PATTERN
+from factory.data.format import VERSION_PATTERN
 
 Op = Literal["==", "!=", "<", "<=", ">", ">="]
 # Per-demo measures, from the manifest's demo records and the demo's own arrays (workers/derive.py).

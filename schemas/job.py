@@ -13,7 +13,7 @@ from pydantic import AfterValidator, BaseModel, ConfigDict, Field, ValidationInf
 
 from factory.planning.registry import PLANNERS
 from factory.registry import Registry
-from factory.rollout import EXECUTION_MODES
+from factory.sim.rollout import EXECUTION_MODES
 from factory.tasks import TASKS, check_pair, check_split, get_task
 from factory.tasks.base import Split
 

@@ -16,11 +16,11 @@ from typing import Any
 
 from pydantic import BaseModel, ConfigDict, Field, TypeAdapter, ValidationError, model_validator
 
+from factory.contact.scene import ContactParams
+from factory.data.format import READABLE_FORMATS, VERSION_PATTERN, VIEWS, BadDocument, DatasetStore, StoreError
+from factory.data.provenance import fingerprint
 from factory.planning.registry import PLANNERS
-from factory.provenance import fingerprint
-from factory.rollout import RolloutConfig
-from factory.scene import ContactParams
-from factory.store import READABLE_FORMATS, VERSION_PATTERN, VIEWS, BadDocument, DatasetStore, StoreError
+from factory.sim.rollout import RolloutConfig
 from factory.tasks import Task
 from schemas.derive import DeriveRule
 from schemas.job import ExecutionMode, JobSpec, PlannerName, TaskName
@@ -64,7 +64,7 @@ class RegraspEntropy(_Frozen):
 
 
 class EntropyReport(_Frozen):
-    """The paper's entropy measures of the published data (factory.entropy.entropy_report)."""
+    """The paper's entropy measures of the published data (factory.data.entropy.entropy_report)."""
 
     h_a: int
     velocity_linear: GridEntropy
@@ -140,7 +140,7 @@ class Lineage(_Frozen):
 
 
 class DemoSettings(_Frozen):
-    """Every setting besides the seed that shapes a demo (factory.demo.demo_config)."""
+    """Every setting besides the seed that shapes a demo (factory.sim.demo.demo_config)."""
 
     planner: dict[str, Any]  # the planner's settings dataclass (checked against the registry's type)
     rollout: RolloutConfig
@@ -246,7 +246,7 @@ class DatasetViews(_Frozen):
 
 def settings_of(task, planner: str, execution: str) -> DemoSettings:
     """The settings a job with this task, planner and execution mode uses (the registry defaults)."""
-    from factory.demo import demo_config
+    from factory.sim.demo import demo_config
 
     return DemoSettings.model_validate(demo_config(task, planner, rollout_cfg=RolloutConfig(execution=execution)))
 

@@ -61,7 +61,7 @@ def _shutdown_ray_at_exit():
 @pytest.fixture(scope="session")
 def tiny_dataset(ray_info, tmp_path_factory):
     """A published 2-demo greedy dataset: (store, version)."""
-    from factory.store import Store
+    from factory.data.store import Store
     from schemas.job import JobSpec
     from workers.job import run_job
 
@@ -73,7 +73,7 @@ def tiny_dataset(ray_info, tmp_path_factory):
 @pytest.fixture(scope="session")
 def tiny_hand_dataset(ray_info, tmp_path_factory):
     """A published 2-demo AllegroHand-Yaw dataset (SE(3) object poses): (store, version)."""
-    from factory.store import Store
+    from factory.data.store import Store
     from schemas.job import JobSpec
     from workers.job import run_job
 

@@ -6,9 +6,9 @@ import pinocchio as pin
 import pytest
 
 from factory.contact import ContactModel
-from factory.mujoco_model import build_mujoco_world
-from factory.planning_model import sphere_positions
-from factory.scene import sphere_names
+from factory.contact.planning_model import sphere_positions
+from factory.contact.scene import sphere_names
+from factory.sim.mujoco_model import build_mujoco_world
 from factory.tasks.allegro_hand import CUBE, make_scene, open_pose, palm_top, resting_cube_pose, urdf_path
 
 TIPS = [f"link_{k}.0_tip" for k in (3, 7, 11, 15)]

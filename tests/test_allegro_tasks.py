@@ -12,6 +12,7 @@ import pytest
 from factory import se3
 from factory.contact import ContactModel
 from factory.contact.detection import clearance
+from factory.planning.regrasp import regrasp_of
 from factory.tasks import TASKS, UnsupportedPair, check_pair, get_task
 
 
@@ -105,7 +106,7 @@ def test_free_object_poses_stay_continuous_and_bounded(task):
 
 
 def test_finger_regrasps_touch_the_cube_and_transits_keep_clear_of_it(task, cm):
-    rg = task.regrasp
+    rg = regrasp_of(task)
     rng = np.random.default_rng(11)
     q = np.concatenate([task.init_pose, rg.open])
     grasps = [g for g in (rg.sample(cm, task, q, rng, None) for _ in range(12)) if g is not None]
@@ -133,14 +134,14 @@ def test_finger_regrasps_touch_the_cube_and_transits_keep_clear_of_it(task, cm):
 
 
 def test_a_short_contact_rrt_reaches_a_modest_yaw_goal(task, cm):
-    from factory.demo import start_state
+    from factory.planning.registry import task_settings
     from factory.planning.rrt import contact_rrt
-    from factory.tasks.allegro_hand import rrt_settings
+    from factory.sim.demo import start_state
 
     rng = np.random.default_rng(2)
     q0 = start_state(cm, task, rng)
     near = replace(task, goal=se3.yaw_goal(q0[:7], 0.7))
-    plan = contact_rrt(cm, near, q0, rng, replace(rrt_settings(), max_nodes=1500))
+    plan = contact_rrt(cm, near, q0, rng, replace(task_settings(task, "rrt"), max_nodes=1500))
     assert plan.reached_goal and plan.num_contact_segments >= 1
     assert near.is_success(plan.final_q[:7])
     turned = se3.yaw(plan.final_q[:7]) - se3.yaw(q0[:7])
@@ -154,17 +155,17 @@ def test_a_short_contact_rrt_reaches_a_modest_yaw_goal(task, cm):
 def test_the_se3_layout_round_trips_through_the_store(task, tmp_path):
     import zarr
 
-    from factory.demo import make_demo
-    from factory.entropy import Grid, entropy_report
-    from factory.rollout import RolloutConfig
-    from factory.store import write_layout
-    from factory.tasks.allegro_hand import rrt_settings
+    from factory.data.entropy import Grid, entropy_report
+    from factory.data.store import write_layout
+    from factory.planning.registry import task_settings
+    from factory.sim.demo import make_demo
+    from factory.sim.rollout import RolloutConfig
 
     demo = make_demo(
         task,
         "rrt",
         5,
-        planner_cfg=replace(rrt_settings(), max_nodes=300),
+        planner_cfg=replace(task_settings(task, "rrt"), max_nodes=300),
         rollout_cfg=RolloutConfig(execution="open-loop"),
     )
     eps = demo.rollout.episodes

@@ -8,7 +8,7 @@ import pytest
 from fastapi.testclient import TestClient
 
 from api.app import create_app
-from factory.store import Store
+from factory.data.store import Store
 
 pytestmark = pytest.mark.usefixtures("ray_info")
 

@@ -10,14 +10,15 @@ from pathlib import Path
 import pytest
 from fastapi.testclient import TestClient
 
-from factory.evaluation import EvalConfig
+from factory.contact.scene import ContactParams
+from factory.data.format import FORMAT_VERSION, MANIFEST, VIEWS, BadDocument, StoreError, UnreadableFormat
+from factory.data.store import Store
 from factory.planning.grasp import GraspConfig
 from factory.planning.registry import PLANNERS
 from factory.planning.transit import TransitConfig
 from factory.registry import Registry, UnknownName
-from factory.rollout import RolloutConfig
-from factory.scene import ContactParams
-from factory.store import FORMAT_VERSION, MANIFEST, VIEWS, BadDocument, Store, StoreError, UnreadableFormat
+from factory.sim.evaluation import EvalConfig
+from factory.sim.rollout import RolloutConfig
 from factory.tasks import TASKS, get_task
 from schemas.api import DatasetSummary
 from schemas.job import JobSpec
@@ -290,14 +291,33 @@ def test_the_tree_is_clean(cmd):
     assert out.returncode == 0, out.stdout[-4000:] + out.stderr[-2000:]
 
 
-def test_the_layer_contract_catches_a_core_module_that_imports_the_service(tmp_path):
-    """import-linter really checks: a copy of the tree with one bad import breaks the contract."""
+@pytest.mark.parametrize(
+    ("module", "line", "expected"),
+    [
+        ("factory/data/store.py", "from workers.job import run_job", "factory.data.store -> workers.job"),
+        (
+            "factory/planning/greedy.py",
+            "from factory.sim.rollout import rollout_plan",
+            "factory.planning.greedy -> factory.sim.rollout",
+        ),
+        (
+            "factory/tasks/allegro_hand.py",
+            "from factory.planning.greedy import GreedyConfig",
+            "factory.tasks.allegro_hand -> factory.planning.greedy",
+        ),
+        ("factory/data/bucket.py", "from factory.data.store import Store", "No cycles are allowed in factory.data"),
+    ],
+    ids=["core-imports-the-service", "planning-runs-the-simulator", "task-imports-a-planner", "store-circle"],
+)
+def test_the_contracts_catch_an_import_across_a_boundary(tmp_path, module, line, expected):
+    """import-linter really checks: a copy of the tree with one bad import breaks a contract (the
+    layers between packages, the parts of the core, and the circle store <-> bucket)."""
     tree = tmp_path / "tree"
     for pkg in ("factory", "schemas", "cluster", "workers", "trainer", "api", "deploy"):
         shutil.copytree(ROOT / pkg, tree / pkg, ignore=shutil.ignore_patterns("__pycache__"))
     shutil.copy(ROOT / "pyproject.toml", tree / "pyproject.toml")
-    bad = tree / "factory" / "store.py"
-    bad.write_text(bad.read_text() + "\nfrom workers.job import run_job  # noqa\n")
+    bad = tree / module
+    bad.write_text(bad.read_text() + f"\n{line}  # noqa\n")
     out = subprocess.run(
         [_tool("lint-imports")],
         cwd=tree,
@@ -306,7 +326,7 @@ def test_the_layer_contract_catches_a_core_module_that_imports_the_service(tmp_p
         timeout=600,
         env={"PATH": str(Path(sys.executable).parent), "PYTHONPATH": str(tree)},
     )
-    assert out.returncode != 0 and "factory.store -> workers.job" in out.stdout, out.stdout[-3000:]
+    assert out.returncode != 0 and expected in out.stdout, out.stdout[-3000:]
 
 
 @pytest.mark.parametrize(

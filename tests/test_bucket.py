@@ -16,8 +16,9 @@ from obstore.store import S3Store
 from test_store import WRITER, tiny_version  # the same publisher and version, on a bucket home
 from test_trainer import trainer_cli
 
-from factory.bucket import BucketError, BucketStore
-from factory.store import StoreError, open_store
+from factory.data.bucket import BucketError, BucketStore
+from factory.data.format import StoreError
+from factory.data.store import open_store
 
 
 def s3(endpoint):

@@ -13,7 +13,7 @@ from pathlib import Path
 import boto3
 import pytest
 
-from factory.store import open_store
+from factory.data.store import open_store
 
 RAY = str(Path(sys.executable).parent / "ray")
 JOB = ["--num-demos", "3", "--seed", "5", "--shard-size", "1", "--workers", "2", "--quiet"]

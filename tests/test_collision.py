@@ -16,9 +16,9 @@ from factory.contact.geometry import (
     point_box_local,
     point_cylinder_local,
 )
-from factory.demo import start_state
 from factory.planning.collision import first_failure, min_clearance, min_clearances
 from factory.planning.rrt import RRTConfig, contact_rrt
+from factory.sim.demo import start_state
 from factory.tasks import get_task
 
 GOLDEN_RRT = Path(__file__).parent / "data" / "golden_rrt_plan.json"

@@ -4,7 +4,7 @@ import numpy as np
 import pytest
 
 from factory.contact import InvalidInput
-from factory.planning_model import sphere_positions
+from factory.contact.planning_model import sphere_positions
 
 
 def fd_B(cm, q, u, eps=1e-5, **kw):
@@ -104,7 +104,7 @@ def test_force_at_a_distance_inside_tolerance_only(cm, arms_away):
 
 
 def test_push_moves_cylinder_in_push_direction_without_penetration(cm, task):
-    from factory.push import push_start
+    from factory.sim.push import push_start
 
     q = push_start(task, seed=1)
     j = task.scene.joint_names().index("iiwa_right/joint_1")

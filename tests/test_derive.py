@@ -11,7 +11,7 @@ import pytest
 from fastapi.testclient import TestClient
 from pydantic import ValidationError
 
-from factory.store import Store, remove_tree
+from factory.data.store import Store, remove_tree
 from schemas.derive import DemoFilter, DeriveRule, KeepRule
 from workers.derive import DeriveRefused, derive
 
@@ -160,8 +160,8 @@ def test_derive_on_a_bucket_home_and_gc_of_its_source(s3_server, bucket_home, ti
     and gc collects the source's objects: the derived version still verifies."""
     import boto3
 
-    from factory.bucket import BucketStore
-    from factory.store import open_store
+    from factory.data.bucket import BucketStore
+    from factory.data.store import open_store
 
     store, version = tiny_dataset
     bucket = open_store(bucket_home)
@@ -227,7 +227,7 @@ def test_explicit_starts_are_checked_recorded_and_planned_from(tiny_dataset, ray
 
 
 def test_the_stall_rule_takes_the_closest_state_of_each_failed_episode():
-    from factory.evaluation import EvalResult, stall_states
+    from factory.sim.evaluation import EvalResult, stall_states
     from factory.tasks import get_task
 
     task = get_task("iiwa_bimanual")

@@ -7,10 +7,10 @@ import threading
 import numpy as np
 
 from factory.contact import ContactModel, solvers
-from factory.demo import make_demo
-from factory.mujoco_model import build_mujoco_world
 from factory.planning.plan_contact import plan_contact
-from factory.rollout import RolloutConfig
+from factory.sim.demo import make_demo
+from factory.sim.mujoco_model import build_mujoco_world
+from factory.sim.rollout import RolloutConfig
 
 
 def test_the_contact_solver_runs_the_portable_proxsuite_build():

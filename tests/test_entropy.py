@@ -3,7 +3,7 @@
 import numpy as np
 import pytest
 
-from factory.entropy import (
+from factory.data.entropy import (
     Grid,
     entropy_report,
     progress_histogram,

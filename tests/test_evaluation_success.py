@@ -5,8 +5,8 @@ import mujoco
 import numpy as np
 import pytest
 
-import factory.evaluation as ev
-from factory.mujoco_model import object_tilt
+import factory.sim.evaluation as ev
+from factory.sim.mujoco_model import object_tilt
 from factory.tasks import get_task
 
 TASK = "iiwa_bimanual"

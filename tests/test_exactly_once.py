@@ -23,12 +23,13 @@ from pathlib import Path
 
 import pytest
 
-import factory.bucket
-import factory.store
+import factory.data.bucket
+import factory.data.format
+import factory.data.store
 import workers.job
 from api.db import JobDB
 from api.jobs import CancelRefused, JobManager
-from factory.store import open_store
+from factory.data.store import open_store
 from factory.tasks import get_task
 from schemas.job import JobSpec, JobState
 from schemas.manifest import data_identity, load_manifest, settings_of
@@ -60,10 +61,10 @@ DRIVER = textwrap.dedent("""
     # `restart` is the next start of the service. Prints the job's row as JSON.
     import json, os, signal, sys, threading, time
     from pathlib import Path
-    import api.jobs, factory.bucket, factory.store, workers.job
+    import api.jobs, factory.data.bucket, factory.data.store, workers.job
     from api.db import JobDB
     from api.jobs import CancelRefused, JobManager
-    from factory.store import open_store
+    from factory.data.store import open_store
     from schemas.job import JobSpec
 
     mode, home, db_path, job_id, spec_json, point, action = sys.argv[1:8]
@@ -88,7 +89,7 @@ DRIVER = textwrap.dedent("""
         if "kill" in action:
             os.kill(os.getpid(), signal.SIGKILL)
 
-    for module in (api.jobs, workers.job, factory.store, factory.bucket):
+    for module in (api.jobs, workers.job, factory.data.store, factory.data.bucket):
         module.failpoint = hook
     if point == "job:planning":
         from cluster.ray_runtime import ensure_ray
@@ -163,7 +164,7 @@ def _run(mode, home, db, job_id, point, action, env) -> subprocess.CompletedProc
 
 def _staging_left(store, home: str, job_id: str) -> bool:
     if home.startswith("s3://"):
-        return job_id in factory.bucket.staging_jobs(store.bucket)
+        return job_id in factory.data.bucket.staging_jobs(store.bucket)
     return (Path(home) / "staging" / job_id).exists()
 
 
@@ -269,7 +270,7 @@ def test_a_shutdown_that_stops_waiting_under_a_publish_publishes_once(planned_sh
     db = JobDB(tmp_path / "jobs.sqlite3")
     db.insert_job(job_id, SPEC.model_dump(), SPEC.sha256(), None)
     hold = Hold("publish:before_manifest")
-    monkeypatch.setattr(factory.store, "failpoint", hold)
+    monkeypatch.setattr(factory.data.store, "failpoint", hold)
     store = open_store(home)
     mgr = JobManager(store, db, max_running=1)
     mgr.recover()
@@ -339,7 +340,7 @@ def test_a_bucket_lease_is_taken_once_and_a_taken_over_job_stops(s3_server, monk
     store = open_store(home)
     job_id = f"job-{uuid.uuid4().hex[:12]}"
     first = store.create_staging(job_id)
-    with pytest.raises(factory.store.StoreError, match="already running"):
+    with pytest.raises(factory.data.format.StoreError, match="already running"):
         store.create_staging(job_id)  # the first renews every quarter lease: a live owner
     first._stop.set()  # the first stalls: no more renewals
     first._thread.join(5)
@@ -347,13 +348,13 @@ def test_a_bucket_lease_is_taken_once_and_a_taken_over_job_stops(s3_server, monk
     second.shards_dir.put(shard_name(0), b"the second owner's shard")
     first._renew()
     assert first.lost and "lost its lease" in first.lost
-    with pytest.raises(factory.bucket.LeaseLost, match="lost its lease"):
+    with pytest.raises(factory.data.bucket.LeaseLost, match="lost its lease"):
         first.check_lease()  # what a commit checks before it creates the ref
     first.release(remove=True)
     assert second.shards_dir.get(shard_name(0)) == b"the second owner's shard"
-    assert factory.bucket.lease_alive(store.bucket, job_id) == second.owner
+    assert factory.data.bucket.lease_alive(store.bucket, job_id) == second.owner
     second.release(remove=True)
-    assert factory.bucket.lease_alive(store.bucket, job_id) is None
+    assert factory.data.bucket.lease_alive(store.bucket, job_id) is None
 
 
 def test_a_job_whose_lease_is_taken_over_fails_without_publishing(s3_server, planned_shard, monkeypatch):
@@ -369,11 +370,11 @@ def test_a_job_whose_lease_is_taken_over_fails_without_publishing(s3_server, pla
         # as a real second owner would.
         bucket = open_store(home).bucket
         for _ in range(100):
-            lease = factory.bucket.read_lease(bucket, job_id)
+            lease = factory.data.bucket.read_lease(bucket, job_id)
             try:
-                factory.bucket._write_lease(bucket, lease_key, "someone-else", lease.etag)
+                factory.data.bucket._write_lease(bucket, lease_key, "someone-else", lease.etag)
                 return
-            except factory.bucket.LeaseTaken:
+            except factory.data.bucket.LeaseTaken:
                 continue
         raise AssertionError("the takeover never won against the renewals")
 
@@ -384,7 +385,7 @@ def test_a_job_whose_lease_is_taken_over_fails_without_publishing(s3_server, pla
         workers.job.run_job(SPEC, home, job_id=job_id, clean=False)
     store = open_store(home)
     assert store.versions() == []
-    assert factory.bucket.lease_alive(store.bucket, job_id) in ("someone-else", None)
+    assert factory.data.bucket.lease_alive(store.bucket, job_id) in ("someone-else", None)
     assert shard_name(0) in store.create_staging(job_id).shards_dir.names()  # not deleted by the loser
 
 

@@ -13,7 +13,7 @@ import numpy as np
 import pyarrow.parquet as pq
 import pytest
 
-from factory.export import export
+from factory.data.export import export
 
 
 def cli(*args):

@@ -8,12 +8,12 @@ import mujoco
 import numpy as np
 import pytest
 
+from factory.contact.scene import Pose, SimParams
+from factory.contact.urdf import load_robot
 from factory.errors import BadConfig
-from factory.mujoco_model import build_mujoco_spec, build_mujoco_world
-from factory.scene import Pose, SimParams
+from factory.sim.mujoco_model import build_mujoco_spec, build_mujoco_world
 from factory.tasks import get_task
 from factory.tasks.allegro_hand import make_scene, open_pose, resting_cube_pose, urdf_path
-from factory.urdf import load_robot
 
 
 @pytest.fixture(scope="module")

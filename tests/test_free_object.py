@@ -4,7 +4,7 @@ import numpy as np
 import pytest
 
 from factory.contact import ContactModel
-from factory.scene import Box, ContactParams, Inertial, Joint, Link, ObjectSpec, Pose, Robot, Scene, Sphere
+from factory.contact.scene import Box, ContactParams, Inertial, Joint, Link, ObjectSpec, Pose, Robot, Scene, Sphere
 
 
 @pytest.fixture(scope="module")

@@ -11,7 +11,7 @@ import numpy as np
 import pytest
 import zarr
 
-from factory.store import Store
+from factory.data.store import Store
 from factory.tasks import get_task
 from schemas.job import JobSpec
 from schemas.manifest import data_identity, settings_of
@@ -130,7 +130,7 @@ def test_worker_killed_mid_shard_loses_and_duplicates_nothing(one_worker, tmp_pa
 
 
 def test_a_demo_replays_from_its_recorded_seed(one_worker):
-    from factory.demo import make_demo
+    from factory.sim.demo import make_demo
     from factory.tasks import get_task
 
     store, _ = one_worker
@@ -252,7 +252,7 @@ def test_resume_reuses_finished_shards_even_with_gaps(one_worker, tmp_path):
 def test_bucket_home_job_matches_a_local_run_byte_for_byte(one_worker, bucket_home, monkeypatch):
     # Shards go straight to the bucket's staging from the Ray workers; a worker killed in shard
     # 1 is retried; the published objects hash the same as the one-worker local run's files.
-    from factory.store import open_store
+    from factory.data.store import open_store
 
     store1, _ = one_worker
     monkeypatch.setenv("FACTORY_FAILPOINT", "kill_shard:1")

@@ -5,9 +5,9 @@ from dataclasses import replace
 import numpy as np
 import pytest
 
-from factory.mujoco_model import build_mujoco_world
 from factory.planning.plan import TRANSIT, Plan, Segment
-from factory.rollout import RolloutConfig, rollout_plan
+from factory.sim.mujoco_model import build_mujoco_world
+from factory.sim.rollout import RolloutConfig, rollout_plan
 from factory.tasks import get_task
 
 OPEN = RolloutConfig(execution="open-loop")

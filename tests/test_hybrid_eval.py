@@ -5,8 +5,8 @@ import numpy as np
 import pytest
 from scipy.spatial.transform import Rotation
 
-from factory import evaluation as ev
 from factory import se3
+from factory.sim import evaluation as ev
 from factory.tasks import get_task
 
 TASK = "allegro_hand_easy"

@@ -6,10 +6,10 @@ from dataclasses import replace
 import numpy as np
 import pytest
 
-from factory.demo import make_demo
-from factory.mujoco_model import build_mujoco_world
 from factory.planning.greedy import GreedyConfig
-from factory.rollout import (
+from factory.sim.demo import make_demo
+from factory.sim.mujoco_model import build_mujoco_world
+from factory.sim.rollout import (
     RolloutConfig,
     chunk_plan,
     execute_chunk,

@@ -7,13 +7,13 @@ from dataclasses import replace
 import numpy as np
 import pytest
 
-from factory.demo import make_demo
-from factory.mujoco_model import build_mujoco_world
 from factory.planning.greedy import GreedyConfig, greedy_search
 from factory.planning.plan import CONTACT, TRANSIT, Plan, Segment
 from factory.planning.plan_contact import Linearization
 from factory.planning.rrt import Tree
-from factory.rollout import chunk_plan, rollout_plan
+from factory.sim.demo import make_demo
+from factory.sim.mujoco_model import build_mujoco_world
+from factory.sim.rollout import chunk_plan, rollout_plan
 
 START = np.array([0.65, 0.0, 0.0])
 SMALL = GreedyConfig(max_grasps=20, max_segments=8)
@@ -65,7 +65,7 @@ def test_rollout_of_a_plan_stays_close_to_the_plan(small_demo):
 _DEMO_HASH = """
 import hashlib, numpy as np
 from dataclasses import replace
-from factory.demo import make_demo
+from factory.sim.demo import make_demo
 from factory.planning.greedy import GreedyConfig
 from factory.tasks import get_task
 t = get_task("iiwa_bimanual")
@@ -163,7 +163,7 @@ def test_a_long_greedy_segment_executes_as_planned(cm, task, start, execution):
     """A 30-step push toward the real goal, replayed alone in MuJoCo, ends where the plan says:
     within 2 cm, and with 85-115 % of the planned yaw change (bench/fidelity.py measures this on
     many segments)."""
-    from factory.rollout import RolloutConfig, execute_segment
+    from factory.sim.rollout import RolloutConfig, execute_segment
 
     plan = greedy_search(cm, task, start, np.random.default_rng(0), GreedyConfig(max_segments=1))
     seg = next(s for s in plan.segments if s.kind == CONTACT)
@@ -190,7 +190,7 @@ def test_greedy_segments_end_for_a_recorded_reason(small_demo):
 def test_closed_loop_finishes_a_push_that_fell_short_open_loop(task, cm):
     """A demo whose replayed last push leaves the cylinder 0.29 rad short of the goal (open loop)
     meets the goal when that push is commanded from the executed state and finished."""
-    from factory.rollout import RolloutConfig
+    from factory.sim.rollout import RolloutConfig
 
     seed = 8791420103021876647  # from a 100-demo dataset of job seed 7 (docs/datasets_and_entropy.md, "Consistent demonstrations")
     world = build_mujoco_world(task.scene)

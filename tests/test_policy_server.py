@@ -15,7 +15,7 @@ import torch
 
 from deploy.client import PolicyServerError, connect
 from deploy.codec import packb, unpackb
-from factory.store import sha256_file
+from factory.data.store import sha256_file
 from trainer.policy import load_policy
 
 ENV = {**os.environ, "OMP_NUM_THREADS": "1"}  # the same single-thread arithmetic in every process

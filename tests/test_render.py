@@ -8,8 +8,8 @@ import imageio.v2 as imageio
 import mujoco
 import numpy as np
 
-from factory.mujoco_model import build_mujoco_world
-from factory.render import Clip, _frames
+from factory.sim.mujoco_model import build_mujoco_world
+from factory.sim.render import Clip, _frames
 from factory.tasks import get_task
 
 

@@ -12,22 +12,23 @@ from scipy.spatial.transform import Rotation
 
 from factory import se3
 from factory.contact import ContactModel
-from factory.mujoco_model import build_mujoco_world
 from factory.planning.plan import CONTACT, TRANSIT, Segment
 from factory.planning.plan_contact import supports
+from factory.planning.regrasp import regrasp_of
 from factory.planning.roadmap_library import (
     LibraryConfig,
     LibraryMismatch,
     Primitive,
     _tipped,
-    _to_bytes,
     build_candidate,
     decode,
+    library_bytes,
     library_path,
     load_library,
     relative,
 )
-from factory.rollout import RolloutConfig, chunk_plan, execute_chunks_without_resets
+from factory.sim.mujoco_model import build_mujoco_world
+from factory.sim.rollout import RolloutConfig, chunk_plan, execute_chunks_without_resets
 from factory.tasks import get_task
 
 
@@ -42,7 +43,7 @@ def cm(task):
 
 
 def test_a_cube_balanced_on_an_edge_is_not_resting(task, cm):
-    rg = task.regrasp
+    rg = regrasp_of(task)
     rest = task.init_pose
     half = 0.03
     edge = _tipped(rest, half, rest[2] - half, np.pi / 4, rest[0])
@@ -65,7 +66,7 @@ def test_a_pitch_turns_the_resting_cube_onto_its_next_face_in_both_simulators(ta
     turned = Rotation.from_euler("y", -np.pi / 2)  # toward the fingers
     end = plan.final_q[:7]
     assert (Rotation.from_quat(end[3:7]) * turned.inv()).magnitude() < 0.1  # the next face, in the planning model
-    assert se3.face_tilt(end) < task.regrasp.rest_tilt
+    assert se3.face_tilt(end) < regrasp_of(task).rest_tilt
     world = build_mujoco_world(task.scene)
     out = execute_chunks_without_resets(replace(task, goal=end), world, chunk_plan(plan), plan.q0, RolloutConfig(), cm)
     dp, dr = se3.pose_errors(out.final_pose, end)
@@ -89,16 +90,18 @@ def test_the_library_is_content_addressed_and_a_mismatched_build_is_refused(task
     assert LibraryConfig(pitch_tilt=np.deg2rad(70)).key(task) != a.key(task)
     from dataclasses import asdict
 
-    from factory.planning.roadmap_library import _jsonable
+    from factory.planning.roadmap_library import jsonable
 
     prims = _toy_primitives()
-    data = _to_bytes(a.key(task), _jsonable(asdict(a)), prims)
+    data = library_bytes(a.key(task), jsonable(asdict(a)), prims)
     lib = decode(data)
     assert lib.key == a.key(task)
     np.testing.assert_array_equal(
         lib.get("yaw+", "canonical").segments[0].q, prims[("yaw+", "canonical")].segments[0].q
     )
-    assert decode(_to_bytes(a.key(task), _jsonable(asdict(a)), prims)).sha256 == lib.sha256  # same content, same hash
+    assert (
+        decode(library_bytes(a.key(task), jsonable(asdict(a)), prims)).sha256 == lib.sha256
+    )  # same content, same hash
     library_path(a.key(task), tmp_path).write_bytes(data)
     assert load_library(task, a, root=tmp_path).sha256 == lib.sha256
     assert load_library(task, b, root=tmp_path) is None  # b's library is not there: it is built, not borrowed
@@ -125,7 +128,7 @@ def test_primitives_are_stored_relative_and_re_anchored_at_any_pose(task):
 def small_library(task, tmp_path_factory):
     """A library built with a small budget (two candidates per primitive, one MuJoCo start each)
     into a folder of its own."""
-    from factory.planning.roadmap_library import ensure_library
+    from factory.sim.primitives import ensure_library
 
     root = tmp_path_factory.mktemp("roadmap")
     cfg = LibraryConfig(candidates=2, validation_starts=1)
@@ -161,14 +164,13 @@ def test_a_roadmap_plan_follows_its_drawn_path_and_the_same_seed_gives_the_same_
 
 
 def test_a_job_records_the_library_it_plans_with(task, small_library, monkeypatch):
-    from factory.planning.roadmap import RoadmapConfig
     from factory.planning.roadmap_library import DIR_ENV
     from schemas.job import JobSpec
     from schemas.manifest import data_identity, identity_sha256, settings_of
 
     root, lib_cfg, lib = small_library
     monkeypatch.setenv(DIR_ENV, str(root))
-    task.planner_settings["roadmap"] = RoadmapConfig(library=lib_cfg)
+    task.planner_settings["roadmap"] = {"library": lib_cfg}
     try:
         settings = settings_of(task, "roadmap", "closed-loop")
         assert settings.planner["library_sha256"] == lib.sha256

@@ -168,7 +168,7 @@ def test_a_mixed_run_records_each_version_and_its_weight(tiny_hand_dataset, tiny
 def test_a_run_on_two_versions_trains_and_its_resume_must_keep_the_weights(tiny_dataset, tmp_path):
     import shutil
 
-    from factory.store import Store
+    from factory.data.store import Store
     from trainer.config import preset
     from trainer.errors import CheckpointRefused
     from trainer.mix import DataMix

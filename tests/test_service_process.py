@@ -15,7 +15,7 @@ from pathlib import Path
 
 import pytest
 
-from factory.store import Store
+from factory.data.store import Store
 
 TINY = {"task": "iiwa_bimanual", "planner": "greedy", "num_demos": 1, "seed": 11, "workers": 1, "shard_size": 1}
 

@@ -17,8 +17,8 @@ from scipy.spatial.transform import Rotation
 
 from factory import se3
 from factory.contact import ContactModel
-from factory.demo import make_demo, start_state
 from factory.planning.registry import PLANNERS
+from factory.sim.demo import make_demo, start_state
 from factory.tasks import TASKS, UnsupportedSplit, check_split, get_task
 from factory.tasks.base import SPLITS
 from schemas.job import JobSpec

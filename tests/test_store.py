@@ -10,11 +10,12 @@ import textwrap
 import numpy as np
 import pytest
 
-from factory.store import FORMAT_VERSION, Store, StoreError, write_layout
+from factory.data.format import FORMAT_VERSION, StoreError
+from factory.data.store import Store, write_layout
 
 WRITER = textwrap.dedent("""
     import sys, numpy as np
-    from factory.store import open_store, write_layout
+    from factory.data.store import open_store, write_layout
     store = open_store(sys.argv[1])  # a folder, or s3://bucket/prefix (tests/test_bucket.py)
     st = store.create_staging(sys.argv[2])
     n = 50

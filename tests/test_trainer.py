@@ -270,7 +270,7 @@ def test_train_then_eval_from_the_command_line(tiny_dataset, tmp_path):
 
 
 def test_warm_start_continues_the_chunk_and_needs_an_unexecuted_rest():
-    from factory.evaluation import EvalConfig, check_rollout, warm_start_init
+    from factory.sim.evaluation import EvalConfig, check_rollout, warm_start_init
 
     chunk = np.stack([np.arange(8, dtype=np.float32) * 0.1, np.full(8, 2.0, np.float32)], axis=1)  # (h_a=8, A=2)
     init = warm_start_init(chunk, 3)
@@ -282,7 +282,7 @@ def test_warm_start_continues_the_chunk_and_needs_an_unexecuted_rest():
 
 
 def test_ensembling_blends_the_overlap_with_the_previous_chunk_and_needs_one(tiny_checkpoint):
-    from factory.evaluation import EvalConfig, check_rollout, ensemble_chunk
+    from factory.sim.evaluation import EvalConfig, check_rollout, ensemble_chunk
 
     old = np.zeros((8, 2), np.float32)
     new = np.ones((8, 2), np.float32)
@@ -310,7 +310,7 @@ def test_ensembling_blends_the_overlap_with_the_previous_chunk_and_needs_one(tin
 
 
 def test_timeouts_that_turned_the_object_are_counted():
-    from factory.evaluation import EvalResult
+    from factory.sim.evaluation import EvalResult
 
     traj = [np.zeros((31, 9)), np.zeros((31, 9)), np.zeros((11, 9))]  # two ran the 3 s limit, one stopped early
     r = EvalResult(

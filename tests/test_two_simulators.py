@@ -8,9 +8,9 @@ import mujoco
 import numpy as np
 import pytest
 
-from factory.mujoco_model import build_mujoco_world
-from factory.planning_model import sphere_positions
-from factory.push import run_push
+from factory.contact.planning_model import sphere_positions
+from factory.sim.mujoco_model import build_mujoco_world
+from factory.sim.push import run_push
 
 
 @pytest.fixture(scope="module")

@@ -96,8 +96,9 @@ def _train(argv) -> int:
     import torch
     from tqdm import tqdm
 
-    from factory.provenance import code_version
-    from factory.store import StoreError, open_store
+    from factory.data.format import StoreError
+    from factory.data.provenance import code_version
+    from factory.data.store import open_store
     from factory.tasks import get_task
     from schemas.manifest import load_manifest
     from trainer.config import preset, with_task_horizons
@@ -238,7 +239,7 @@ def _eval(argv) -> int:
     p.add_argument(
         "--starts-out",
         default=None,
-        help="write the state each failed episode stalled at (factory.evaluation.STALL_RULE) to this JSON "
+        help="write the state each failed episode stalled at (factory.sim.evaluation.STALL_RULE) to this JSON "
         "file, for `factory generate --starts FILE` (the planner demonstrates from there)",
     )
     p.add_argument("--threads", type=int, default=None, help="torch CPU threads (1 on a loaded machine)")
@@ -255,7 +256,7 @@ def _eval(argv) -> int:
 
     import torch
 
-    from factory.evaluation import format_metrics
+    from factory.sim.evaluation import format_metrics
     from trainer.evaluate import evaluate
     from trainer.policy import load_policy
 
@@ -299,14 +300,14 @@ def _eval(argv) -> int:
         ),
     }
     if args.video:
-        from factory.render import Recorded, write_video
+        from factory.sim.render import Recorded, write_video
         from factory.tasks import get_task
 
         s = res.trajectories[0]
         n = res.pose_size
         write_video(get_task(task), Recorded(s[:, :n], s[:, n:]), args.video, stride=2)
     if args.starts_out:
-        from factory.evaluation import write_stall_states
+        from factory.sim.evaluation import write_stall_states
         from factory.tasks import get_task
 
         n = write_stall_states(

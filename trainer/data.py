@@ -17,7 +17,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from factory.store import DatasetStore, StoreError
+from factory.data.format import DatasetStore, StoreError
 from schemas.manifest import Manifest, load_manifest
 from trainer.errors import BadTrainConfig, TrainerError
 from trainer.pose_features import PoseFeatures, for_pose_dim

@@ -36,7 +36,7 @@ def _train_func(config: dict) -> None:
     import ray.train.torch
     import torch
 
-    from factory.store import open_store
+    from factory.data.store import open_store
     from trainer.config import TrainConfig
     from trainer.mix import DataMix
     from trainer.runs import RunFolder

@@ -1,5 +1,5 @@
 """Closed-loop evaluation of a local checkpoint (or a hybrid pair): its sampler driven by
-`factory.evaluation.rollout`."""
+`factory.sim.evaluation.rollout`."""
 
 from __future__ import annotations
 
@@ -8,7 +8,7 @@ from dataclasses import replace
 import numpy as np
 import torch
 
-from factory.evaluation import Actor, EvalConfig, EvalResult, HybridConfig, rollout
+from factory.sim.evaluation import Actor, EvalConfig, EvalResult, HybridConfig, rollout
 from trainer.policy import Policy
 
 

@@ -12,9 +12,9 @@ import hashlib
 from dataclasses import dataclass, field
 from pathlib import Path
 
-from factory.bucket import BucketFolder, BucketHome, is_bucket, state_dir
+from factory.data.bucket import BucketFolder, BucketHome, is_bucket, state_dir
+from factory.data.format import DatasetStore
 from factory.fsio import atomic_write_bytes
-from factory.store import DatasetStore
 
 
 @dataclass
@@ -88,7 +88,7 @@ def local_checkpoint(arg: str) -> Path:
 
 def checkpoint_or_exit(p, arg: str) -> Path:
     """--checkpoint (a file or an s3:// URL) as a local file, or exit 2 with one line."""
-    from factory.store import StoreError
+    from factory.data.format import StoreError
 
     try:
         path = local_checkpoint(arg)

@@ -14,8 +14,8 @@ from typing import cast
 import numpy as np
 import torch
 
+from factory.data.format import DatasetStore
 from factory.fsio import atomic_open
-from factory.store import DatasetStore
 from trainer.config import TrainConfig
 from trainer.data import Normalizer, WindowSampler, compand, delta_range, load_version, split_demos
 from trainer.device import autocast
@@ -240,7 +240,7 @@ class Trainer:
             "dt": self.manifest.dt,
             "pose_features": features.name,
             # The tilt beyond which the data's executions were rejected: the evaluation's success
-            # test holds the policy to the same limit (factory/evaluation.py).
+            # test holds the policy to the same limit (factory/sim/evaluation.py).
             "max_tilt": float(self.manifest.config.rollout.max_tilt),
             "seed": cfg.seed,
             "device": self.device.type,

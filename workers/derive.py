@@ -21,8 +21,9 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from factory.entropy import Grid, demo_surprisal
-from factory.store import StoreError, group_arrays, open_store
+from factory.data.entropy import Grid, demo_surprisal
+from factory.data.format import StoreError, group_arrays
+from factory.data.store import open_store
 from factory.tasks import Task, get_task
 from schemas.derive import DeriveRule, compare
 from schemas.manifest import DemoRecord, Lineage, Manifest, ManifestBody, SourceVersion, identity_sha256, load_manifest

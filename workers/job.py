@@ -22,11 +22,12 @@ from datetime import UTC, datetime
 import numpy as np
 
 from cluster.ray_runtime import ensure_ray
-from factory.bucket import LeaseLost, is_bucket
-from factory.entropy import Grid, entropy_report
-from factory.provenance import code_version, package_versions
-from factory.store import FAILPOINT_ENV, VIEWS, count_problems, failpoint, field_stats, open_store, write_layout
-from factory.views import dataset_views
+from factory.data.bucket import LeaseLost, is_bucket
+from factory.data.entropy import Grid, entropy_report
+from factory.data.format import FAILPOINT_ENV, VIEWS, count_problems, failpoint, field_stats
+from factory.data.provenance import code_version, package_versions
+from factory.data.store import open_store, write_layout
+from factory.data.views import dataset_views
 from schemas.job import JobSpec, new_job_id
 from schemas.manifest import (
     DatasetViews,
@@ -341,7 +342,7 @@ def _assemble(spec: JobSpec, staging, taken: list[dict]) -> tuple[dict, dict, di
 
 @dataclass(frozen=True)
 class Layout:
-    """A version's arrays as the store lays them out (factory.store.write_layout)."""
+    """A version's arrays as the store lays them out (factory.data.store.write_layout)."""
 
     data: dict[str, np.ndarray]
     meta: dict[str, np.ndarray]  # the episode index

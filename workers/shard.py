@@ -17,7 +17,7 @@ from pathlib import Path
 
 import numpy as np
 
-from factory.store import folder_at
+from factory.data.store import folder_at
 from schemas.job import DEMO_SEED_BITS, JobSpec
 
 _MODELS: dict[str, tuple] = {}  # task name -> (task, contact model, MuJoCo world), built once per worker
@@ -57,7 +57,7 @@ def _models(task_name: str):
         except OSError:
             pass
         from factory.contact import ContactModel
-        from factory.mujoco_model import build_mujoco_world
+        from factory.sim.mujoco_model import build_mujoco_world
         from factory.tasks import get_task
 
         task = get_task(task_name)
@@ -79,8 +79,8 @@ def run_shard(spec_json: str, shard: int, shards_dir: str, failpoint: str | None
     """Plan and execute the shard's attempts; write its npz into `shards_dir` (a local folder or
     an s3:// prefix: on a cluster each worker writes straight to the bucket); return the
     per-attempt summaries."""
-    from factory.demo import given_start, make_demo
-    from factory.rollout import RolloutConfig
+    from factory.sim.demo import given_start, make_demo
+    from factory.sim.rollout import RolloutConfig
 
     spec = JobSpec.model_validate_json(spec_json)
     shards = folder_at(shards_dir)

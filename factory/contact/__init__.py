@@ -1,4 +1,7 @@
-"""The smoothed quasi-dynamic contact model: detection, exact QP step, barrier step with B and c."""
+"""The model the planners think in: the scene description (robots, object, the URDF reader), the
+planning model's kinematics and the smoothed quasi-dynamic contact model (detection, exact QP
+step, barrier step with B and c). Imports only the base modules (errors, se3), never a task,
+planner, simulator or store."""
 
 from factory.contact.detection import Contacts, clearance, detect
 from factory.contact.model import ContactModel, InvalidInput, SmoothedStepResult, StepResult

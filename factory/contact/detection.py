@@ -7,7 +7,7 @@ from dataclasses import dataclass
 import numpy as np
 
 from factory.contact.geometry import cross, point_box_local, sphere_shape, sphere_shape_distance, sphere_sphere
-from factory.planning_model import PlanningModel, kinematics, sphere_positions
+from factory.contact.planning_model import PlanningModel, kinematics, sphere_positions
 
 
 @dataclass(frozen=True)

@@ -9,7 +9,7 @@ from __future__ import annotations
 
 import numpy as np
 
-from factory.scene import Box, Cylinder
+from factory.contact.scene import Box, Cylinder
 
 _EPS = 1e-12
 

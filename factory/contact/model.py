@@ -20,10 +20,10 @@ from scipy.linalg.lapack import dpotrs
 
 from factory.contact.detection import Contacts, detect
 from factory.contact.geometry import cross
+from factory.contact.planning_model import PlanningModel, build_planning_model
+from factory.contact.scene import ContactParams, Scene
 from factory.contact.solvers import barrier_newton, solve_qp, strictly_feasible_point
 from factory.errors import BadConfig, FactoryError
-from factory.planning_model import PlanningModel, build_planning_model
-from factory.scene import ContactParams, Scene
 
 
 def object_mass_diag(scene: Scene, params: ContactParams) -> np.ndarray:

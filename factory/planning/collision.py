@@ -8,7 +8,7 @@ import numpy as np
 
 from factory.contact import ContactModel, clearance
 from factory.contact.geometry import object_distance_local
-from factory.planning_model import PlanningModel, sphere_positions_many
+from factory.contact.planning_model import PlanningModel, sphere_positions_many
 
 
 def min_clearance(cm: ContactModel, q: np.ndarray, robot: int | None = None) -> float:

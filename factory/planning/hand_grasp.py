@@ -20,9 +20,9 @@ import numpy as np
 
 from factory.contact import ContactModel
 from factory.contact.detection import clearance
+from factory.contact.planning_model import sphere_positions
+from factory.contact.scene import sphere_names
 from factory.errors import BadConfig, require_positive
-from factory.planning_model import sphere_positions
-from factory.scene import sphere_names
 
 
 @dataclass(frozen=True)

@@ -7,7 +7,6 @@ are recorded in each dataset's manifest and are part of its data identity.
 
 from __future__ import annotations
 
-from collections.abc import Callable
 from dataclasses import dataclass
 from typing import Any, Protocol
 
@@ -16,9 +15,9 @@ import numpy as np
 from factory.contact import ContactModel
 from factory.planning.greedy import GreedyConfig, greedy_search
 from factory.planning.plan import Plan
-from factory.planning.roadmap import RoadmapConfig, prepare_roadmap, roadmap_plan
+from factory.planning.roadmap import RoadmapConfig, roadmap_plan
 from factory.planning.rrt import RRTConfig, contact_rrt
-from factory.registry import Registry
+from factory.registry import Registry, overridden
 from factory.tasks.base import Task
 
 
@@ -31,9 +30,6 @@ class PlannerEntry:
     plan: Planner
     config_type: type  # a frozen dataclass; `config_type()` is the default the factory uses
     summary: str
-    # Settings -> the settings a job records, with what they depend on outside the code resolved
-    # (the roadmap's library: built if missing, its sha256 filled in).
-    prepare: Callable[[Task, Any], Any] | None = None
 
     def config(self, cfg: Any = None) -> Any:
         """`cfg`, or the default settings; TypeError when `cfg` belongs to another planner."""
@@ -62,14 +58,14 @@ PLANNERS.register(
         roadmap_plan,
         RoadmapConfig,
         "Roadmap: shortest paths of pre-computed primitives between canonical cube orientations (AllegroHand)",
-        prepare_roadmap,
     ),
 )
 
 
-def planner_config(task: Task, planner: str, cfg: Any = None) -> Any:
-    """The settings `planner` runs with on `task`: `cfg` if given, else the task's own settings for
-    it (Task.planner_settings), else the registry's defaults; then prepared (PlannerEntry.prepare)."""
+def task_settings(task: Task, planner: str, cfg: Any = None) -> Any:
+    """The settings `planner` runs with on `task` before preparation: `cfg` if given, else the
+    registry's defaults with the task's own overrides (Task.planner_settings)."""
     entry = PLANNERS.get(planner)
-    cfg = entry.config(cfg if cfg is not None else task.planner_settings.get(planner))
-    return entry.prepare(task, cfg) if entry.prepare is not None else cfg
+    if cfg is not None:
+        return entry.config(cfg)
+    return overridden(entry.config_type(), task.planner_settings.get(planner))

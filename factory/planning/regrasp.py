@@ -1,7 +1,8 @@
 """How a planner regrasps: a grasp sampler and a transit planner, chosen by the task.
 
-A task names its strategy in `Task.regrasp`; the planners (Contact-RRT, Greedy Search) call it
-and never look at the task's name:
+A task describes its hand as data in `Task.regrasp` (a `FingerHand`, or None for the arms);
+`regrasp_of` builds the strategy the planners (Contact-RRT, Greedy Search) call, and they never
+look at the task's name:
 - `ArmRegrasp` (the default, IiwaBimanual): the arms' sweep sampler (`planning.grasp`) and
   transit planner (`planning.transit`), configured by the planner's own `grasp` and `transit`
   settings, as before this module existed.
@@ -22,12 +23,13 @@ import numpy as np
 from factory import se3
 from factory.contact import ContactModel, SolverError
 from factory.contact.detection import clearance
-from factory.errors import BadConfig, require_positive
+from factory.errors import BadConfig, FactoryError, require_positive
 from factory.planning.grasp import Grasp, sample_grasp
 from factory.planning.hand_grasp import Finger, HandGraspConfig, fingers_of, sample_hand_grasp
 from factory.planning.plan_contact import supports
 from factory.planning.transit import plan_transit
-from factory.tasks.base import Task
+from factory.registry import overridden
+from factory.tasks.base import FingerHand, Task
 
 
 class Regrasp(Protocol):
@@ -227,6 +229,31 @@ def _dedupe(path: list[np.ndarray]) -> list[np.ndarray]:
 ARMS = ArmRegrasp()
 
 
+_BUILT: dict[int, tuple[FingerHand, FingerRegrasp]] = {}
+
+
 def regrasp_of(task: Task) -> Regrasp:
-    """The task's regrasp strategy (the arms' when it names none)."""
-    return ARMS if task.regrasp is None else task.regrasp  # type: ignore[return-value]
+    """The task's regrasp strategy: the arms' when it describes no hand, else the fingers' built
+    from its FingerHand (once per description; the entry keeps the description itself, so a later
+    one that reuses its id is not mistaken for it)."""
+    hand = task.regrasp
+    if hand is None:
+        return ARMS
+    hit = _BUILT.get(id(hand))
+    if hit is None or hit[0] is not hand:
+        strategy = FingerRegrasp(
+            groups=hand.groups,
+            finger_sets=hand.finger_sets,
+            open=hand.open,
+            grasp=overridden(HandGraspConfig(), hand.grasp),
+        )
+        hit = _BUILT[id(hand)] = (hand, strategy)
+    return hit[1]
+
+
+def finger_regrasp(task: Task) -> FingerRegrasp:
+    """The fingers' strategy of a hand task; FactoryError on a task without a hand."""
+    rg = regrasp_of(task)
+    if not isinstance(rg, FingerRegrasp):
+        raise FactoryError(f"task {task.name} has no fingers to regrasp with (Task.regrasp is None)")
+    return rg

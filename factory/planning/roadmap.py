@@ -22,8 +22,16 @@ from factory.errors import BadConfig
 from factory.planning.greedy import GreedyConfig, greedy_search, reached
 from factory.planning.plan import CONTACT, TRANSIT, Plan, Segment
 from factory.planning.plan_contact import ROUND_DECIMALS, PlanContactConfig, plan_contact
+from factory.planning.regrasp import finger_regrasp
 from factory.planning.roadmap_graph import build_graph, is_canonical, nearest_slot, shortest_path
-from factory.planning.roadmap_library import LibraryConfig, ensure_library, load_library, release, start_pose
+from factory.planning.roadmap_library import (
+    LibraryConfig,
+    LibraryMismatch,
+    library_dir,
+    load_library,
+    release,
+    start_pose,
+)
 from factory.tasks.base import Task
 
 
@@ -64,23 +72,15 @@ def _check(cfg: RoadmapConfig) -> None:
             raise BadConfig(f"RoadmapConfig.{name} must be two positive numbers (m, rad), got {v!r}")
 
 
-def prepare_roadmap(task: Task, cfg: RoadmapConfig) -> RoadmapConfig:
-    """The settings with the library's sha256 filled in, the library built first if it is not in
-    the library folder yet (factory.planning.roadmap_library.library_dir)."""
-    if cfg.library_sha256 is not None:
-        load_library(task, cfg.library, cfg.library_sha256)  # LibraryMismatch if it is not that one
-        return cfg
-    return replace(cfg, library_sha256=ensure_library(task, cfg.library).sha256)
-
-
 def roadmap_plan(cm: ContactModel, task: Task, q0: np.ndarray, rng: np.random.Generator, cfg: RoadmapConfig) -> Plan:
     """Plan from q0 to the task's goal through the roadmap (see the module docstring)."""
     n_o = cm.pm.n_obj_q
     calls = [0]  # PlanContact calls, summed over the pushes
-    lib = (
-        load_library(task, cfg.library, cfg.library_sha256) if cfg.library_sha256 else ensure_library(task, cfg.library)
-    )
-    assert lib is not None
+    lib = load_library(task, cfg.library, cfg.library_sha256)
+    if lib is None:
+        raise LibraryMismatch(
+            f"no roadmap library {cfg.library.key(task)} in {library_dir()}; build it: factory roadmap build"
+        )
     graph = build_graph(cfg.library.graph)
     goal = np.asarray(task.goal, float)
     segments: list[Segment] = []
@@ -132,7 +132,7 @@ def _track(cm, task, q, anchored, cfg: RoadmapConfig, segments: list[Segment], c
     model's from where the cube is. So every planned state is the planning model's, whatever the
     anchor's offset; False if the cube ends further than `recenter` x 3 from the anchored end."""
     n_o = cm.pm.n_obj_q
-    rg = task.regrasp
+    rg = finger_regrasp(task)
     for seg in anchored:
         moves = not np.allclose(seg.q[0, :n_o], seg.q[-1, :n_o], atol=1e-9)
         if seg.kind == TRANSIT and moves:  # the settling fall (roadmap_library.release)

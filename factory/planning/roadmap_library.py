@@ -1,6 +1,8 @@
 """The roadmap's primitive library: one joint-command timeline per primitive kind, built once by
 iterating PlanContact (Greedy Search toward a few phase targets, with regrasps), checked in MuJoCo,
-and stored as a content-addressed file.
+and stored as a content-addressed file. This module plans the primitives and reads and writes the
+file; building and checking a library in MuJoCo is factory.sim.primitives (planning never runs
+the simulator).
 
 The cube is uniform, so every canonical slot is the same resting state and so is every 45 degree
 slot: a primitive is built from the identity (or from Rz(45 degrees)) and its object poses are
@@ -28,13 +30,12 @@ from scipy.spatial.transform import Rotation
 
 from factory import se3
 from factory.contact import ContactModel
+from factory.contact.scene import Box
 from factory.errors import BadConfig, FactoryError, require_positive
-from factory.fsio import atomic_write_bytes
 from factory.planning.greedy import GreedyConfig, greedy_search
 from factory.planning.plan import TRANSIT, Plan, Segment
 from factory.planning.plan_contact import PlanContactConfig
 from factory.planning.roadmap_graph import GraphConfig, primitive_rotation
-from factory.scene import Box
 from factory.tasks.base import Task
 
 LIBRARY_FORMAT = 1
@@ -98,15 +99,15 @@ class LibraryConfig:
         """Hash of the build settings and the task's scene: the library's name."""
         # The primitives are checked in MuJoCo and planned in the contact model: both settings count.
         scene = {"name": task.scene.name, "sim": asdict(task.scene.sim), "contact": asdict(task.scene.contact)}
-        doc = {"format": LIBRARY_FORMAT, "scene": _jsonable(scene), "settings": _jsonable(asdict(self))}
+        doc = {"format": LIBRARY_FORMAT, "scene": jsonable(scene), "settings": jsonable(asdict(self))}
         return hashlib.sha256(json.dumps(doc, sort_keys=True).encode()).hexdigest()[:16]
 
 
-def _jsonable(x):
+def jsonable(x):
     if isinstance(x, dict):
-        return {k: _jsonable(v) for k, v in x.items()}
+        return {k: jsonable(v) for k, v in x.items()}
     if isinstance(x, (list, tuple)):
-        return [_jsonable(v) for v in x]
+        return [jsonable(v) for v in x]
     if isinstance(x, np.generic):
         return x.item()
     return x
@@ -211,17 +212,17 @@ def build_candidate(cm: ContactModel, task: Task, kind: str, start: str, cfg: Li
     lb = np.asarray(task.pose_lb, float).copy()
     lb[0] = min(lb[0], float(q0[0]) - 0.09)  # the cube tips onto the knuckles, past the palm's edge
     base = replace(task, pose_lb=lb)
-    rg = task.regrasp
-    if rg is not None:
-        rg = replace(rg, grasp=replace(rg.grasp, resting_overlap=cfg.resting_overlap))  # type: ignore[type-var,attr-defined]
-        base = replace(base, regrasp=rg)
+    hand = task.regrasp
+    if hand is not None:
+        hand = replace(hand, grasp={**hand.grasp, "resting_overlap": cfg.resting_overlap})
+        base = replace(base, regrasp=hand)
     q, segs = q0, list[Segment]()
     phases = phase_targets(task, kind, start, cfg)
     recentred = True
     for i, (fingers, target) in enumerate(phases):
         t = replace(base, goal=target)
-        if fingers == "tip" and rg is not None:
-            t = replace(t, regrasp=replace(rg, finger_sets=(cfg.tip_fingers,)))  # type: ignore[type-var]
+        if fingers == "tip" and hand is not None:
+            t = replace(t, regrasp=replace(hand, finger_sets=(cfg.tip_fingers,)))
         last = i == len(phases) - 1  # the primitive's end: within half the success thresholds
         if last and kind == "pitch":
             # Let go after the tip: the cube topples onto its next face (on the knuckles).
@@ -245,11 +246,10 @@ def release(cm: ContactModel, task: Task, q: np.ndarray, segments: list[Segment]
     (FingerRegrasp.settle); the new configuration, and False if the opening would drag a finger
     through the cube or the cube comes to rest nowhere."""
     from factory.planning.greedy import transit_segment
-    from factory.planning.regrasp import FingerRegrasp
+    from factory.planning.regrasp import finger_regrasp
 
     n_o = cm.pm.n_obj_q
-    rg = task.regrasp
-    assert isinstance(rg, FingerRegrasp), "the roadmap plans a hand task"
+    rg = finger_regrasp(task)  # the roadmap plans a hand task
     open_ = np.asarray(rg.open, float)
     opening = None
     if not np.allclose(q[n_o:], open_):
@@ -282,56 +282,7 @@ def release(cm: ContactModel, task: Task, q: np.ndarray, segments: list[Segment]
     return np.concatenate([path[-1], open_]), True
 
 
-def validate(task: Task, plan: Plan, cfg: LibraryConfig, world, cm: ContactModel, starts: int, seed: int) -> float:
-    """Fraction of `starts` perturbed starts from which the primitive, executed in MuJoCo without
-    resets (closed loop), ends within 1 cm and 0.2 rad of its planned end."""
-    from factory.rollout import RolloutConfig, chunk_plan, execute_chunks_without_resets
-
-    rng = np.random.default_rng([cfg.seed, seed, 7])
-    q_end = plan.final_q[:7]
-    ok = 0
-    for _ in range(starts):
-        dp = np.zeros(7)
-        dp[:2] = rng.uniform(-cfg.perturbation[0], cfg.perturbation[0], 2)
-        q0 = plan.q0.copy()
-        q0[:7] = se3.yaw_goal(plan.q0[:7] + dp, rng.uniform(-cfg.perturbation[1], cfg.perturbation[1]))
-        out = execute_chunks_without_resets(replace(task, goal=q_end), world, chunk_plan(plan), q0, RolloutConfig(), cm)
-        dp_err, dr_err = se3.pose_errors(out.final_pose, q_end)
-        ok += int(dp_err < 0.01 and dr_err < 0.2 and out.divergences == 0)
-    return ok / starts
-
-
-def build_library(task: Task, cfg: LibraryConfig = LibraryConfig(), log=None) -> Library:
-    """Build every primitive: `cfg.candidates` seeded builds each, the one that ends at its planned
-    end from most perturbed MuJoCo starts kept (ties: the first)."""
-    from factory.mujoco_model import build_mujoco_world
-
-    cm = ContactModel(task.scene)
-    world = build_mujoco_world(task.scene)
-    prims = {}
-    for i, (kind, start) in enumerate(PRIMITIVES):
-        best: tuple[float, Plan] | None = None
-        for c in range(cfg.candidates):
-            plan = build_candidate(cm, task, kind, start, cfg, 1000 * i + c)
-            if plan is None:
-                if log:
-                    log(f"{kind} from {start}: candidate {c} did not reach its phase targets")
-                continue
-            score = validate(task, plan, cfg, world, cm, cfg.validation_starts, 1000 * i + c)
-            if log:
-                log(f"{kind} from {start}: candidate {c} ends at its plan from {score:.0%} of MuJoCo starts")
-            if best is None or score > best[0]:
-                best = (score, plan)
-            if score == 1.0:
-                break
-        if best is None:
-            raise LibraryBuildFailed(f"no build of the {kind} primitive from a {start} slot reached its targets")
-        score, plan = best
-        prims[(kind, start)] = Primitive(kind, start, relative(plan.segments, plan.q0[:7]), score)
-    return _encode(cfg.key(task), _jsonable(asdict(cfg)), prims)
-
-
-def _encode(key: str, settings: dict, prims: dict) -> Library:
+def encode(key: str, settings: dict, prims: dict) -> Library:
     return Library(key, _content_hash(_arrays(key, settings, prims)), settings, prims)
 
 
@@ -345,7 +296,7 @@ def _content_hash(arrays: dict[str, np.ndarray]) -> str:
     return h.hexdigest()
 
 
-def _to_bytes(key: str, settings: dict, prims: dict) -> bytes:
+def library_bytes(key: str, settings: dict, prims: dict) -> bytes:
     buf = io.BytesIO()
     np.savez(buf, **_arrays(key, settings, prims))  # type: ignore[arg-type]
     return buf.getvalue()
@@ -406,7 +357,7 @@ def load_library(task: Task, cfg: LibraryConfig, sha256: str | None = None, root
             raise LibraryMismatch(f"roadmap library {key} (sha256 {sha256[:12]}) is not in {path.parent}")
         return None
     lib = decode(path.read_bytes())
-    if lib.settings != _jsonable(asdict(cfg)) or lib.key != key:
+    if lib.settings != jsonable(asdict(cfg)) or lib.key != key:
         raise LibraryMismatch(
             f"roadmap library {path} was built with other settings; rebuild it: factory roadmap build"
         )
@@ -414,15 +365,3 @@ def load_library(task: Task, cfg: LibraryConfig, sha256: str | None = None, root
         raise LibraryMismatch(f"roadmap library {path} has sha256 {lib.sha256[:12]}, the job needs {sha256[:12]}")
     _LOADED[(str(path), sha256)] = lib
     return lib
-
-
-def ensure_library(task: Task, cfg: LibraryConfig, root: Path | None = None, log=None) -> Library:
-    """The library for (task, cfg), built and written atomically if it is not there yet."""
-    lib = load_library(task, cfg, root=root)
-    if lib is not None:
-        return lib
-    lib = build_library(task, cfg, log)
-    path = library_path(lib.key, root)
-    path.parent.mkdir(parents=True, exist_ok=True)
-    atomic_write_bytes(path, _to_bytes(lib.key, lib.settings, lib.primitives))
-    return load_library(task, cfg, root=root) or lib

@@ -17,10 +17,10 @@ from pathlib import Path
 import numpy as np
 
 from factory import se3
+from factory.contact.scene import Box, BoxGeom, ContactParams, ObjectSpec, Pose, Scene, SimParams, Sphere
+from factory.contact.urdf import Primitive, load_robot
 from factory.errors import FactoryError
-from factory.scene import Box, BoxGeom, ContactParams, ObjectSpec, Pose, Scene, SimParams, Sphere
-from factory.tasks.base import Camera, FreeObjectTask
-from factory.urdf import Primitive, load_robot
+from factory.tasks.base import Camera, FingerHand, FreeObjectTask
 
 URDF = "allegro_hand_description/urdf/allegro_right_hand.urdf"
 CUBE = 0.06  # m, side
@@ -155,58 +155,51 @@ SUCCESS_POSITION = 0.03  # m
 SUCCESS_ORIENTATION = 0.4  # rad
 
 
-def _regrasp(scene: Scene):
-    from factory.planning.hand_grasp import HandGraspConfig
-    from factory.planning.regrasp import FingerRegrasp
-
+def finger_hand(scene: Scene) -> FingerHand:
     # Thumb opposite index and middle is the grasp the sampler makes most reliably (80 %, against
     # 61 % with all four; docs/contact_model.md); the four-finger set adds the ring finger's push.
     # 60 closed poses per finger, not 12: once the cube has moved 1 cm off the palm's centre,
     # 12 tries found a three-finger grasp 2 times in 20 and 60 tries 10 (14 ms a sample).
-    return FingerRegrasp(
+    return FingerHand(
         groups=FINGERS,
         finger_sets=(("index", "middle", "thumb"), ("index", "middle", "ring", "thumb")),
         open=tuple(float(x) for x in open_pose(scene)),
-        grasp=HandGraspConfig(tries=60),
+        grasp={"tries": 60},
     )
 
 
-def rrt_settings():
-    """Contact-RRT on the hand (measured in docs/planning_and_execution.md, "AllegroHand-Yaw"):
-    - several PlanContact steps per extension (a fresh grasp needs a few squeezing steps before
-      the cube turns: one step per node grew 0.3 rad of yaw in 1000 nodes, eight 1.6 rad in 3000);
-    - an extension from every new grasp at once (`extend_after_grasp`): with the fingers a gap
-      from the cube its B is small and the reachability metric seldom picks it otherwise;
-    - a larger trust region than on the arms (0.15 rad; the reference uses 0.2 with h = 0.1);
-    - regrasps from the node nearest a sampled subgoal (the tree's frontier, as the reference
-      code does), not from a uniformly drawn node;
-    - the task's weights (position 20x, as Greedy Search), and forward steps kept within 1 cm of
-      the palm's centre (`keep_margin`).
-    """
-    from factory.planning.plan_contact import PlanContactConfig
-    from factory.planning.rrt import RRTConfig
+# Contact-RRT on the hand (measured in docs/planning_and_execution.md, "AllegroHand-Yaw"):
+# - several PlanContact steps per extension (a fresh grasp needs a few squeezing steps before
+#   the cube turns: one step per node grew 0.3 rad of yaw in 1000 nodes, eight 1.6 rad in 3000);
+# - an extension from every new grasp at once (`extend_after_grasp`): with the fingers a gap
+#   from the cube its B is small and the reachability metric seldom picks it otherwise;
+# - a larger trust region than on the arms (0.15 rad; the reference uses 0.2 with h = 0.1);
+# - regrasps from the node nearest a sampled subgoal (the tree's frontier, as the reference
+#   code does), not from a uniformly drawn node;
+# - the task's weights (position 20x, as Greedy Search: `weights` None), and forward steps kept
+#   within 1 cm of the palm's centre (`keep_margin`).
+RRT_SETTINGS = {
+    "max_nodes": 4000,
+    "extend_steps": 8,
+    "extend_after_grasp": True,
+    "grasp_parent": "nearest",
+    "refine_unreached": True,
+    "contact": {
+        "weights": None,
+        "squeeze_weight": 0.0,
+        "selection": "first",
+        "trust_region": 0.15,
+        "keep_margin": True,
+    },
+}
 
-    return RRTConfig(
-        max_nodes=4000,
-        extend_steps=8,
-        extend_after_grasp=True,
-        grasp_parent="nearest",
-        refine_unreached=True,
-        contact=PlanContactConfig(squeeze_weight=0.0, selection="first", trust_region=0.15, keep_margin=True),
-    )
-
-
-def greedy_settings():
-    """Greedy Search on the hand (measured in docs/planning_and_execution.md, "AllegroHand-Yaw"):
-    a larger grasp budget than on the arms (300, not 120: most sampled grasps cannot turn the cube
-    toward the goal from where it lies), planning until within half the success thresholds (a
-    quarter, as on the arms, cost many more segments for the last 0.1 rad), and forward steps that
-    keep the cube 3 cm inside its bounds (`keep_margin`), i.e. within 1 cm of the palm's centre,
-    where the fingers can still grasp it."""
-    from factory.planning.greedy import GreedyConfig
-    from factory.planning.plan_contact import PlanContactConfig
-
-    return GreedyConfig(max_grasps=300, goal_fraction=0.5, contact=PlanContactConfig(keep_margin=True))
+# Greedy Search on the hand (measured in docs/planning_and_execution.md, "AllegroHand-Yaw"): a
+# larger grasp budget than on the arms (300, not 120: most sampled grasps cannot turn the cube
+# toward the goal from where it lies), planning until within half the success thresholds (a
+# quarter, as on the arms, cost many more segments for the last 0.1 rad), and forward steps that
+# keep the cube 3 cm inside its bounds (`keep_margin`), i.e. within 1 cm of the palm's centre,
+# where the fingers can still grasp it.
+GREEDY_SETTINGS = {"max_grasps": 300, "goal_fraction": 0.5, "contact": {"keep_margin": True}}
 
 
 def make_task(name: str = "allegro_hand_yaw", goal_sampler: str | None = None) -> FreeObjectTask:
@@ -254,8 +247,8 @@ def make_task(name: str = "allegro_hand_yaw", goal_sampler: str | None = None) -
         # greedy plans stalled there (measured on seeds 1-8: 5 of 8 within the thresholds at 20x,
         # 3 of 6 at 5x).
         contact_weights=(20.0, 20.0, 20.0, 1.0, 1.0, 1.0),
-        regrasp=_regrasp(scene),
-        planner_settings={"greedy": greedy_settings(), "rrt": rrt_settings()},
+        regrasp=finger_hand(scene),
+        planner_settings={"greedy": GREEDY_SETTINGS, "rrt": RRT_SETTINGS},
         init_pose=rest,
         goal_sampler=goal_sampler,
         entropy_cell_size=0.01,

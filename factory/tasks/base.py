@@ -2,14 +2,15 @@
 
 from __future__ import annotations
 
+from collections.abc import Mapping
 from dataclasses import dataclass, field
-from typing import Literal, get_args
+from typing import Any, Literal, get_args
 
 import numpy as np
 
 from factory import se3
+from factory.contact.scene import Box, Scene
 from factory.errors import BadConfig
-from factory.scene import Box, Scene
 from factory.se3 import unwrap_near, wrap_angle
 
 # The paper's data splits of a task that draws each demo's goal (JobSpec.split; see
@@ -26,6 +27,19 @@ class Camera:
     distance: float = 2.6
     elevation: float = -60.0
     azimuth: float = 180.0
+
+
+@dataclass(frozen=True)
+class FingerHand:
+    """A hand whose fingers regrasp the object, as data: each finger's joints (in the URDF's
+    order), the finger sets one grasp may use, the open hand's joints, and overrides of the hand
+    grasp sampler's settings (field name -> value). The planners build their regrasp strategy from
+    it (factory.planning.regrasp.regrasp_of); a task never imports planner code."""
+
+    groups: Mapping[str, tuple[str, ...]]
+    finger_sets: tuple[tuple[str, ...], ...]
+    open: tuple[float, ...]
+    grasp: Mapping[str, Any] = field(default_factory=dict)
 
 
 @dataclass(frozen=True)
@@ -57,12 +71,13 @@ class Task:
     # dominates, the cylinder drifts to the pose bounds and grasps stop reaching it (measured on
     # 8 seeds: 3 of 8 greedy plans reach the goal at W = 1, 8 of 8 at 10).
     contact_weights: tuple[float, ...] = (10.0, 10.0, 1.0)
-    # How a planner regrasps: a factory.planning.regrasp strategy (None: the arms' sweep sampler
-    # and transit planner, configured by the planner's own settings).
-    regrasp: object | None = None
-    # The task's own settings for a planner (planner name -> its settings dataclass), used where
-    # a job gives none; a planner not named here runs with its registry defaults.
-    planner_settings: dict[str, object] = field(default_factory=dict)
+    # How a planner regrasps: None, the arms' sweep sampler and transit planner configured by the
+    # planner's own settings; a FingerHand, the fingers' (factory.planning.regrasp.regrasp_of).
+    regrasp: FingerHand | None = None
+    # The task's own settings for a planner, as data: planner name -> overrides of the registry's
+    # default settings (field name -> value, nested for nested settings; factory.registry.overridden).
+    # A job that gives its own settings replaces them; a planner not named runs with the defaults.
+    planner_settings: Mapping[str, Mapping[str, Any]] = field(default_factory=dict)
     entropy_cell_size: float = 0.05  # m, side of the xy cells of the velocity entropy
     pose_layout: str = "x, y, yaw unwrapped"  # the columns of an object pose, as the manifest states them
     camera: Camera = field(default_factory=Camera)
@@ -73,7 +88,7 @@ class Task:
     # weight), so without the rule a plan may turn the cube in the air where MuJoCo drops it.
     support_points: int = 0
     support_gap: float = 0.003  # m
-    # s: a closed-loop evaluation episode's time limit (factory/evaluation.py). IiwaBimanual's greedy
+    # s: a closed-loop evaluation episode's time limit (factory/sim/evaluation.py). IiwaBimanual's greedy
     # demos take 68 s (median) and 106 s (longest): 300 s leaves them more than 2.5 times that.
     eval_time_limit: float = 300.0
 
@@ -194,7 +209,7 @@ class FreeObjectTask(Task):
     def sample_episode(self, rng: np.random.Generator, split: Split) -> tuple[np.ndarray, np.ndarray]:
         """A demo's start object pose and goal under one of the paper's data splits (the factory's
         own rule, split None, is sample_object_pose and then sample_goal, with the robot drawn in
-        between: factory.demo.make_demo keeps that order). Every pose rests on the palm at the
+        between: factory.sim.demo.make_demo keeps that order). Every pose rests on the palm at the
         height its orientation needs; starts lie around the palm's centre (init_pose's xy), goals
         at the task goal's xy (the same place on the AllegroHand tasks).
 

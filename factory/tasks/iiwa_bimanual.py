@@ -10,7 +10,7 @@ from __future__ import annotations
 
 import numpy as np
 
-from factory.scene import (
+from factory.contact.scene import (
     ContactParams,
     Cylinder,
     Inertial,

@@ -4,11 +4,14 @@ from __future__ import annotations
 
 from dataclasses import dataclass, replace
 from pathlib import Path
+from typing import TYPE_CHECKING
 
 import numpy as np
 
-from factory.rollout import Rollout
 from factory.tasks import Task
+
+if TYPE_CHECKING:  # only named in annotations: rendering needs no planner (docs/architecture.md)
+    from factory.sim.rollout import Rollout
 
 
 class Recorded:
@@ -78,7 +81,7 @@ def _frames(task: Task, clips: list[Clip], width: int, height: int, stride: int 
     chunk and distance to the goal."""
     import mujoco
 
-    from factory.mujoco_model import build_mujoco_world
+    from factory.sim.mujoco_model import build_mujoco_world
 
     world = build_mujoco_world(task.scene, render=True)
     mujoco.mj_forward(world.model, world.data)

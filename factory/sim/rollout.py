@@ -18,9 +18,9 @@ import numpy as np
 
 from factory.contact import ContactModel
 from factory.errors import BadConfig, require_positive
-from factory.mujoco_model import MujocoWorld, object_tilt
 from factory.planning.plan import CONTACT, TRANSIT, Plan, Segment
 from factory.planning.plan_contact import PlanContactConfig, plan_contact
+from factory.sim.mujoco_model import MujocoWorld, object_tilt
 from factory.tasks import Task
 
 EXECUTION_MODES = ("open-loop", "closed-loop")

@@ -14,8 +14,8 @@ from dataclasses import dataclass, field
 import numpy as np
 import pinocchio as pin
 
+from factory.contact.scene import Inertial, Scene, link_frames, relative, sphere_name
 from factory.errors import BadConfig
-from factory.scene import Inertial, Scene, link_frames, relative, sphere_name
 
 
 @dataclass(frozen=True)

@@ -23,7 +23,7 @@ from pathlib import Path
 
 import numpy as np
 
-from factory.store import DatasetStore, StoreError
+from factory.data.format import DatasetStore, StoreError
 
 FORMATS = ("diffusion-policy", "lerobot")
 LEROBOT_VERSION = "v3.0"
@@ -195,7 +195,7 @@ def _write_video(store: DatasetStore, version: str, v: VersionArrays, path: Path
     at the dataset's rate: frame k is step k, at k / fps, as LeRobot's v3.0 layout expects."""
     import imageio.v2 as imageio
 
-    from factory.render import Clip, _frames
+    from factory.sim.render import Clip, _frames
     from factory.tasks import get_task
 
     task = get_task(v.task)

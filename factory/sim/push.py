@@ -14,7 +14,7 @@ from dataclasses import asdict, dataclass
 import numpy as np
 
 from factory.contact import ContactModel
-from factory.mujoco_model import build_mujoco_world
+from factory.sim.mujoco_model import build_mujoco_world
 from factory.tasks import Task
 
 SETTLE_S = 1.0

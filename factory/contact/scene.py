@@ -1,7 +1,7 @@
 """A task's scene written once: geometry, masses, friction, limits and gains as plain dataclasses.
 
-Both simulators are compiled from these objects (`factory.planning_model` for Pinocchio,
-`factory.mujoco_model` for MuJoCo), so nothing is copied by hand between them.
+Both simulators are compiled from these objects (`factory.contact.planning_model` for Pinocchio,
+`factory.sim.mujoco_model` for MuJoCo), so nothing is copied by hand between them.
 Poses follow the SDF convention: a link's pose is given in its robot's model frame at the zero
 configuration, as (xyz, rpy) with R = Rz(yaw) Ry(pitch) Rx(roll); a joint sits at its child
 link's origin and its axis is given in the model frame.

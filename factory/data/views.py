@@ -6,7 +6,7 @@ from __future__ import annotations
 
 import numpy as np
 
-from factory.entropy import demo_events
+from factory.data.entropy import demo_events
 from factory.tasks import Task
 
 CURVE_POINTS = 51  # samples of each demo's normalised distance-to-goal curve

@@ -37,7 +37,7 @@ from dataclasses import dataclass, field
 from datetime import timedelta
 from pathlib import Path
 
-from factory.store import (
+from factory.data.format import (
     FORMAT_VERSION,
     MANIFEST,
     VERSION_RE,

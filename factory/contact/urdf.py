@@ -1,4 +1,4 @@
-"""Read a fixed-base URDF into the scene's dataclasses (factory.scene.Robot).
+"""Read a fixed-base URDF into the scene's dataclasses (factory.contact.scene.Robot).
 
 URDF gives each joint's origin in its parent link's frame and its axis in the child's frame; the
 scene wants every link's pose in the robot's model frame at q = 0 and every axis in that frame,
@@ -18,8 +18,8 @@ from pathlib import Path
 
 import numpy as np
 
+from factory.contact.scene import BoxGeom, Inertial, Joint, Link, Pose, Robot, Sphere, matrix_to_rpy, rpy_to_matrix
 from factory.errors import BadConfig
-from factory.scene import BoxGeom, Inertial, Joint, Link, Pose, Robot, Sphere, matrix_to_rpy, rpy_to_matrix
 
 
 @dataclass(frozen=True)

@@ -9,15 +9,29 @@ import numpy as np
 
 from factory.contact import ContactModel
 from factory.errors import FactoryError
-from factory.mujoco_model import MujocoWorld, build_mujoco_world
 from factory.planning.collision import min_clearance
 from factory.planning.plan import Plan
-from factory.planning.registry import PLANNERS, planner_config
-from factory.rollout import Rollout, RolloutConfig, rollout_plan
+from factory.planning.registry import PLANNERS, task_settings
+from factory.sim.mujoco_model import MujocoWorld, build_mujoco_world
+from factory.sim.primitives import prepare_roadmap
+from factory.sim.rollout import Rollout, RolloutConfig, rollout_plan
 from factory.tasks import Task
 from factory.tasks.base import Split
 
 START_SPREAD = 0.5  # rad: start joints are drawn within this of the park pose
+
+
+# Planners whose settings name something built outside the code: settings -> the settings a job
+# records, with it resolved (the roadmap's library: built in MuJoCo if missing, its sha256 filled in).
+PREPARE = {"roadmap": prepare_roadmap}
+
+
+def planner_config(task: Task, planner: str, cfg=None):
+    """The settings `planner` runs with on `task`: `cfg` if given, else the registry's defaults
+    with the task's overrides (factory.planning.registry.task_settings); then prepared (PREPARE)."""
+    cfg = task_settings(task, planner, cfg)
+    prepare = PREPARE.get(planner)
+    return prepare(task, cfg) if prepare is not None else cfg
 
 
 def start_state(

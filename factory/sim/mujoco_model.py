@@ -14,7 +14,7 @@ from dataclasses import dataclass
 import mujoco
 import numpy as np
 
-from factory.scene import (
+from factory.contact.scene import (
     Cylinder,
     Scene,
     link_frames,

@@ -29,11 +29,11 @@ from scipy.spatial.transform import Rotation
 
 from factory import se3
 from factory.contact import ContactModel
-from factory.demo import start_state
 from factory.errors import FactoryError
-from factory.mujoco_model import build_mujoco_world, object_tilt
-from factory.rollout import RolloutConfig
 from factory.se3 import nearest_canonical
+from factory.sim.demo import start_state
+from factory.sim.mujoco_model import build_mujoco_world, object_tilt
+from factory.sim.rollout import RolloutConfig
 from factory.tasks import get_task
 
 TEST_BOX = (0.3, 0.6)  # m, side lengths of the evaluation start region (x, y)
@@ -459,7 +459,7 @@ def _plan(actor: Actor, cfg: EvalConfig, task, states, history, goal, live, seed
 def episode_end(task, pose, max_tilt_so_far: float, max_tilt: float = DATA_MAX_TILT, goal=None) -> str | None:
     """How an episode whose object is now at `pose`, having tilted at most `max_tilt_so_far` rad,
     ends: LEFT_BOUNDS, TIPPED_OVER (tasks whose object must stay upright), SUCCESS, or None (not
-    yet). The bounds and tilt are the tests a demo's execution must pass (factory/rollout.py), so
+    yet). The bounds and tilt are the tests a demo's execution must pass (factory/sim/rollout.py), so
     the policy is held to what its data was. A free object out of its bounds has been DROPPED."""
     if not task.within_bounds(pose):
         return LEFT_BOUNDS if task.upright else DROPPED

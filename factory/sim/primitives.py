@@ -1,0 +1,101 @@
+"""The roadmap's primitive library built and checked in MuJoCo: each primitive kind planned a few
+times (factory.planning.roadmap_library.build_candidate), every candidate executed from perturbed
+starts without resets, the one that ends at its planned end most often kept, and the library
+written once as its content-addressed file. Also the roadmap planner's preparation: the settings
+a job records, with the library's sha256 filled in (built first if it is missing)."""
+
+from __future__ import annotations
+
+from dataclasses import asdict, replace
+from pathlib import Path
+
+import numpy as np
+
+from factory import se3
+from factory.contact import ContactModel
+from factory.fsio import atomic_write_bytes
+from factory.planning.plan import Plan
+from factory.planning.roadmap import RoadmapConfig
+from factory.planning.roadmap_library import (
+    PRIMITIVES,
+    Library,
+    LibraryBuildFailed,
+    LibraryConfig,
+    Primitive,
+    build_candidate,
+    encode,
+    jsonable,
+    library_bytes,
+    library_path,
+    load_library,
+    relative,
+)
+from factory.sim.mujoco_model import build_mujoco_world
+from factory.sim.rollout import RolloutConfig, chunk_plan, execute_chunks_without_resets
+from factory.tasks.base import Task
+
+
+def validate(task: Task, plan: Plan, cfg: LibraryConfig, world, cm: ContactModel, starts: int, seed: int) -> float:
+    """Fraction of `starts` perturbed starts from which the primitive, executed in MuJoCo without
+    resets (closed loop), ends within 1 cm and 0.2 rad of its planned end."""
+    rng = np.random.default_rng([cfg.seed, seed, 7])
+    q_end = plan.final_q[:7]
+    ok = 0
+    for _ in range(starts):
+        dp = np.zeros(7)
+        dp[:2] = rng.uniform(-cfg.perturbation[0], cfg.perturbation[0], 2)
+        q0 = plan.q0.copy()
+        q0[:7] = se3.yaw_goal(plan.q0[:7] + dp, rng.uniform(-cfg.perturbation[1], cfg.perturbation[1]))
+        out = execute_chunks_without_resets(replace(task, goal=q_end), world, chunk_plan(plan), q0, RolloutConfig(), cm)
+        dp_err, dr_err = se3.pose_errors(out.final_pose, q_end)
+        ok += int(dp_err < 0.01 and dr_err < 0.2 and out.divergences == 0)
+    return ok / starts
+
+
+def build_library(task: Task, cfg: LibraryConfig = LibraryConfig(), log=None) -> Library:
+    """Build every primitive: `cfg.candidates` seeded builds each, the one that ends at its planned
+    end from most perturbed MuJoCo starts kept (ties: the first)."""
+    cm = ContactModel(task.scene)
+    world = build_mujoco_world(task.scene)
+    prims = {}
+    for i, (kind, start) in enumerate(PRIMITIVES):
+        best: tuple[float, Plan] | None = None
+        for c in range(cfg.candidates):
+            plan = build_candidate(cm, task, kind, start, cfg, 1000 * i + c)
+            if plan is None:
+                if log:
+                    log(f"{kind} from {start}: candidate {c} did not reach its phase targets")
+                continue
+            score = validate(task, plan, cfg, world, cm, cfg.validation_starts, 1000 * i + c)
+            if log:
+                log(f"{kind} from {start}: candidate {c} ends at its plan from {score:.0%} of MuJoCo starts")
+            if best is None or score > best[0]:
+                best = (score, plan)
+            if score == 1.0:
+                break
+        if best is None:
+            raise LibraryBuildFailed(f"no build of the {kind} primitive from a {start} slot reached its targets")
+        score, plan = best
+        prims[(kind, start)] = Primitive(kind, start, relative(plan.segments, plan.q0[:7]), score)
+    return encode(cfg.key(task), jsonable(asdict(cfg)), prims)
+
+
+def ensure_library(task: Task, cfg: LibraryConfig, root: Path | None = None, log=None) -> Library:
+    """The library for (task, cfg), built and written atomically if it is not there yet."""
+    lib = load_library(task, cfg, root=root)
+    if lib is not None:
+        return lib
+    lib = build_library(task, cfg, log)
+    path = library_path(lib.key, root)
+    path.parent.mkdir(parents=True, exist_ok=True)
+    atomic_write_bytes(path, library_bytes(lib.key, lib.settings, lib.primitives))
+    return load_library(task, cfg, root=root) or lib
+
+
+def prepare_roadmap(task: Task, cfg: RoadmapConfig) -> RoadmapConfig:
+    """The settings with the library's sha256 filled in, the library built first if it is not in
+    the library folder yet (factory.planning.roadmap_library.library_dir)."""
+    if cfg.library_sha256 is not None:
+        load_library(task, cfg.library, cfg.library_sha256)  # LibraryMismatch if it is not that one
+        return cfg
+    return replace(cfg, library_sha256=ensure_library(task, cfg.library).sha256)
