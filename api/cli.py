@@ -204,7 +204,8 @@ def _cmd_generate(args) -> int:
 
     from api.report import format_table
     from schemas.api import DatasetSummary
-    from workers.job import JobCancelled, JobFailed, run_job
+    from workers.errors import JobCancelled, JobFailed
+    from workers.job import run_job
 
     bar = tqdm(
         total=spec.num_demos, unit="demo", desc="accepted", file=sys.stderr, dynamic_ncols=True, disable=args.quiet

@@ -116,7 +116,8 @@ def run_dagger(
 ) -> list[RoundReport]:
     """The rounds (module docstring); returns every round's report (also in out/dagger.json)."""
     from workers.derive import derive
-    from workers.job import JobFailed, run_job
+    from workers.errors import JobFailed
+    from workers.job import run_job
 
     out.mkdir(parents=True, exist_ok=True)
     man = load_manifest(store, version)

@@ -12,7 +12,9 @@ from api.db import JobDB
 from factory.data.format import DatasetStore, failpoint
 from schemas.job import TERMINAL_STATES, JobSpec, JobState, new_job_id
 from schemas.manifest import load_manifest
-from workers.job import CancelRefused, CancelToken, JobCancelled, JobFailed, JobResult, final_counts, run_job
+from workers.errors import CancelRefused, JobCancelled, JobFailed
+from workers.job import CancelToken, JobResult, run_job
+from workers.manifest import final_counts
 
 __all__ = ["CancelRefused", "JobManager", "is_terminal"]
 

@@ -94,7 +94,8 @@ def test_settings_and_the_task_are_part_of_the_data_identity(task):
 
 
 def test_a_job_refuses_to_resume_staging_made_with_other_settings(ray_info, tmp_path):
-    from workers.job import StaleStaging, run_job
+    from workers.errors import StaleStaging
+    from workers.job import run_job
 
     store = Store(tmp_path)
     shards = tmp_path / "staging" / "job-000000000001" / "shards"

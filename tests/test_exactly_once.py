@@ -26,6 +26,7 @@ import pytest
 import factory.data.bucket
 import factory.data.format
 import factory.data.store
+import workers.errors
 import workers.job
 from api.db import JobDB
 from api.jobs import CancelRefused, JobManager
@@ -381,7 +382,7 @@ def test_a_job_whose_lease_is_taken_over_fails_without_publishing(s3_server, pla
     lease_key = open_store(home).bucket.key("staging", job_id, "lease.json")
     monkeypatch.setattr(workers.job, "failpoint", taken_over)
     monkeypatch.setenv("FACTORY_LEASE_SECONDS", "0.4")  # renewals every 0.1 s
-    with pytest.raises(workers.job.JobFailed, match="lost its lease"):
+    with pytest.raises(workers.errors.JobFailed, match="lost its lease"):
         workers.job.run_job(SPEC, home, job_id=job_id, clean=False)
     store = open_store(home)
     assert store.versions() == []

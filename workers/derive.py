@@ -27,8 +27,9 @@ from factory.data.store import open_store
 from factory.tasks import Task, get_task
 from schemas.derive import DeriveRule, compare
 from schemas.manifest import DemoRecord, Lineage, Manifest, ManifestBody, SourceVersion, identity_sha256, load_manifest
+from workers.assemble import Layout, layout_figures, write_version
 from workers.errors import WorkerError
-from workers.job import Layout, layout_figures, provenance, write_version
+from workers.manifest import provenance
 
 DERIVE_FORMAT = 1  # of the selection procedure: part of every derived version's data identity
 DATA = ("object_pose", "robot_q", "action")
