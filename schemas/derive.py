@@ -33,6 +33,8 @@ DEMO_MEASURES: dict[str, str] = {
     "chunks": "executed chunks (episodes)",
     "position_error": "final position error of the execution (m)",
     "orientation_error": "final orientation error of the execution (rad)",
+    "attempt": "its attempt number in the job that made it (a job takes its first accepted attempts, "
+    "so the lowest-attempt part of a version is what a smaller job of the same seed publishes)",
     "entropy": "its own entropy contribution: the mean surprisal of its velocity samples under the "
     "candidates' per-cell direction histograms (the average of linear, base 16, and angular, base 3)",
     "planner": "the planner that made it",
@@ -58,11 +60,13 @@ DemoMeasure = Literal[
     "chunks",
     "position_error",
     "orientation_error",
+    "attempt",
     "entropy",
     "planner",
 ]
 ChunkMeasure = Literal["progress", "steps"]
 RankMeasure = Literal[
+    "attempt",
     "chunks",
     "entropy",
     "min_progress",

@@ -83,6 +83,20 @@ def test_derive_is_deterministic_across_homes(home, tiny_dataset, tmp_path):
     assert c.manifest.data_identity_sha256 != a.manifest.data_identity_sha256
 
 
+def test_the_lowest_attempts_are_what_a_smaller_job_publishes(home):
+    """A size control for a filter: the first half by attempt is the demos a job of the same seed
+    and half the demos takes (it takes its first accepted attempts)."""
+    src = home.manifest("v1")
+    first = derive(DeriveRule(sources=["v1"], keep=KeepRule(measure="attempt", fraction=0.5)), store=home).manifest
+    assert [d.source_demo for d in first.demos] == [0]
+    assert first.demos[0].attempt == min(d["attempt"] for d in src["demos"])
+    later = derive(
+        DeriveRule(sources=["v1"], where=[DemoFilter(measure="attempt", op=">", value=src["demos"][0]["attempt"])]),
+        store=home,
+    ).manifest
+    assert [d.source_demo for d in later.demos] == [1]
+
+
 def test_a_rule_that_selects_nothing_is_refused_in_one_line(home):
     r = cli("datasets", "derive", "v1", "--where", "success == false", "--home", str(home.home))
     assert r.returncode == 2 and r.stderr.count("\n") == 1, r.stderr

@@ -173,6 +173,7 @@ def candidates(task: Task, rule: DeriveRule, sources: list[Source]) -> list[Cand
                 "chunks": float(len(eps)),
                 "position_error": rec.position_error,
                 "orientation_error": rec.orientation_error,
+                "attempt": float(rec.attempt),
                 "entropy": float(surprisal[k]),
                 "planner": s.manifest.planner,
             }
