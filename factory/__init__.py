@@ -1,6 +1,8 @@
-"""contact-factory's core: scenes, tasks, contact model, planners, MuJoCo execution, evaluation, entropy, store.
-
-It imports nothing from the packages above it (workers, trainer, api, deploy); see docs/architecture.md.
+"""contact-factory's core, in five parts from the bottom up: contact (scene, URDF, kinematics and the
+smoothed contact model), tasks, planning, sim (MuJoCo execution, demos, renders, evaluation) and
+data (the store and its backends, exports, views, entropy, provenance); a part imports only those
+below it. The core imports nothing from the packages above it (workers, trainer, api, deploy); see
+docs/architecture.md.
 """
 
 import os

@@ -1,1 +1,3 @@
-"""Planners over the smoothed contact model: PlanContact, SampleGrasp, transits, Greedy, Contact-RRT."""
+"""Planners over the smoothed contact model: PlanContact, SampleGrasp, transits, Greedy Search,
+Contact-RRT and the roadmap. Imports tasks and contact, never sim or data: planning never runs the
+simulator (the roadmap's library is built and checked in MuJoCo by factory.sim.primitives)."""

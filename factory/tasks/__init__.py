@@ -1,4 +1,5 @@
-"""Task registry: each task's scene, goal, bounds and success test, looked up by name.
+"""Task registry: each task's scene, goal, bounds and success test, looked up by name. Tasks import
+contact (the scene) and the base modules, never a planner: what a planner needs of a task is data.
 
 A task registers a builder (called on lookup, so importing the registry builds no scene) with a
 one-line summary; everything that lists tasks (CLI choices, job-spec validation, the API's
