@@ -385,6 +385,40 @@ def test_learning_curve_script_draws_the_snapshots(tiny_dataset, tmp_path):
     assert r.returncode == 2 and "no step-*.pt" in r.stderr
 
 
+def test_scaling_script_trains_nested_sizes_of_one_job_once(ray_info, tmp_path):
+    """bench/scaling.py: the smaller size is the job's first demos by attempt, each cell is
+    trained and evaluated on the same episodes, and a second call redoes nothing."""
+    from factory.data.store import Store
+    from schemas.job import JobSpec
+    from workers.job import run_job
+
+    store = Store(tmp_path / "home")
+    version = run_job(JobSpec(num_demos=2, seed=3, shard_size=1, workers=2), store.home).version
+    script = str(Path(__file__).resolve().parent.parent / "bench" / "scaling.py")
+    row = tmp_path / "row"
+    cmd = [sys.executable, script, "--source", f"greedy={store.home}:{version}", "--sizes", "2,1"]
+    cmd += ["--out", str(row), "--preset", "tiny", "--epochs", "1", "--episodes", "2", "--time-limit", "3"]
+    r = subprocess.run(cmd, capture_output=True, text=True, timeout=900)
+    assert r.returncode == 0, r.stderr
+    out = json.loads(r.stdout.strip().splitlines()[-1])
+    cells = {c["size"]: c for c in out["cells"]}
+    assert sorted(cells) == [1, 2] and cells[2]["version"] == version
+    small = store.manifest(cells[1]["version"])
+    assert small["num_demos"] == 1 and small["lineage"]["rule"]["keep"]["measure"] == "attempt"
+    full = store.manifest(version)
+    first = min(range(2), key=lambda i: full["demos"][i]["attempt"])
+    assert small["demos"][0]["demo_seed"] == full["demos"][first]["demo_seed"]
+    for c in cells.values():
+        assert c["evals"]["2960"]["success_rate"] in (0.0, 0.5, 1.0)
+    assert out["budget"] == {"preset": "tiny", "epochs": 1, "seed": 0, "threads": 1}
+    stamps = {p: p.stat().st_mtime_ns for p in row.rglob("*.pt")}
+    again = subprocess.run(cmd, capture_output=True, text=True, timeout=900)
+    assert again.returncode == 0 and json.loads(again.stdout.strip().splitlines()[-1]) == out
+    assert {p: p.stat().st_mtime_ns for p in row.rglob("*.pt")} == stamps  # nothing retrained
+    bad = subprocess.run(cmd[:4] + ["--sizes", "a", "--out", str(row)], capture_output=True, text=True)
+    assert bad.returncode == 2 and "--sizes" in bad.stderr and len(bad.stderr.strip().splitlines()) == 1
+
+
 def test_sampler_recovers_the_sequence_an_exact_denoiser_knows():
     """With a denoiser that predicts the true noise for a known x0, the strided ancestral sampler
     (and its warm-started variant) must land on x0, and caching the condition changes nothing."""
