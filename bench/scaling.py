@@ -209,7 +209,7 @@ def table(results: list[dict], planners: list[str], sizes: list[int], seeds: lis
     head = "| demos | " + " | ".join(planners) + (" | gap |" if len(planners) == 2 else " |")
     rows = [head, "|" + "---|" * (len(planners) + 1 + (len(planners) == 2))]
     for size in sizes:
-        rates = []
+        rates: list[float | None] = []
         cells = []
         for p in planners:
             r = by.get((p, size))
@@ -222,7 +222,8 @@ def table(results: list[dict], planners: list[str], sizes: list[int], seeds: lis
             rates.append(sum(per) / len(per))
         gap = ""
         if len(planners) == 2:
-            gap = f" {100 * (rates[0] - rates[1]):+.0f} |" if None not in rates else " – |"
+            a, b = rates
+            gap = f" {100 * (a - b):+.0f} |" if a is not None and b is not None else " – |"
         rows.append(f"| {size} | " + " | ".join(cells) + " |" + gap)
     return "\n".join(rows)
 

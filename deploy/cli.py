@@ -22,8 +22,10 @@ def server_main(argv=None) -> int:
     p.add_argument("--threads", type=int, default=None, help="torch CPU threads for inference")
     p.add_argument("--log-level", default="warning")
     from trainer.device import add_device_arg, device_or_exit  # torch: the server's side only
+    from trainer.policy import add_inference_steps_arg
 
     add_device_arg(p)
+    add_inference_steps_arg(p)
     args = p.parse_args(argv)
     if not 0 < args.port < 65536:
         p.error("--port must be in 1..65535")
@@ -39,11 +41,14 @@ def server_main(argv=None) -> int:
     import uvicorn
 
     from deploy.server import create_app
+    from trainer.errors import BadTrainConfig
 
     if args.threads:
         torch.set_num_threads(args.threads)
     try:
-        app = create_app(checkpoint, args.host, device=device, adjust=adjust)
+        app = create_app(checkpoint, args.host, device=device, adjust=adjust, inference_steps=args.inference_steps)
+    except BadTrainConfig as e:
+        p.error(f"--inference-steps: {e}")
     except (RuntimeError, ValueError, KeyError) as e:
         p.error(str(e))
     print(f"policy-server: {args.checkpoint} on http://{args.host}:{args.port} (WebSocket /ws)", flush=True)
@@ -118,6 +123,7 @@ def client_main(argv=None) -> int:
         "execute": args.execute or md["execute_horizon"],
         "warm_start": args.warm_start,
         "ensemble": args.ensemble,
+        "inference_steps": md["inference_steps"],
         "dataset_version": md["dataset_version"],
         "checkpoint_sha256": md["checkpoint_sha256"],
         "task": args.sim,

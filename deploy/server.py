@@ -83,14 +83,20 @@ def _observation(policy: Policy, joints: list[str]) -> Space:
     return Space(shape=[policy.cfg.obs_horizon, policy.state_dim], names=[*names, *joints], unit=f"{unit}, rad")
 
 
-def load_served(checkpoint: str | Path, device: str | torch.device = "cpu", adjust: str | Path | None = None) -> Served:
+def load_served(
+    checkpoint: str | Path,
+    device: str | torch.device = "cpu",
+    adjust: str | Path | None = None,
+    inference_steps: int | None = None,
+) -> Served:
     """The server's policies: `checkpoint`, and with `adjust` the hybrid pair's adjustment policy
-    (of the same task and step; ValueError otherwise)."""
+    (of the same task and step; ValueError otherwise); `inference_steps` replaces both
+    checkpoints' sampling steps (Policy.with_inference_steps)."""
     from factory.tasks import get_task
     from trainer.policy import load_policy
 
     path = Path(checkpoint)
-    policy = load_policy(path, device)
+    policy = load_policy(path, device).with_inference_steps(inference_steps)
     cfg, meta = policy.cfg, policy.meta
     scene = get_task(meta["task"]).scene
     joints = list(scene.joint_names())[: policy.action_dim]
@@ -98,7 +104,7 @@ def load_served(checkpoint: str | Path, device: str | torch.device = "cpu", adju
     policies, all_spaces = {"main": policy}, {"main": spaces}
     adjust_md = None
     if adjust is not None:
-        second = load_policy(Path(adjust), device)
+        second = load_policy(Path(adjust), device).with_inference_steps(inference_steps)
         if (second.meta["task"], second.meta["dt"]) != (meta["task"], meta["dt"]):
             raise ValueError(
                 f"--adjust-checkpoint: trained on {second.meta['task']} at {second.meta['dt']} s, "
@@ -110,6 +116,7 @@ def load_served(checkpoint: str | Path, device: str | torch.device = "cpu", adju
             obs_horizon=second.cfg.obs_horizon,
             action_horizon=second.cfg.action_horizon,
             execute_horizon=second.cfg.execute,
+            inference_steps=second.cfg.inference_steps,
             dataset_version=second.meta["dataset_version"],
             manifest_sha256=second.meta["manifest_sha256"],
             checkpoint_sha256=sha256_file(Path(adjust)),
@@ -148,11 +155,13 @@ def create_app(
     token: str | None = None,
     device: str | torch.device = "cpu",
     adjust: str | Path | None = None,
+    inference_steps: int | None = None,
 ) -> FastAPI:
-    """The app for one checkpoint (or a hybrid pair with `adjust`); refuses to build without a
-    token when it will listen beyond loopback."""
+    """The app for one checkpoint (or a hybrid pair with `adjust`, each sampled with
+    `inference_steps` when given); refuses to build without a token when it will listen beyond
+    loopback."""
     require_token = TokenGuard(host, token, TOKEN_ENV)
-    served = load_served(checkpoint, device, adjust)
+    served = load_served(checkpoint, device, adjust, inference_steps)
     app = FastAPI(title="contact-factory policy server", version="1")
     app.state.served = served
     # Counts body bytes as they arrive (chunked bodies too) and refuses NaN, Infinity and

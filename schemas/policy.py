@@ -23,6 +23,7 @@ class AdjustMetadata(BaseModel):
     obs_horizon: int
     action_horizon: int
     execute_horizon: int
+    inference_steps: int
     dataset_version: str
     manifest_sha256: str
     checkpoint_sha256: str

@@ -268,3 +268,40 @@ def test_client_bad_arguments_exit_2(server):
     assert r.returncode == 2 and "--episodes" in r.stderr
     r = run_cli("--sim", "iiwa_bimanual", "--server", server, "--execute", "61")
     assert r.returncode == 2 and "--execute" in r.stderr
+
+
+def test_fewer_inference_steps_are_served_and_evaluated_alike(tiny_checkpoint):
+    """--inference-steps: the policy samples with that many strided steps (another chunk for the
+    same seed), the server states it, and the client's episodes equal trainer eval's."""
+    policy = load_policy(tiny_checkpoint)
+    obs, goal = obs_goal(batch=2)
+    fast = policy.with_inference_steps(3)
+    assert fast.cfg.inference_steps == 3 and policy.cfg.inference_steps != 3
+    a = policy.act(obs, goal, torch.Generator().manual_seed(1))
+    b = fast.act(obs, goal, torch.Generator().manual_seed(1))
+    assert a.shape == b.shape and not np.allclose(a, b)
+    url, proc = start_server(tiny_checkpoint, "--inference-steps", "3")
+    try:
+        assert httpx.get(url + "/metadata").json()["inference_steps"] == 3
+        common = ["--episodes", "2", "--seed", "5", "--time-limit", "6", "--json"]
+        ev = run_eval("--checkpoint", str(tiny_checkpoint), "--inference-steps", "3", *common)
+        cl = run_cli("--sim", "iiwa_bimanual", "--server", url.replace("http", "ws"), *common)
+        assert ev.returncode == 0 and cl.returncode == 0, (ev.stderr, cl.stderr)
+        m_ev, m_cl = json.loads(ev.stdout.splitlines()[-1]), json.loads(cl.stdout.splitlines()[-1])
+        assert m_ev["inference_steps"] == m_cl["inference_steps"] == 3
+        keys = ["success_rate", "position_error_mean", "orientation_error_mean", "duration_s_mean"]
+        assert {k: m_cl[k] for k in keys} == {k: m_ev[k] for k in keys}
+    finally:
+        proc.terminate()
+        proc.wait(30)
+    for bad in ("0", str(policy.cfg.train_steps + 1)):
+        r = run_eval("--checkpoint", str(tiny_checkpoint), "--inference-steps", bad, "--episodes", "1")
+        assert r.returncode == 2 and "--inference-steps" in r.stderr and len(r.stderr.strip().splitlines()) == 1
+    r = subprocess.run(
+        [sys.executable, "-m", "deploy.cli", "--checkpoint", str(tiny_checkpoint), "--inference-steps", "0"],
+        capture_output=True,
+        text=True,
+        env=ENV,
+        timeout=120,
+    )
+    assert r.returncode == 2 and "--inference-steps" in r.stderr and len(r.stderr.strip().splitlines()) == 1

@@ -242,6 +242,9 @@ def _eval(argv) -> int:
         help="write the state each failed episode stalled at (factory.sim.evaluation.STALL_RULE) to this JSON "
         "file, for `factory generate --starts FILE` (the planner demonstrates from there)",
     )
+    from trainer.policy import add_inference_steps_arg
+
+    add_inference_steps_arg(p)
     p.add_argument("--threads", type=int, default=None, help="torch CPU threads (1 on a loaded machine)")
     add_device_arg(p)
     args = p.parse_args(argv)
@@ -258,7 +261,7 @@ def _eval(argv) -> int:
 
     from factory.sim.evaluation import format_metrics
     from trainer.evaluate import evaluate
-    from trainer.policy import load_policy
+    from trainer.policy import inference_steps_or_exit, load_policy
 
     if args.threads:
         torch.set_num_threads(args.threads)
@@ -267,6 +270,8 @@ def _eval(argv) -> int:
         adjust = load_policy(adjust_ck, device) if adjust_ck else None
     except ValueError as e:
         p.error(str(e))
+    policy = inference_steps_or_exit(p, args, policy)
+    adjust = inference_steps_or_exit(p, args, adjust) if adjust is not None else None
     task = eval_task_or_exit(p, args, policy.meta["task"])
     hybrid = hybrid_or_exit(p, args, adjust is not None, task)
     if adjust is not None and (adjust.meta["task"], adjust.meta["dt"]) != (policy.meta["task"], policy.meta["dt"]):
@@ -287,6 +292,7 @@ def _eval(argv) -> int:
         "execute": args.execute or policy.cfg.execute,
         "warm_start": args.warm_start,
         "ensemble": args.ensemble,
+        "inference_steps": policy.cfg.inference_steps,
         "dataset_version": policy.meta.get("dataset_version"),
         "task": task,
         **(

@@ -2,7 +2,7 @@
 
 from __future__ import annotations
 
-from dataclasses import dataclass
+from dataclasses import dataclass, replace
 from pathlib import Path
 
 import numpy as np
@@ -11,7 +11,7 @@ import torch
 from trainer.config import TrainConfig
 from trainer.data import Normalizer, compand, expand
 from trainer.device import autocast
-from trainer.errors import CheckpointRefused
+from trainer.errors import BadTrainConfig, CheckpointRefused
 from trainer.model import DDPM, GoalConditionedUnet
 from trainer.pose_features import PLANAR, PoseFeatures, by_name
 
@@ -67,6 +67,11 @@ class Policy:
     def action_dim(self) -> int:
         return len(self.normalizer.lo["action"])
 
+    def with_inference_steps(self, steps: int | None) -> Policy:
+        """This policy sampling with `steps` strided denoising steps (None: as trained). Fewer is a
+        faster, coarser sampler of the same network; outside [1, train_steps] is BadTrainConfig."""
+        return self if steps is None else replace(self, cfg=replace(self.cfg, inference_steps=steps))
+
     @torch.no_grad()
     def act(
         self,
@@ -118,3 +123,22 @@ def load_policy(path: str | Path, device: torch.device | str = "cpu") -> Policy:
     model.load_state_dict(ck["ema"])
     device = torch.device(device)
     return Policy(model.to(device).eval(), norm, cfg, ck["meta"], device)
+
+
+def add_inference_steps_arg(p) -> None:
+    """`--inference-steps`, for the commands that sample a loaded policy (trainer eval, policy-server)."""
+    p.add_argument(
+        "--inference-steps",
+        type=int,
+        default=None,
+        help="strided denoising steps per chunk (default: the checkpoint's; fewer is faster and coarser)",
+    )
+
+
+def inference_steps_or_exit(p, args, policy: Policy) -> Policy:
+    """`policy` with --inference-steps applied, or exit 2 with one line when the policy cannot take it."""
+    try:
+        return policy.with_inference_steps(args.inference_steps)
+    except BadTrainConfig as e:
+        p.error(f"--inference-steps: {e}")
+        raise  # p.error exits; this keeps the type checker informed
