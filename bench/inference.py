@@ -50,7 +50,7 @@ def main() -> int:
     cfg = with_task_horizons(preset(a.preset), features.name == "planar", task.obs_horizon, task.action_horizon)
     if not all(1 <= s <= cfg.train_steps for s in steps):
         ap.error(f"--steps must each be in [1, {cfg.train_steps}] (the preset's train_steps)")
-    action_dim = len(task.park)
+    action_dim = task.scene.n_robot
     state_dim = task.pose_size + action_dim
     torch.manual_seed(0)
     model = build_model(cfg, state_dim, action_dim, features).eval()
