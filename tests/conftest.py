@@ -11,6 +11,29 @@ from factory.tasks import get_task  # noqa: E402
 
 
 @pytest.fixture(scope="session")
+def recorded_here():
+    """`check(recorded, packages)`: skip a recorded-bytes test where floating point may differ from
+    the recording: other CPU features (numpy's dispatch) or another version of a numeric package.
+    `recorded` holds `cpu_features` and `packages` as written with the golden file; `packages`
+    maps each package to compare to the version in use (None: absent)."""
+
+    def check(recorded: dict, packages: dict) -> None:
+        try:
+            from numpy._core._multiarray_umath import __cpu_features__
+        except ImportError:  # numpy < 2.0 layout
+            from numpy.core._multiarray_umath import __cpu_features__
+        features = sorted(k for k, on in __cpu_features__.items() if on)
+        differ = [k for k, v in packages.items() if v != recorded["packages"].get(k)]
+        if features != recorded["cpu_features"] or differ:
+            pytest.skip(
+                f"recorded on other CPU features or packages ({', '.join(differ) or 'cpu features'}); "
+                f"numpy {np.__version__}"
+            )
+
+    return check
+
+
+@pytest.fixture(scope="session")
 def task():
     return get_task("iiwa_bimanual")
 

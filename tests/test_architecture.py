@@ -242,29 +242,16 @@ def test_verify_checks_the_manifest_counts_against_the_arrays(tiny_dataset, tmp_
 
 
 # --- same seeds, same bytes ------------------------------------------------------------------
-def test_the_tiny_job_publishes_the_recorded_bytes(tiny_dataset):
+def test_the_tiny_job_publishes_the_recorded_bytes(tiny_dataset, recorded_here):
     """The array files of JobSpec(num_demos=2, seed=3, shard_size=1) against their sha256 as
     recorded in tests/data/golden_tiny_job.json (the commit it names). Floating-point results
     may differ with another CPU's vector units or other library versions, so the check runs
     where those match the recording."""
-    import numpy as np
-
     golden = json.loads(GOLDEN.read_text())
-    rec = golden["recorded_with"]
-    try:
-        from numpy._core._multiarray_umath import __cpu_features__
-    except ImportError:  # numpy < 2.0 layout
-        from numpy.core._multiarray_umath import __cpu_features__
-    features = sorted(k for k, on in __cpu_features__.items() if on)
     store, v = tiny_dataset
     man = load_manifest(store, v)
     numeric = ("numpy", "mujoco", "pin", "coal", "proxsuite", "scipy")
-    differ = [k for k in numeric if man.packages.get(k) != rec["packages"].get(k)]
-    if features != rec["cpu_features"] or differ:
-        pytest.skip(
-            f"recorded on other CPU features or packages ({', '.join(differ) or 'cpu features'}); "
-            f"numpy {np.__version__}"
-        )
+    recorded_here(golden["recorded_with"], {k: man.packages.get(k) for k in numeric})
     assert man.job.num_demos == golden["spec"]["num_demos"] and man.job.seed == golden["spec"]["seed"]
     assert {k: man.files[k] for k in golden["files"]} == golden["files"]
 

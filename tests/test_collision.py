@@ -82,21 +82,16 @@ def test_first_failure_stops_at_the_first_failing_index_and_tests_no_further_blo
     assert first_failure(lambda lo, hi: np.ones(hi - lo, bool), 0) is None
 
 
-def test_contact_rrt_plans_the_bytes_recorded_before_the_collision_speed_ups():
+def test_contact_rrt_plans_the_bytes_recorded_before_the_collision_speed_ups(recorded_here):
     """Contact-RRT with regrasps (grasp sweeps and transit line checks run the batched path)
     against the sha256 of its plan recorded before that path existed. Floating-point results
     may differ with another CPU's vector units or library versions, so the check runs where
     those match the recording."""
     import importlib.metadata as md
 
-    from numpy._core._multiarray_umath import __cpu_features__
-
     golden = json.loads(GOLDEN_RRT.read_text())
     rec = golden["recorded_with"]
-    features = sorted(k for k, on in __cpu_features__.items() if on)
-    differ = [k for k, v in rec["packages"].items() if md.version(k) != v]
-    if features != rec["cpu_features"] or differ:
-        pytest.skip(f"recorded on other CPU features or packages ({', '.join(differ) or 'cpu features'})")
+    recorded_here(rec, {k: md.version(k) for k in rec["packages"]})
     task = get_task("iiwa_bimanual")
     cm = ContactModel(task.scene)
     rng = np.random.default_rng(7)
