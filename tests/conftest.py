@@ -18,10 +18,8 @@ def recorded_here():
     maps each package to compare to the version in use (None: absent)."""
 
     def check(recorded: dict, packages: dict) -> None:
-        try:
-            from numpy._core._multiarray_umath import __cpu_features__
-        except ImportError:  # numpy < 2.0 layout
-            from numpy.core._multiarray_umath import __cpu_features__
+        from numpy._core._multiarray_umath import __cpu_features__  # numpy >= 2.0 (pyproject.toml)
+
         features = sorted(k for k, on in __cpu_features__.items() if on)
         differ = [k for k, v in packages.items() if v != recorded["packages"].get(k)]
         if features != recorded["cpu_features"] or differ:
