@@ -1,3 +1,5 @@
+import os
+
 import numpy as np
 import pytest
 import torch
@@ -6,8 +8,25 @@ import torch
 # processes and a tiny model's step slows from ~60 ms to ~1.5 s (measured).
 torch.set_num_threads(1)
 
+from shared_artefacts import SharedArtefacts, SharedBuildFailed  # noqa: E402
+
 from factory.contact import ContactModel  # noqa: E402 (after the thread setting)
 from factory.tasks import get_task  # noqa: E402
+
+
+@pytest.hookimpl(wrapper=True)
+def pytest_runtest_makereport(item, call):
+    """A shared artefact that failed to build shows its error once: the first test that asked
+    for it reports the traceback, every later one a line (pytest re-raises a session fixture's
+    cached exception in each test that uses it)."""
+    report = yield
+    if call.excinfo is not None and call.excinfo.errisinstance(SharedBuildFailed):
+        exc = call.excinfo.value
+        if exc.shown_at is None:
+            exc.shown_at = item.nodeid
+        else:
+            report.longrepr = f"{exc} (traceback shown at {exc.shown_at})"
+    return report
 
 
 @pytest.fixture(scope="session")
@@ -80,63 +99,94 @@ def _shutdown_ray_at_exit():
 
 
 @pytest.fixture(scope="session")
-def tiny_dataset(ray_info, tmp_path_factory):
+def shared(tmp_path_factory):
+    """The artefacts several tests read (tests/shared.py), made once per test run: in a folder
+    that every pytest-xdist process of this run sees (beside their own temp folders)."""
+    base = tmp_path_factory.getbasetemp()
+    root = base.parent / "shared" if os.environ.get("PYTEST_XDIST_WORKER") else base / "shared"
+    return SharedArtefacts(root)
+
+
+@pytest.fixture(autouse=True)
+def _shared_artefacts_unchanged(shared, request):
+    """A test that uses a shared artefact changed by an earlier test fails before it runs; a test
+    during which one changed fails at its teardown, naming it."""
+    shared.check_before(request.fixturenames)
+    yield
+    shared.check_after(request.node.nodeid)
+
+
+@pytest.fixture(scope="session")
+def shared_job(shared, request):
+    """`shared_job(spec)`: (store, version) of a JobSpec's published dataset, generated once per
+    test run on the session's Ray. Read it only: copy_version() makes a copy to change."""
+    from factory.data.store import Store
+    from workers.job import run_job
+
+    def get(spec):
+        def build(folder):
+            request.getfixturevalue("ray_info")
+            return run_job(spec, folder).version
+
+        folder, version = shared.get(f"job-{spec.sha256()[:16]}", build)
+        return Store(folder), version
+
+    return get
+
+
+@pytest.fixture(scope="session")
+def tiny_dataset(shared_job):
     """A published 2-demo greedy dataset: (store, version)."""
-    from factory.data.store import Store
     from schemas.job import JobSpec
-    from workers.job import run_job
 
-    store = Store(tmp_path_factory.mktemp("tinyds"))
-    res = run_job(JobSpec(num_demos=2, seed=3, shard_size=1, workers=2), store.home)
-    return store, res.version
+    return shared_job(JobSpec(num_demos=2, seed=3, shard_size=1, workers=2))
 
 
 @pytest.fixture(scope="session")
-def tiny_hand_dataset(ray_info, tmp_path_factory):
+def tiny_hand_dataset(shared_job):
     """A published 2-demo AllegroHand-Yaw dataset (SE(3) object poses): (store, version)."""
-    from factory.data.store import Store
     from schemas.job import JobSpec
-    from workers.job import run_job
 
-    store = Store(tmp_path_factory.mktemp("handds"))
-    res = run_job(JobSpec(task="allegro_hand_yaw", num_demos=2, seed=3, shard_size=1, workers=2), store.home)
-    return store, res.version
+    return shared_job(JobSpec(task="allegro_hand_yaw", num_demos=2, seed=3, shard_size=1, workers=2))
 
 
 @pytest.fixture(scope="session")
-def hand_checkpoint(tiny_hand_dataset, tmp_path_factory):
+def hand_checkpoint(shared, tiny_hand_dataset):
     """latest.pt of a tiny-preset run on the tiny hand dataset, with the task's horizons (10, 40)."""
     from factory.tasks import get_task
     from trainer.config import preset, with_task_horizons
     from trainer.train import Trainer
 
     store, version = tiny_hand_dataset
-    task = get_task(store.manifest(version)["task"])
-    cfg = with_task_horizons(preset("tiny", seed=3, epochs=1), False, task.obs_horizon, task.action_horizon)
-    out = tmp_path_factory.mktemp("handck")
-    Trainer(store, version, cfg, out, {"code_version": {"git_commit": "test"}}).run()
-    return out / "latest.pt"
+
+    def build(out):
+        task = get_task(store.manifest(version)["task"])
+        cfg = with_task_horizons(preset("tiny", seed=3, epochs=1), False, task.obs_horizon, task.action_horizon)
+        Trainer(store, version, cfg, out, {"code_version": {"git_commit": "test"}}).run()
+        return "latest.pt"
+
+    folder, name = shared.get("hand-checkpoint", build)
+    return folder / name
 
 
 @pytest.fixture(scope="session")
-def tiny_checkpoint(tiny_dataset, tmp_path_factory):
+def tiny_checkpoint(shared, tiny_dataset):
     """best.pt of a tiny-preset run on the tiny dataset (seconds to train)."""
     from trainer.config import preset
     from trainer.train import Trainer
 
     store, version = tiny_dataset
-    tr = Trainer(
-        store,
-        version,
-        preset("tiny", seed=2),
-        tmp_path_factory.mktemp("tinyck"),
-        {"code_version": {"git_commit": "test"}},
-    )
-    return tr.run()
+
+    def build(out):
+        best = Trainer(store, version, preset("tiny", seed=2), out, {"code_version": {"git_commit": "test"}}).run()
+        return best.relative_to(out).as_posix()
+
+    folder, name = shared.get("tiny-checkpoint", build)
+    return folder / name
 
 
 @pytest.fixture(scope="session")
-def s3_server():
+def s3_server(tmp_path_factory):
     """A real S3-compatible server (moto's, pure Python) on 127.0.0.1 with one bucket; the AWS
     variables point this process and its children at it. Yields the endpoint URL."""
     import logging
@@ -157,6 +207,9 @@ def s3_server():
         "AWS_REGION": "us-east-1",
         "AWS_ACCESS_KEY_ID": "factory-test",
         "AWS_SECRET_ACCESS_KEY": "factory-test-secret",
+        # A bucket home's local state (its database, preview videos) in this run's temp folder,
+        # not in ~/.cache, where runs and test processes would share it.
+        "FACTORY_STATE_DIR": str(tmp_path_factory.mktemp("bucket-state")),
     }
     saved = {k: os.environ.get(k) for k in env}
     os.environ.update(env)

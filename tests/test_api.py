@@ -187,9 +187,10 @@ def test_dashboard_reads_manifests_only(service, tmp_path):
     # which proves they never read arrays on a request.
     import shutil
 
+    from shared_artefacts import copy_version
+
     _, _, store = service
-    home = tmp_path / "h"
-    shutil.copytree(store.path("v1"), home / "datasets" / "v1")
+    home = copy_version(store, "v1", tmp_path / "h").home
     for group in ("data", "meta", "plan"):
         target = home / "datasets" / "v1" / group
         for p in [target, *target.rglob("*")]:

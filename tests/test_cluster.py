@@ -37,13 +37,20 @@ def _alive_nodes(address: str, env: dict) -> int:
 
 
 def _stop(p: subprocess.Popen) -> None:
+    """Stop a `ray start --block` and its node's processes (its process group). A head node takes
+    about 30 s to stop on SIGTERM after one of its nodes died (measured): it gets 5 s, then the
+    group is killed, which is all a throwaway test cluster needs."""
     if p.poll() is None:
         os.killpg(p.pid, signal.SIGTERM)
         try:
-            p.wait(timeout=60)
+            p.wait(timeout=5)
         except subprocess.TimeoutExpired:
-            os.killpg(p.pid, signal.SIGKILL)
-            p.wait()
+            pass
+    try:
+        os.killpg(p.pid, signal.SIGKILL)  # what is left of the group: raylet, GCS, workers
+    except ProcessLookupError:
+        pass
+    p.wait()
 
 
 @pytest.fixture

@@ -10,17 +10,11 @@ import numpy as np
 import pytest
 from fastapi.testclient import TestClient
 from pydantic import ValidationError
+from shared_artefacts import copy_version
 
 from factory.data.store import Store, remove_tree
 from schemas.derive import DemoFilter, DeriveRule, KeepRule
 from workers.derive import DeriveRefused, derive
-
-
-def copy_home(store: Store, version: str, dst) -> Store:
-    """A new home holding a copy of one published version (tests must not add versions to the
-    session's shared stores)."""
-    shutil.copytree(store.path(version), dst / "datasets" / version)
-    return Store(dst)
 
 
 def cli(*args):
@@ -30,7 +24,7 @@ def cli(*args):
 @pytest.fixture
 def home(tiny_dataset, tmp_path):
     store, version = tiny_dataset
-    return copy_home(store, version, tmp_path / "home")
+    return copy_version(store, version, tmp_path / "home")
 
 
 def test_keep_the_lowest_entropy_demo_with_its_lineage(home):
@@ -73,7 +67,7 @@ def test_keep_the_lowest_entropy_demo_with_its_lineage(home):
 
 def test_derive_is_deterministic_across_homes(home, tiny_dataset, tmp_path):
     store, version = tiny_dataset
-    other = copy_home(store, version, tmp_path / "other")
+    other = copy_version(store, version, tmp_path / "other")
     rule = DeriveRule(sources=["v1"], where=[DemoFilter(measure="negative_segments", op="<=", value=5)])
     a, b = derive(rule, store=home), derive(rule, store=other)
     assert a.manifest.data_identity_sha256 == b.manifest.data_identity_sha256

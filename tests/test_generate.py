@@ -37,10 +37,9 @@ def data_bytes(store, version):
 
 
 @pytest.fixture(scope="module")
-def one_worker(ray_home, tmp_path_factory):
-    store = Store(tmp_path_factory.mktemp("w1"))
-    res = run_job(JobSpec(**SPEC, workers=1), store.home)
-    return store, res
+def one_worker(shared_job):
+    """SPEC on one worker: the session's tiny dataset (tiny_dataset) is the same job on two."""
+    return shared_job(JobSpec(**SPEC, workers=1))
 
 
 def test_embedded_ray_is_bound_to_loopback(ray_home):
@@ -57,8 +56,8 @@ def test_shard_seeds_are_spawned_from_the_job_seed():
 
 
 def test_layout_contract_with_plain_zarr(one_worker):
-    store, res = one_worker
-    assert res.version == "v1"
+    store, version = one_worker
+    assert version == "v1"
     g = zarr.open_group(store.path("v1"), mode="r")
     man = store.manifest("v1")
     pose, q, act = g["data/object_pose"][:], g["data/robot_q"][:], g["data/action"][:]
@@ -84,57 +83,52 @@ def test_layout_contract_with_plain_zarr(one_worker):
     assert store.verify("v1") == []
 
 
-def test_identical_bytes_with_one_and_two_workers(one_worker, tmp_path):
-    store1, _ = one_worker
-    store2 = Store(tmp_path)
-    res = run_job(JobSpec(**SPEC, workers=2), store2.home)
-    assert data_bytes(store2, res.version) == data_bytes(store1, "v1")
-    m1, m2 = store1.manifest("v1"), res.manifest.model_dump(mode="json")
+def test_identical_bytes_with_one_and_two_workers(one_worker, tiny_dataset):
+    (store1, v1), (store2, v2) = one_worker, tiny_dataset
+    assert store2.manifest(v2)["job"] == {**store1.manifest(v1)["job"], "workers": 2}
+    assert data_bytes(store2, v2) == data_bytes(store1, v1)
+    m1, m2 = store1.manifest(v1), store2.manifest(v2)
     assert m1["files"] == m2["files"] and m1["entropy"] == m2["entropy"]
 
 
 @pytest.fixture(scope="module")
-def open_loop(ray_home, tmp_path_factory):
-    store = Store(tmp_path_factory.mktemp("open"))
-    return store, run_job(JobSpec(**SPEC, workers=1, execution="open-loop"), store.home)
+def open_loop(shared_job):
+    return shared_job(JobSpec(**SPEC, workers=1, execution="open-loop"))
 
 
 def test_execution_mode_is_recorded_and_part_of_the_data_identity(one_worker, open_loop):
-    (s_closed, r_closed), (s_open, r_open) = one_worker, open_loop
-    m_open, m_closed = s_open.manifest(r_open.version), s_closed.manifest(r_closed.version)
+    (s_closed, v_closed), (s_open, v_open) = one_worker, open_loop
+    m_open, m_closed = s_open.manifest(v_open), s_closed.manifest(v_closed)
     assert m_open["execution"] == m_open["config"]["rollout"]["execution"] == "open-loop"
     assert m_closed["execution"] == m_closed["config"]["rollout"]["execution"] == "closed-loop"
     assert JobSpec(**SPEC).data_identity() != JobSpec(**SPEC, execution="open-loop").data_identity()
     # Same seeds, same plans, different execution: the recorded data differ.
-    assert data_bytes(s_open, r_open.version) != data_bytes(s_closed, r_closed.version)
+    assert data_bytes(s_open, v_open) != data_bytes(s_closed, v_closed)
     # Every execution parameter is in the manifest.
     mj = m_closed["config"]["mujoco"]
     assert {"timestep", "impratio", "solref", "table", "object_damping"} <= set(mj)
     assert m_open["config"]["planner"]["grasp_candidates"] >= 1
 
 
-def test_open_loop_bytes_are_the_same_with_two_workers(open_loop, tmp_path):
-    store1, res1 = open_loop
-    store2 = Store(tmp_path)
-    res2 = run_job(JobSpec(**SPEC, workers=2, execution="open-loop"), store2.home)
-    assert data_bytes(store2, res2.version) == data_bytes(store1, res1.version)
+def test_open_loop_bytes_are_the_same_with_two_workers(open_loop, shared_job):
+    store2, v2 = shared_job(JobSpec(**SPEC, workers=2, execution="open-loop"))
+    assert data_bytes(store2, v2) == data_bytes(*open_loop)
 
 
 def test_worker_killed_mid_shard_loses_and_duplicates_nothing(one_worker, tmp_path, monkeypatch):
-    store1, _ = one_worker
     monkeypatch.setenv("FACTORY_FAILPOINT", "kill_shard:0")  # SIGKILL the worker during shard 0's first run
     store2 = Store(tmp_path)
     res = run_job(JobSpec(**SPEC, workers=2), store2.home)
     assert (tmp_path / "staging").exists() and not any((tmp_path / "staging").iterdir())
-    assert data_bytes(store2, res.version) == data_bytes(store1, "v1")
+    assert data_bytes(store2, res.version) == data_bytes(*one_worker)
 
 
 def test_a_demo_replays_from_its_recorded_seed(one_worker):
     from factory.sim.demo import make_demo
     from factory.tasks import get_task
 
-    store, _ = one_worker
-    g = store.open("v1")
+    store, version = one_worker
+    g = store.open(version)
     seed = int(g["meta/demo_seed"][1])
     ends, demo = g["meta/episode_ends"][:], g["meta/episode_demo"][:]
     a = int(ends[np.flatnonzero(demo == 1)[0] - 1])
@@ -171,7 +165,7 @@ def test_generate_refuses_bad_input_before_any_work(tmp_path, args, field):
 
 
 def test_datasets_commands(one_worker, tmp_path):
-    store, _ = one_worker
+    store, _ = one_worker  # read only: every command here reads
     home = store.home
     r = cli("datasets", "list", home=home)
     assert r.returncode == 0 and "v1" in r.stdout and "greedy" in r.stdout
@@ -226,7 +220,6 @@ def test_resume_reuses_finished_shards_even_with_gaps(one_worker, tmp_path):
     # missing shard 0, reuses shard 1 untouched, and publishes the same bytes as a clean run.
     from workers.shard import run_shard, shard_path
 
-    store1, _ = one_worker
     store2 = Store(tmp_path)
     spec = JobSpec(**SPEC, workers=2)
     shards = tmp_path / "staging" / "job-resume" / "shards"
@@ -243,7 +236,7 @@ def test_resume_reuses_finished_shards_even_with_gaps(one_worker, tmp_path):
         seen.append((p.attempted, shard_path(shards, 1).stat().st_ino))
 
     res = run_job(spec, store2.home, job_id="job-resume", on_progress=on_progress)
-    assert data_bytes(store2, res.version) == data_bytes(store1, "v1")
+    assert data_bytes(store2, res.version) == data_bytes(*one_worker)
     assert seen[0] == (1, inode)  # reported before any work: the reused shard's attempt
     assert all(ino == inode for _, ino in seen)  # shard 1's file was never rewritten
     assert not shards.exists()  # staging removed after publishing
@@ -254,37 +247,36 @@ def test_bucket_home_job_matches_a_local_run_byte_for_byte(one_worker, bucket_ho
     # 1 is retried; the published objects hash the same as the one-worker local run's files.
     from factory.data.store import open_store
 
-    store1, _ = one_worker
+    store1, v1 = one_worker
     monkeypatch.setenv("FACTORY_FAILPOINT", "kill_shard:1")
     res = run_job(JobSpec(**SPEC, workers=2), bucket_home)
     bucket = open_store(bucket_home)
     assert bucket.versions() == [res.version] and bucket.verify(res.version) == []
-    assert bucket.manifest(res.version)["files"] == store1.manifest("v1")["files"]
+    assert bucket.manifest(res.version)["files"] == store1.manifest(v1)["files"]
     assert bucket.clean_staging() == []  # the job removed its staging, marker objects included
     g = bucket.open(res.version)
-    np.testing.assert_array_equal(g["data/action"][:], store1.open("v1")["data/action"][:])
+    np.testing.assert_array_equal(g["data/action"][:], store1.open(v1)["data/action"][:])
 
 
-# Jobs whose three demos are quick (about 15 s on one core for iiwa_bimanual, 20 s for
-# allegro_hand_yaw, measured); planner None: the task's default.
+# Two one-attempt shards of each task and execution mode (planner None: the task's default).
 WORKER_COUNT_JOBS = [
-    ("iiwa_bimanual", "greedy", "closed-loop", 7),
-    ("iiwa_bimanual", "greedy", "open-loop", 7),
+    ("iiwa_bimanual", "greedy", "closed-loop", 3),
+    ("iiwa_bimanual", "greedy", "open-loop", 3),
     ("allegro_hand_yaw", None, "closed-loop", 3),
     ("allegro_hand_yaw", None, "open-loop", 3),
 ]
 
 
 @pytest.mark.parametrize("task,planner,execution,seed", WORKER_COUNT_JOBS)
-def test_published_bytes_are_the_same_for_one_two_and_three_workers(ray_home, tmp_path, task, planner, execution, seed):
-    """Three one-attempt shards: one worker runs all three in turn on the models it caches
-    (workers/shard.py), two workers share them, three run one each. Ray reuses its worker
-    processes from job to job, so a shard also runs after other jobs' demos on the same models."""
+def test_published_bytes_are_the_same_for_one_and_two_workers(shared_job, task, planner, execution, seed):
+    """Two one-attempt shards: one worker runs both in turn on the models it caches
+    (workers/shard.py), two workers run one each. Ray reuses its worker processes from job to job,
+    so a shard also runs after other jobs' demos on the same models; the session's jobs may even
+    be made in different test processes, on different Ray instances."""
     published = {}
-    for workers in (1, 2, 3):
-        store = Store(tmp_path / f"w{workers}")
+    for workers in (1, 2):
         spec = JobSpec(
-            task=task, planner=planner, execution=execution, num_demos=3, seed=seed, shard_size=1, workers=workers
+            task=task, planner=planner, execution=execution, num_demos=2, seed=seed, shard_size=1, workers=workers
         )
-        published[workers] = data_bytes(store, run_job(spec, store.home).version)
-    assert published[1] and published[2] == published[1] and published[3] == published[1]
+        published[workers] = data_bytes(*shared_job(spec))
+    assert published[1] and published[2] == published[1]

@@ -9,6 +9,7 @@ from pathlib import Path
 import numpy as np
 import pytest
 import torch
+from shared_artefacts import copy_version
 
 from trainer.config import preset
 from trainer.data import Episodes, Normalizer, RunTolerance, WindowSampler, load_version, split_demos
@@ -233,8 +234,7 @@ def test_unknown_and_tampered_datasets_are_refused(tiny_dataset, tmp_path):
     store, version = tiny_dataset
     r = trainer_cli("--dataset", "v99", "--home", str(store.home), "--preset", "tiny")
     assert r.returncode == 2 and "v99 not found" in r.stderr
-    home = tmp_path / "h"
-    shutil.copytree(store.path(version), home / "datasets" / version)
+    home = copy_version(store, version, tmp_path / "h").home
     chunk = home / "datasets" / version / "data" / "action" / "c" / "0" / "0"
     chunk.chmod(0o644)
     data = bytearray(chunk.read_bytes())
@@ -385,15 +385,11 @@ def test_learning_curve_script_draws_the_snapshots(tiny_dataset, tmp_path):
     assert r.returncode == 2 and "no step-*.pt" in r.stderr
 
 
-def test_scaling_script_trains_nested_sizes_of_one_job_once(ray_info, tmp_path):
+def test_scaling_script_trains_nested_sizes_of_one_job_once(tiny_dataset, tmp_path):
     """bench/scaling.py: the smaller size is the job's first demos by attempt, each cell is
     trained and evaluated on the same episodes, and a second call redoes nothing."""
-    from factory.data.store import Store
-    from schemas.job import JobSpec
-    from workers.job import run_job
-
-    store = Store(tmp_path / "home")
-    version = run_job(JobSpec(num_demos=2, seed=3, shard_size=1, workers=2), store.home).version
+    version = tiny_dataset[1]
+    store = copy_version(*tiny_dataset, tmp_path / "home")  # the script derives the smaller size beside it
     script = str(Path(__file__).resolve().parent.parent / "bench" / "scaling.py")
     row = tmp_path / "row"
     cmd = [sys.executable, script, "--source", f"greedy={store.home}:{version}", "--sizes", "2,1"]
