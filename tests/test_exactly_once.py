@@ -11,6 +11,7 @@ Only the `job:planning` scenarios plan under Ray.
 from __future__ import annotations
 
 import json
+import multiprocessing
 import os
 import signal
 import subprocess
@@ -152,15 +153,41 @@ def _stage_shard(home: str, job_id: str, shard: bytes) -> None:
     st.release(remove=False)
 
 
+# Each start of the service is a process forked from one that has only imported the driver's
+# modules (multiprocessing's forkserver): a new process in all that the scenarios test (it has run
+# nothing and holds no database, lease, thread or Ray), without an interpreter start and a second
+# of imports each time. (The forkserver does not see the tests folder on its path: the modules
+# are named by package; the child imports this module, whose own imports are then loaded.)
+_FORKS = multiprocessing.get_context("forkserver")
+_FORKS.set_forkserver_preload(
+    ["pytest", "api.jobs", "workers.job", "workers.shard", "schemas.manifest", "cluster.ray_runtime", "ray"]
+)
+
+
+def _service_process(argv: list[str], env: dict, out: str, err: str) -> None:
+    """DRIVER as `python -c DRIVER *argv` would run it: in a session of its own, with `env` as its
+    whole environment and its stdout and stderr in the files `out` and `err`."""
+    os.setsid()
+    os.environ.clear()
+    os.environ.update(env)
+    for fd, path in ((1, out), (2, err)):
+        os.dup2(os.open(path, os.O_WRONLY | os.O_CREAT | os.O_TRUNC), fd)
+    sys.argv = ["-c", *argv]
+    exec(compile(DRIVER, "<driver>", "exec"), {"__name__": "__main__"})
+    sys.stdout.flush()
+
+
 def _run(mode, home, db, job_id, point, action, env) -> subprocess.CompletedProcess:
-    return subprocess.run(
-        [sys.executable, "-c", DRIVER, mode, home, str(db), job_id, SPEC.model_dump_json(), point, action],
-        env=env,
-        capture_output=True,
-        text=True,
-        timeout=600,
-        start_new_session=True,
-    )
+    argv = [mode, home, str(db), job_id, SPEC.model_dump_json(), point, action]
+    out, err = Path(db).with_name(f"{mode}.out"), Path(db).with_name(f"{mode}.err")
+    p = _FORKS.Process(target=_service_process, args=(argv, env, str(out), str(err)))
+    p.start()
+    p.join(600)
+    if p.exitcode is None:
+        p.kill()
+        p.join()
+        raise AssertionError(f"the {mode} service process ran past 600 s: {err.read_text()[-3000:]}")
+    return subprocess.CompletedProcess(argv, p.exitcode, out.read_text(), err.read_text())
 
 
 def _staging_left(store, home: str, job_id: str) -> bool:

@@ -144,12 +144,17 @@ def test_the_mixed_sampler_draws_versions_in_the_stated_ratio(tiny_hand_dataset)
 
 
 def test_a_mixed_run_records_each_version_and_its_weight(tiny_hand_dataset, tiny_dataset, tmp_path):
+    import shutil
+
+    from shared_artefacts import copy_version
+
     from trainer.config import preset
     from trainer.errors import BadTrainConfig
     from trainer.mix import DataMix
     from trainer.train import Trainer
 
-    store, version = tiny_hand_dataset
+    version = tiny_hand_dataset[1]
+    store = copy_version(*tiny_hand_dataset, tmp_path / "home")  # another version goes in beside it
     tr = Trainer(store, DataMix((version,)), preset("tiny", seed=1, epochs=1), tmp_path / "one", {})
     assert tr.meta["dataset_version"] == version and tr.meta["manifest_sha256"] == store.manifest_sha256(version)
     with pytest.raises(BadTrainConfig, match="named twice"):
@@ -158,9 +163,7 @@ def test_a_mixed_run_records_each_version_and_its_weight(tiny_hand_dataset, tiny
         DataMix(("v1", "v2"), (1.0,))
     # versions of two tasks cannot be trained together (copied into one home to try)
     other_store, other = tiny_dataset
-    import shutil
-
-    shutil.copytree(other_store.home / "datasets" / other, store.home / "datasets" / "v99")
+    shutil.copytree(other_store.path(other), store.home / "datasets" / "v99")
     with pytest.raises(BadTrainConfig, match="must be of one task"):
         Trainer(store, DataMix((version, "v99"), (1.0, 5.0)), preset("tiny", seed=1), tmp_path / "two", {})
 

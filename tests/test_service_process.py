@@ -36,6 +36,21 @@ def free_port() -> int:
     raise RuntimeError("no free port in 20000-32000")
 
 
+def session_processes(sid: int) -> list[int]:
+    """The live (not zombie) processes of session `sid`."""
+    pids = []
+    for d in Path("/proc").iterdir():
+        if not d.name.isdigit():
+            continue
+        try:
+            state, _ppid, _pgrp, session = (d / "stat").read_text().rsplit(")", 1)[1].split()[:4]
+        except (OSError, ValueError):
+            continue
+        if int(session) == sid and state != "Z":
+            pids.append(int(d.name))
+    return pids
+
+
 def http(method, url, body=None, timeout=10):
     data = json.dumps(body).encode() if body is not None else None
     req = urllib.request.Request(url, data=data, method=method, headers={"content-type": "application/json"})
@@ -77,8 +92,21 @@ class Service:
         raise AssertionError(f"{job_id}: {job}")
 
     def kill(self):
+        """SIGKILL the service and everything its embedded Ray started, and wait until all of it is
+        gone. Ray's worker processes have process groups of their own, so killing the service's
+        group leaves them running until they notice their raylet died, long enough to finish and
+        write a shard; they are still in the service's session."""
         os.killpg(self.proc.pid, signal.SIGKILL)
         self.proc.wait()
+        deadline = time.monotonic() + 30
+        while (left := session_processes(self.proc.pid)) and time.monotonic() < deadline:
+            for pid in left:
+                try:
+                    os.kill(pid, signal.SIGKILL)
+                except ProcessLookupError:
+                    pass
+            time.sleep(0.1)
+        assert not left, f"processes of the killed service still run: {left}"
 
     def stop(self):
         if self.proc.poll() is None:
