@@ -1,5 +1,3 @@
-import os
-
 import numpy as np
 import pytest
 import torch
@@ -8,25 +6,12 @@ import torch
 # processes and a tiny model's step slows from ~60 ms to ~1.5 s (measured).
 torch.set_num_threads(1)
 
-from shared_artefacts import SharedArtefacts, SharedBuildFailed  # noqa: E402
+
+# The shared-artefact fixtures and report hook (tests/shared_artefacts.py).
+pytest_plugins = ["shared_artefacts"]
 
 from factory.contact import ContactModel  # noqa: E402 (after the thread setting)
 from factory.tasks import get_task  # noqa: E402
-
-
-@pytest.hookimpl(wrapper=True)
-def pytest_runtest_makereport(item, call):
-    """A shared artefact that failed to build shows its error once: the first test that asked
-    for it reports the traceback, every later one a line (pytest re-raises a session fixture's
-    cached exception in each test that uses it)."""
-    report = yield
-    if call.excinfo is not None and call.excinfo.errisinstance(SharedBuildFailed):
-        exc = call.excinfo.value
-        if exc.shown_at is None:
-            exc.shown_at = item.nodeid
-        else:
-            report.longrepr = f"{exc} (traceback shown at {exc.shown_at})"
-    return report
 
 
 @pytest.fixture(scope="session")
@@ -96,24 +81,6 @@ def _shutdown_ray_at_exit():
     from cluster.ray_runtime import shutdown_ray
 
     shutdown_ray()
-
-
-@pytest.fixture(scope="session")
-def shared(tmp_path_factory):
-    """The artefacts several tests read (tests/shared.py), made once per test run: in a folder
-    that every pytest-xdist process of this run sees (beside their own temp folders)."""
-    base = tmp_path_factory.getbasetemp()
-    root = base.parent / "shared" if os.environ.get("PYTEST_XDIST_WORKER") else base / "shared"
-    return SharedArtefacts(root)
-
-
-@pytest.fixture(autouse=True)
-def _shared_artefacts_unchanged(shared, request):
-    """A test that uses a shared artefact changed by an earlier test fails before it runs; a test
-    during which one changed fails at its teardown, naming it."""
-    shared.check_before(request.fixturenames)
-    yield
-    shared.check_after(request.node.nodeid)
 
 
 @pytest.fixture(scope="session")

@@ -497,7 +497,9 @@ def test_ddpm_schedule_and_posterior_step_match_their_closed_forms():
 def test_two_ray_train_workers_train_checkpoint_and_resume(tiny_dataset, tmp_path):
     # trainer --workers 2 on CPU: Ray Train's TorchTrainer with DDP over gloo, in its own
     # embedded Ray. Rank 0 writes the checkpoints, holding both ranks' generator states.
-    store, version = tiny_dataset
+    # (Ray Train keeps its storage in the home: a copy.)
+    version = tiny_dataset[1]
+    store = copy_version(*tiny_dataset, tmp_path / "home")
     out = tmp_path / "ddp"
     common = ("--dataset", version, "--home", str(store.home), "--preset", "tiny", "--out", str(out), "--workers", "2")
     r = trainer_cli(*common, "--epochs", "1")
