@@ -84,6 +84,7 @@ class FingerRegrasp:
     finger_sets: tuple[tuple[str, ...], ...]
     open: tuple[float, ...]  # the open hand's joints
     grasp: HandGraspConfig = field(default_factory=HandGraspConfig)
+    set_choice: str = "draw"  # FingerHand.set_choice
     transit_cfg: FingerTransitConfig = field(default_factory=FingerTransitConfig)
     rest_points: int = 3  # a face on the palm: at least three of its contact points ...
     rest_gap: float = 0.003  # m: ... this close to it, ...
@@ -154,11 +155,20 @@ class FingerRegrasp:
 
     def sample(self, cm, task, q, rng, planner_cfg) -> Grasp | None:
         n_o = cm.pm.n_obj_q
-        names = self.finger_sets[int(rng.integers(len(self.finger_sets)))]
+        if self.set_choice == "draw":
+            order = [int(rng.integers(len(self.finger_sets)))]
+        else:
+            order = [int(i) for i in rng.permutation(len(self.finger_sets))]
         q_obj = self.settle(cm, q[:n_o])
         if q_obj is None:
             return None
-        x = sample_hand_grasp(cm, np.concatenate([q_obj, self.open]), self.fingers(cm, names), rng, self.grasp)
+        x = None
+        for i in order:
+            x = sample_hand_grasp(
+                cm, np.concatenate([q_obj, self.open]), self.fingers(cm, self.finger_sets[i]), rng, self.grasp
+            )
+            if x is not None:
+                break
         if x is None:
             return None
         open_ = np.asarray(self.open, dtype=float)
@@ -246,6 +256,7 @@ def regrasp_of(task: Task) -> Regrasp:
             finger_sets=hand.finger_sets,
             open=hand.open,
             grasp=overridden(HandGraspConfig(), hand.grasp),
+            set_choice=hand.set_choice,
         )
         hit = _BUILT[id(hand)] = (hand, strategy)
     return hit[1]

@@ -185,11 +185,15 @@ def _tipped(rest: np.ndarray, half: float, palm_top: float, theta: float, x_cent
     return np.concatenate([pos, (Rotation.from_euler("y", -theta) * Rotation.from_quat(rest[3:7])).as_quat()])
 
 
-def phase_targets(task: Task, kind: str, start: str, cfg: LibraryConfig) -> list[tuple[str, np.ndarray]]:
+def phase_targets(
+    task: Task, kind: str, start: str, cfg: LibraryConfig, offset: float = 0.0
+) -> list[tuple[str, np.ndarray]]:
     """The object poses a primitive's phases push toward, each with its finger set ("all": the
-    task's own sets)."""
-    p0 = start_pose(task, start)
-    end = se3.with_rotation(p0[:3], primitive_rotation(cfg.graph, kind) * Rotation.from_quat(p0[3:7]))
+    task's own sets). `offset`: m toward the wrist (+x) of the start; the end is at the palm's
+    centre (the pitch is what brings a cube from the wrist side back to it)."""
+    centre = start_pose(task, start)
+    p0 = centre + np.array([offset, 0, 0, 0, 0, 0, 0])
+    end = se3.with_rotation(centre[:3], primitive_rotation(cfg.graph, kind) * Rotation.from_quat(p0[3:7]))
     if kind != "pitch":
         return [("all", end)]
     shape = task.scene.obj.shape
@@ -201,14 +205,16 @@ def phase_targets(task: Task, kind: str, start: str, cfg: LibraryConfig) -> list
     return ([("all", shifted)] if cfg.pitch_shift else []) + [tip, ("all", end)]
 
 
-def build_candidate(cm: ContactModel, task: Task, kind: str, start: str, cfg: LibraryConfig, seed: int) -> Plan | None:
-    """One build of a primitive from its open-hand nominal start (None if a phase does not reach
-    its target)."""
+def build_candidate(
+    cm: ContactModel, task: Task, kind: str, start: str, cfg: LibraryConfig, seed: int, offset: float = 0.0
+) -> Plan | None:
+    """One build of a primitive from its open-hand nominal start, `offset` m toward the wrist
+    (None if a phase does not reach its target)."""
     from factory.tasks.allegro_hand import open_pose  # the hand's open pose (the task's park pose)
 
     rng = np.random.default_rng([cfg.seed, seed])
     open_ = np.asarray(task.park if task.park is not None else open_pose(task.scene), float)
-    q0 = np.concatenate([start_pose(task, start), open_])
+    q0 = np.concatenate([start_pose(task, start) + np.array([offset, 0, 0, 0, 0, 0, 0]), open_])
     lb = np.asarray(task.pose_lb, float).copy()
     lb[0] = min(lb[0], float(q0[0]) - 0.09)  # the cube tips onto the knuckles, past the palm's edge
     base = replace(task, pose_lb=lb)
@@ -217,7 +223,7 @@ def build_candidate(cm: ContactModel, task: Task, kind: str, start: str, cfg: Li
         hand = replace(hand, grasp={**hand.grasp, "resting_overlap": cfg.resting_overlap})
         base = replace(base, regrasp=hand)
     q, segs = q0, list[Segment]()
-    phases = phase_targets(task, kind, start, cfg)
+    phases = phase_targets(task, kind, start, cfg, offset)
     recentred = True
     for i, (fingers, target) in enumerate(phases):
         t = replace(base, goal=target)

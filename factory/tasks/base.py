@@ -40,6 +40,14 @@ class FingerHand:
     finger_sets: tuple[tuple[str, ...], ...]
     open: tuple[float, ...]
     grasp: Mapping[str, Any] = field(default_factory=dict)
+    # How a grasp's finger set is chosen: "draw", one set uniformly per sample; "first_that_closes",
+    # the sets in a random order until one closes on the object where it lies (a cube off the
+    # palm's centre is out of reach of some fingers, and a set that cannot close is a wasted grasp).
+    set_choice: str = "draw"
+
+    def __post_init__(self):
+        if self.set_choice not in ("draw", "first_that_closes"):
+            raise BadConfig(f"FingerHand.set_choice must be 'draw' or 'first_that_closes', got {self.set_choice!r}")
 
 
 @dataclass(frozen=True)
