@@ -45,7 +45,7 @@ def _primitives(task_name: str, starts: int) -> dict:
     cm, world = ContactModel(task.scene), build_mujoco_world(task.scene)
     out = {}
     for (kind, start), prim in sorted(lib.primitives.items()):
-        p0 = start_pose(task, start)
+        p0 = start_pose(task, start, cfg.library)
         segs = prim.anchored(p0)
         plan = Plan("roadmap-primitive", segs[0].q[0].copy(), segs, True, 0)
         out[f"{kind}/{start}"] = validate(task, plan, cfg.library, world, cm, starts, 99)

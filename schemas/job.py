@@ -85,6 +85,7 @@ def _registered(registry: Registry):
 TaskName = Annotated[str, _registered(TASKS), Field(json_schema_extra={"enum": list(TASKS.names())})]
 PlannerName = Annotated[str, _registered(PLANNERS), Field(json_schema_extra={"enum": list(PLANNERS.names())})]
 ExecutionMode = Literal[EXECUTION_MODES]  # type: ignore[valid-type]
+NoResetMode = Literal["off", "record", "require"]
 
 
 class JobSpec(BaseModel):
@@ -102,6 +103,13 @@ class JobSpec(BaseModel):
         description="the paper's data split of a task with per-demo goals (allegro_hand_easy, allegro_hand_hard): "
         "main, adjustment or adjustment-uniform; none: the task's own start and goal rule (part of the data's "
         "identity when set)",
+    )
+    no_reset: NoResetMode | None = Field(
+        default=None,
+        description="also run each whole plan once in MuJoCo without resets: off; record (its outcome in each "
+        "demo's record); require (record, and accept only demos whose whole plan met the goal so, part of the "
+        "data's identity). None: record for the roadmap planner (the hand's chained primitives are where "
+        "chunked and whole executions differ), off otherwise",
     )
     num_demos: int = Field(ge=1, le=MAX_DEMOS, description="accepted demos to publish")
     starts: list[list[float]] | None = Field(
@@ -177,15 +185,22 @@ class JobSpec(BaseModel):
             identity |= {"split": self.split}
         if self.starts is not None:
             identity |= {"starts": self.starts}
+        if self.no_reset_mode == "require":  # which demos are accepted; "record" adds to the records only
+            identity |= {"no_reset": "require"}
         return identity
+
+    @property
+    def no_reset_mode(self) -> str:
+        """`no_reset`, or its default: record for the roadmap planner, off otherwise."""
+        return self.no_reset or ("record" if self.planner == "roadmap" else "off")
 
     def start_of(self, attempt: int) -> list[float] | None:
         """The explicit start of an attempt (None: the task's sampler draws it)."""
         return None if self.starts is None else self.starts[attempt % len(self.starts)]
 
     def sha256(self) -> str:
-        """Hash of the canonical JSON of the whole spec (without `split` when it is None, so that a
+        """Hash of the canonical JSON of the whole spec (without `split`, `starts` or `no_reset` when None, so that a
         job's hash is what it was before splits, as its stored Idempotency-Key record expects)."""
-        none = {k for k in ("split", "starts") if getattr(self, k) is None}
+        none = {k for k in ("split", "starts", "no_reset") if getattr(self, k) is None}
         spec = self.model_dump(exclude=none or None)
         return hashlib.sha256(json.dumps(spec, sort_keys=True).encode()).hexdigest()

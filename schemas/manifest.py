@@ -97,6 +97,11 @@ class DemoRecord(_Frozen):
     rollout_seconds: float
     goal: list[float] | None = None  # the demo's goal pose (tasks that draw one per demo differ here)
     start: list[float] | None = None  # the start state a job was given for it (JobSpec.starts); None: drawn
+    # The whole plan run once in MuJoCo without resets (JobSpec.no_reset "record" or "require");
+    # None: not run. The demo's arrays are the chunked execution's either way.
+    no_reset_success: bool | None = None
+    no_reset_position_error: float | None = None
+    no_reset_orientation_error: float | None = None
     # A derived version's demo: the index of its source in `lineage.sources` and its index there.
     source: int | None = None
     source_demo: int | None = None

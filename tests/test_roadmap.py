@@ -131,7 +131,7 @@ def small_library(task, tmp_path_factory):
     from factory.sim.primitives import ensure_library
 
     root = tmp_path_factory.mktemp("roadmap")
-    cfg = LibraryConfig(candidates=2, validation_starts=1)
+    cfg = LibraryConfig(candidates=2, wrist_candidates=2, validation_starts=1, confirm_starts=1, wrist_offsets=())
     return root, cfg, ensure_library(task, cfg, root=root)
 
 

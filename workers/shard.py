@@ -108,8 +108,15 @@ def run_shard(spec_json: str, shard: int, shards_dir: str, failpoint: str | None
                 rollout_cfg=RolloutConfig(execution=spec.execution),
                 split=spec.split,
                 q0=q0,
+                no_reset=spec.no_reset_mode != "off",
             )
             s = demo.summary(task)
+            if spec.no_reset_mode == "require" and s["accepted"] and not s["no_reset_success"]:
+                s.update(
+                    accepted=False,
+                    reject_reason="no reset: the whole plan without resets missed the goal "
+                    f"({s['no_reset_position_error']:.3f} m, {s['no_reset_orientation_error']:.2f} rad)",
+                )
         except Exception as e:  # a planner failure is a rejected attempt, not a failed job
             demo, s = (
                 None,

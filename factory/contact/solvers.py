@@ -175,6 +175,9 @@ def barrier_newton(
     raise SolverError(f"barrier Newton did not converge in {max_iter} iterations (kappa={kappa})")
 
 
+MAX_QP_ITERATIONS = 300  # ProxSuite's outer iterations
+
+
 def solve_dense_qp(H, g, C, lower, upper, eps: float = 1e-9) -> np.ndarray:
     """min 1/2 x'Hx + g'x  s.t.  lower <= C x <= upper, with ProxSuite's dense solver."""
     n, m = len(g), len(lower)
@@ -186,6 +189,10 @@ def solve_dense_qp(H, g, C, lower, upper, eps: float = 1e-9) -> np.ndarray:
     # always feasible in the callers); a tiny threshold keeps it from stopping early.
     qp.settings.eps_primal_inf = 1e-14
     qp.settings.eps_dual_inf = 1e-14
+    # Solved QPs of greedy plans take at most 30 outer iterations (measured on IiwaBimanual and
+    # AllegroHand-Yaw, 3,500 QPs); one of a roadmap connection ran into ProxSuite's default cap
+    # (10,000 outer, 8.6 M inner iterations) for 196 s and failed there anyway.
+    qp.settings.max_iter = MAX_QP_ITERATIONS
     qp.init(
         np.asarray(H, float),
         np.asarray(g, float),

@@ -19,11 +19,13 @@ from scipy.spatial.transform import Rotation
 from factory import se3
 from factory.contact import ContactModel, SolverError
 from factory.errors import BadConfig
-from factory.planning.greedy import GreedyConfig, greedy_search, reached
+from factory.planning.greedy import GreedyConfig, greedy_search, push_segment, reached, transit_segment
+from factory.planning.plan_contact import object_error
+from factory.contact.detection import clearance
 from factory.planning.plan import CONTACT, TRANSIT, Plan, Segment
 from factory.planning.plan_contact import ROUND_DECIMALS, PlanContactConfig, plan_contact
 from factory.planning.regrasp import finger_regrasp
-from factory.planning.roadmap_graph import build_graph, is_canonical, nearest_slot, shortest_path
+from factory.planning.roadmap_graph import build_graph, is_canonical, nearest_slot, shortest_path, slot_after
 from factory.planning.roadmap_library import (
     LibraryConfig,
     LibraryMismatch,
@@ -70,17 +72,29 @@ class RoadmapConfig:
     # m past the palm's centre toward the wrist (+x) that a push toward a slot may not take the
     # cube: nothing on this hand brings a cube back from the wrist side.
     wrist_bound: float = 0.005
+    push_support_points: int = 4  # Task.support_points of the pushes toward a slot
+    # The final lean (_lean): grasps tried, the palm contacts it keeps (1: a corner), and the
+    # planner steps the fingers then hold the cube for (each lasts at least the rollout's
+    # min_step, 0.1 s: 1 s of holding in MuJoCo before the end is judged).
+    lean_grasps: int = 12
+    lean_support_points: int = 1
+    hold_steps: int = 10
     # m, rad from a slot's nominal pose before a primitive: the cube is pushed back first when
     # further, and a push toward a slot arrives only this close. A stored primitive made again from
     # 1.5-2 cm off its nominal start mostly fails (its grasps miss or pass through the cube).
     recenter: tuple[float, float] = (0.006, 0.08)
     # PlanContact when a stored primitive is made again from the actual state (as closed-loop
-    # execution in MuJoCo: no squeeze penalty, a small trust region around the stored command)
+    # execution in MuJoCo: no squeeze penalty, a trust region around the stored command, the task's
+    # weights: with one weight on all six coordinates 1 cm weighed as much as 0.01 rad)
     tracking: PlanContactConfig = field(
         default_factory=lambda: PlanContactConfig(
             squeeze_weight=0.0, trust_region=0.04, selection="first", bounds_margin=0.0, weights=(1.0,)
         )
     )
+    # Each transit of a primitive closes its fingers again onto the cube where it is (_reclose),
+    # along the stored line from the open hand, up to this multiple of the stored one's length.
+    reclose: bool = True
+    reclose_reach: float = 1.5
 
     def __post_init__(self):
         _check(self)
@@ -114,11 +128,25 @@ def roadmap_plan(cm: ContactModel, task: Task, q0: np.ndarray, rng: np.random.Ge
     info: dict = {"library": lib.sha256, "path": [], "connect_reached": False, "nodes_reached": 0}
     q = np.asarray(q0, float)
     pusher = _pushing_task(task, cfg)
-    # Nearest of all 48 slots: a start turned 30 degrees is 15 from a 45 degree slot.
-    start_slot = nearest_slot(graph, Rotation.from_quat(q[3:7]), canonical_only=False)
+    wrist = _wrist_start(task, q[:n_o], cfg, {s for _, s in lib.primitives})
+    if wrist is None:
+        # Nearest of all 48 slots: a start turned 30 degrees is 15 from a 45 degree slot.
+        start_slot = nearest_slot(graph, Rotation.from_quat(q[3:7]), canonical_only=False)
+        first: tuple = ()
+    else:
+        # A cube on the wrist side: its first primitive is the pitch built from there, which
+        # tips it toward the fingers; then a shortest path from where the pitch leaves it.
+        start_slot = nearest_slot(graph, Rotation.from_quat(q[3:7]), canonical_only=True)
+        first = (("pitch", slot_after(graph, start_slot, "pitch")),)
     goal_slot = nearest_slot(graph, Rotation.from_quat(goal[3:7]), canonical_only=False)
-    path = shortest_path(graph, start_slot, goal_slot, rng)
+    path = first + shortest_path(graph, first[-1][1] if first else start_slot, goal_slot, rng)
     info["path"] = [k for k, _ in path]
+    info["wrist_start"] = wrist
+
+    def nominal(i: int, slot: int, q_obj) -> np.ndarray:  # where primitive i starts from
+        if i == 0 and wrist is not None:
+            return se3.with_rotation(start_pose(task, wrist, cfg.library)[:3], graph.slots[slot])
+        return _slot_pose(task, graph, slot, q_obj, cfg)
 
     def done(q) -> bool:  # a plan never leaves the goal's region once it is in it
         return reached(task, q[:n_o], cfg.connect.goal_fraction)
@@ -132,26 +160,26 @@ def roadmap_plan(cm: ContactModel, task: Task, q0: np.ndarray, rng: np.random.Ge
         info["connect_reached"] = True
         return finish(q, "goal")
     # The start connection: PlanContact toward the start slot's resting pose.
-    q, ok = _push_to(cm, pusher, q, _slot_pose(task, graph, start_slot, q[:n_o], cfg), rng, cfg, segments, calls)
+    q, ok = _push_to(cm, pusher, q, nominal(0, start_slot, q[:n_o]), rng, cfg, segments, calls)
     info["connect_reached"] = ok
     if not ok:
         return finish(q, "connect")
     slot = start_slot
-    for kind, nxt in path:
+    for i, (kind, nxt) in enumerate(path):
         if done(q):
             return finish(q, "goal")
         q, ok = release(cm, task, q, segments)
         if not ok:
             return finish(q, "primitive")
-        nominal = _slot_pose(task, graph, slot, q[:n_o], cfg)
-        dp, dr = se3.pose_errors(q[:n_o], nominal)
+        there = nominal(i, slot, q[:n_o])
+        dp, dr = se3.pose_errors(q[:n_o], there)
         if dp > cfg.recenter[0] or dr > cfg.recenter[1]:
-            q, ok = _push_to(cm, pusher, q, nominal, rng, cfg, segments, calls)
+            q, ok = _push_to(cm, pusher, q, there, rng, cfg, segments, calls)
             if ok:
                 q, ok = release(cm, task, q, segments)
             if not ok:
                 return finish(q, "primitive")
-        prim = lib.get(kind, "canonical" if is_canonical(slot) else "turned")
+        prim = lib.get(kind, wrist if i == 0 and wrist is not None else "canonical" if is_canonical(slot) else "turned")
         # Re-anchored at the pose the cube rests at now: the stored motion is a world-frame one,
         # and a uniform cube at any canonical (or 45 degree) orientation is the one it was built on.
         q, ok = _track(cm, task, q, prim.anchored(q[:n_o]), cfg, segments, calls, done)
@@ -164,6 +192,9 @@ def roadmap_plan(cm: ContactModel, task: Task, q0: np.ndarray, rng: np.random.Ge
     q, _ = release(cm, task, q, segments)
     if not done(q):
         q, _ = _push_to(cm, pusher, q, goal, rng, cfg, segments, calls, final=True)  # the final adjustment
+    if not done(q) and cfg.lean_grasps:
+        q = _lean(cm, pusher, q, rng, cfg, segments, calls)
+        info["leaned"] = bool(segments) and segments[-1].kind == TRANSIT
     return finish(q, "final adjustment")
 
 
@@ -192,10 +223,14 @@ def _track(cm, task, q, anchored, cfg: RoadmapConfig, segments: list[Segment], c
             continue
         if seg.kind == TRANSIT:
             # Let go from where the hand is now (it may differ from the stored hand), then close
-            # on the stored grasp along a line that never passes through the cube where it is.
+            # the stored grasp's fingers again, along their stored synergies, onto the cube where
+            # it is: the stored joints penetrate or miss a cube a few millimetres off.
             q, ok = release(cm, task, q, segments)
-            goal_joints = seg.q[-1, n_o:]
-            if not ok or not rg.clear_of(cm, q[:n_o], [q[n_o:], goal_joints]):
+            if not ok:
+                return q, False
+            stored = seg.q[-1, n_o:]
+            goal_joints = _reclose(cm, rg, q[:n_o], stored, cfg) if cfg.reclose else stored
+            if not rg.clear_of(cm, q[:n_o], [q[n_o:], goal_joints]):
                 return q, False
             if not np.allclose(q[n_o:], goal_joints):
                 segments.append(
@@ -204,22 +239,91 @@ def _track(cm, task, q, anchored, cfg: RoadmapConfig, segments: list[Segment], c
                 q = np.concatenate([q[:n_o], goal_joints])
             continue
         qs, us = [q], []
+        lo, hi = cm.lower, cm.upper
         for k in range(seg.num_steps):
             calls[0] += 1
-            step = plan_contact(cm, task, qs[-1], seg.q[k + 1, :n_o], seg.u[k], cfg.tracking)
+            # Around the stored command (moving it with the re-closed grasp was worse: 8 of 20
+            # tuning plans against 12 of 20)
+            u_ref = np.clip(seg.u[k], lo, hi)
+            step = plan_contact(cm, task, qs[-1], seg.q[k + 1, :n_o], u_ref, cfg.tracking)
             if step is not None:
                 qs.append(step.q_next)
                 us.append(step.u)
                 continue
+            u_ref = np.round(u_ref, ROUND_DECIMALS)
             try:
-                qs.append(np.round(cm.exact_step(qs[-1], seg.u[k]).q_next, ROUND_DECIMALS))
+                q_next = cm.exact_step(qs[-1], u_ref).q_next
             except SolverError:
                 return q, False
-            us.append(seg.u[k].copy())
+            q_next[n_o:] = np.clip(q_next[n_o:], lo, hi)  # a joint stops at its limit
+            qs.append(np.round(q_next, ROUND_DECIMALS))
+            us.append(u_ref)
         segments.append(Segment(CONTACT, np.array(qs), np.array(us)))
         q = qs[-1]
     dp, dr = se3.pose_errors(q[:n_o], anchored[-1].q[-1, :n_o])
     return q, bool(dp < 3 * cfg.recenter[0] and dr < 3 * cfg.recenter[1])
+
+
+def _reclose(cm, rg, q_obj: np.ndarray, stored: np.ndarray, cfg: RoadmapConfig) -> np.ndarray:
+    """The stored grasp's fingers closed again from the open hand onto the cube at q_obj: each
+    finger that the stored grasp closes moves along its stored line from the open hand (up to
+    `reclose_reach` times its length) to the first point where one of its contact spheres is the
+    grasp gap from the cube; a finger that a knuckle or its base would reach first, or that the
+    line never brings there, keeps its stored joints. (A march, then bisection: a line that long
+    may pass through the cube, so bisection alone can land on its far side.)"""
+    open_ = np.asarray(rg.open, float)
+    x = np.concatenate([q_obj, open_])
+    n_o = len(q_obj)
+    gap, overlap = rg.grasp.gap, cfg.library.resting_overlap
+    for f in rg.fingers(cm, tuple(rg.groups)):
+        j = n_o + np.asarray(f.joints)
+        line = stored[j - n_o] - open_[j - n_o]
+        if np.allclose(line, 0.0, atol=1e-9):
+            continue  # not part of the grasp
+
+        def at(t, j=j, line=line):
+            y = x.copy()
+            y[j] = np.clip(open_[j - n_o] + t * line, cm.lower[j - n_o], cm.upper[j - n_o])
+            return y
+
+        def gaps(t, f=f, at=at):
+            d = clearance(cm.pm, at(t))[0]
+            return float(d[list(f.contact)].min()), float(d[list(f.spheres)].min())
+
+        base = gaps(0.0)[1]  # a cube lying on the knuckles touches the open finger already
+        floor = min(0.0, base) - 1e-9
+
+        def closed(t, gaps=gaps, floor=floor):  # the contact spheres, or anything else, have arrived
+            tip, near = gaps(t)
+            return tip <= gap or (near <= gap and near < floor + gap)
+
+        ts = np.linspace(0.0, cfg.reclose_reach, 31)
+        hit = next((k for k in range(1, len(ts)) if closed(ts[k])), None)
+        if hit is None:
+            x[j] = stored[j - n_o]
+            continue
+        lo, hi = ts[hit - 1], ts[hit]
+        for _ in range(rg.grasp.bisection_steps):
+            mid = (lo + hi) / 2
+            lo, hi = (lo, mid) if closed(mid) else (mid, hi)
+        tip, near = gaps(hi)
+        if rg.grasp.min_gap <= tip <= rg.grasp.max_gap and near >= min(rg.grasp.min_gap, -overlap):
+            x = at(hi)
+        else:
+            x[j] = stored[j - n_o]
+    return x[n_o:]
+
+
+def _wrist_start(task: Task, q_obj: np.ndarray, cfg: RoadmapConfig, starts: set[str]) -> str | None:
+    """The wrist-side pitch a start needs (None: the cube lies within `recenter` of the palm's
+    centre along x, or toward the fingers): of the library's wrist-side starts (`starts`), the
+    nearest not further toward the fingers than the cube by more than `recenter` (a push can take
+    the cube toward the wrist, never back), else the furthest there is."""
+    dx = float(q_obj[0] - start_pose(task, "canonical")[0])
+    have = [(off, f"wrist{k}") for k, off in enumerate(cfg.library.wrist_offsets) if f"wrist{k}" in starts]
+    if dx <= cfg.recenter[0] or not have:
+        return None
+    return next((name for off, name in have if off + cfg.recenter[0] >= dx), have[-1][1])
 
 
 def _slot_pose(task: Task, graph, slot: int, q_obj: np.ndarray, cfg: RoadmapConfig) -> np.ndarray:
@@ -230,6 +334,47 @@ def _slot_pose(task: Task, graph, slot: int, q_obj: np.ndarray, cfg: RoadmapConf
     if np.linalg.norm(xy - rest[:2]) > cfg.recenter[0]:
         xy = rest[:2]
     return se3.with_rotation([xy[0], xy[1], rest[2]], graph.slots[slot])
+
+
+def _lean(cm, task, q, rng, cfg: RoadmapConfig, segments: list[Segment], calls: list[int]) -> np.ndarray:
+    """The final lean: a goal that no resting cube meets (a Hard goal on an edge or a corner) is
+    met by a cube the fingers hold tilted. From the cube let go where it is, `lean_grasps` grasps
+    each push toward the goal itself with an edge or a corner on the palm (`lean_support_points`)
+    and no regrasp after, since letting go drops a tilted cube; the push that ends nearest the
+    goal is kept if it is nearer than the cube is now, and the fingers then hold its last command
+    for `hold_steps` planner steps (a transit that moves nothing), so that the end is judged with the cube held."""
+    n_o = cm.pm.n_obj_q
+    held, ok = release(cm, task, q, [])
+    if not ok:
+        return q
+    lt = replace(task, support_points=cfg.lean_support_points)
+    rg = finger_regrasp(lt)
+    g = cfg.connect
+    best = None
+    for _ in range(cfg.lean_grasps):
+        grasp = rg.sample(cm, lt, held, rng, g)
+        if grasp is None:
+            continue
+        push, _ = push_segment(cm, lt, np.concatenate([grasp.object_pose(held[:n_o]), grasp.q]), lt.goal, g)
+        calls[0] += 0 if push is None else push.num_steps + 1
+        if push is None:
+            continue
+        err = object_error(cm, lt, g.contact, push.q[-1][:n_o], lt.goal)
+        if best is None or err < best[0]:
+            best = (err, grasp, push)
+        if reached(lt, push.q[-1][:n_o], g.goal_fraction):
+            break
+    if best is None or best[0] >= object_error(cm, lt, g.contact, q[:n_o], lt.goal):
+        return q
+    _, grasp, push = best
+    path = rg.transit(cm, lt, held[:n_o], held[n_o:], grasp, rng, g)
+    if path is None:
+        return q
+    release(cm, task, q, segments)  # the same opening again, now kept
+    n = max(1, cfg.hold_steps)
+    hold = Segment(TRANSIT, np.repeat(push.q[-1:], n + 1, axis=0), np.repeat(push.u[-1:], n, axis=0))
+    segments.extend([transit_segment(held, path, n_o), push, hold])
+    return push.q[-1]
 
 
 def _pushing_task(task: Task, cfg: RoadmapConfig) -> Task:
@@ -259,7 +404,9 @@ def _push_to(cm, task, q, target, rng, cfg: RoadmapConfig, segments: list[Segmen
     if not final:
         ub = np.array(task.pose_ub, float)
         ub[0] = min(ub[0], float(target[0]) + cfg.wrist_bound)
-        sub = replace(sub, pose_ub=ub)
+        # A face stays on the palm (four contact points: an edge has three): a push from the side
+        # that stands the cube on an edge leaves it where letting go topples it off the palm.
+        sub = replace(sub, pose_ub=ub, support_points=max(task.support_points, cfg.push_support_points))
     plan = greedy_search(cm, sub, q, rng, cfg.connect if final else replace(cfg.connect, goal_fraction=fraction))
     segments.extend(plan.segments)
     calls[0] += plan.iterations

@@ -72,8 +72,12 @@ class LibraryConfig:
     graph: GraphConfig = field(default_factory=lambda: GraphConfig(pitch_angle=-np.pi / 2))
     seed: int = 0
     candidates: int = 8  # builds per primitive (different seeds); the best in MuJoCo is kept
-    validation_starts: int = 3  # perturbed MuJoCo starts per candidate
-    perturbation: tuple[float, float] = (0.003, 0.03)  # m, rad (yaw) of those starts
+    wrist_candidates: int = 16  # builds of a wrist-side pitch: its tip reaches the cube's top face only just
+    validation_starts: int = 5  # perturbed MuJoCo starts per candidate (the screen) ...
+    confirm_starts: int = 20  # ... and for the kept one: the figure the library records
+    # m (x and y each), rad (yaw) of those starts: the query's own tolerance (RoadmapConfig.recenter),
+    # the furthest from its nominal start that a primitive is made from.
+    perturbation: tuple[float, float] = (0.006, 0.08)
     pitch_shift: float = 0.0  # m toward the wrist before the tip (0: none)
     pitch_tilt: float = float(np.deg2rad(65.0))  # past the 45 degree balance point
     phase: GreedyConfig = field(
@@ -87,11 +91,24 @@ class LibraryConfig:
     # a yaw 0.1 rad short at 0.5 leaves a 180 degree turn of four yaws 0.4 rad short.
     yaw_end_fraction: float = 0.25
     pitch_end_fraction: float = 0.5  # the push back to the centre: 1.5 cm
+    # m toward the wrist (+x) of the extra pitch primitives' starts ("wrist0", "wrist1", ...):
+    # nothing else on this hand moves a cube from the wrist side toward the fingers, and the pitch
+    # built at the centre does not tip a cube 1 cm or more toward the wrist (docs/roadmap.md).
+    wrist_offsets: tuple[float, ...] = (0.014, 0.021)
 
     def __post_init__(self):
         require_positive(
-            self, "candidates", "validation_starts", "pitch_tilt", "yaw_end_fraction", "pitch_end_fraction"
+            self,
+            "candidates",
+            "wrist_candidates",
+            "validation_starts",
+            "confirm_starts",
+            "pitch_tilt",
+            "yaw_end_fraction",
+            "pitch_end_fraction",
         )
+        if any(not 0 < x <= 0.04 for x in self.wrist_offsets) or list(self.wrist_offsets) != sorted(self.wrist_offsets):
+            raise BadConfig(f"LibraryConfig.wrist_offsets must be increasing, in (0, 0.04] m, got {self.wrist_offsets}")
         if not np.pi / 4 < self.pitch_tilt < np.pi / 2:
             raise BadConfig(f"LibraryConfig.pitch_tilt must lie between 45 and 90 degrees, got {self.pitch_tilt}")
 
@@ -120,7 +137,7 @@ class Primitive:
     kind: str
     start: str  # "canonical" or "turned"
     segments: tuple[Segment, ...]
-    validated: float  # fraction of the MuJoCo check's starts that ended at the planned end
+    validated: float  # fraction of the MuJoCo check's starts (confirm_starts) that ended at the planned end
 
     def anchored(self, q_obj: np.ndarray) -> tuple[Segment, ...]:
         """The segments with their object poses moved onto a start pose `q_obj` (world frame)."""
@@ -168,13 +185,29 @@ def relative(segments, q_obj0: np.ndarray) -> tuple[Segment, ...]:
     return tuple(out)
 
 
-def start_pose(task: Task, start: str) -> np.ndarray:
+def library_primitives(cfg: LibraryConfig) -> tuple[tuple[str, str], ...]:
+    """Every (kind, start) a library built with `cfg` holds: PRIMITIVES and a pitch from each
+    wrist-side start."""
+    return PRIMITIVES + tuple(("pitch", f"wrist{i}") for i in range(len(cfg.wrist_offsets)))
+
+
+def start_offset(cfg: LibraryConfig, start: str) -> float:
+    """m toward the wrist of a primitive's start (0 but for the "wrist<i>" starts)."""
+    return float(cfg.wrist_offsets[int(start[5:])]) if start.startswith("wrist") else 0.0
+
+
+def start_pose(task: Task, start: str, cfg: LibraryConfig | None = None) -> np.ndarray:
     """The nominal resting pose a primitive starts from: the task's resting pose, turned 45 degrees
-    about the vertical for a "turned" slot."""
+    about the vertical for a "turned" slot, moved toward the wrist for a "wrist<i>" one."""
     init = getattr(task, "init_pose", None)  # a FreeObjectTask's resting pose
     assert init is not None, f"task {task.name} has no resting pose"
     rest = np.array(init, dtype=float)
-    return se3.yaw_goal(rest, np.pi / 4) if start == "turned" else rest.copy()
+    if start == "turned":
+        return se3.yaw_goal(rest, np.pi / 4)
+    if start.startswith("wrist"):
+        assert cfg is not None, "a wrist-side start's offset is a library setting"
+        rest[0] += start_offset(cfg, start)
+    return rest
 
 
 def _tipped(rest: np.ndarray, half: float, palm_top: float, theta: float, x_center: float) -> np.ndarray:
@@ -185,14 +218,12 @@ def _tipped(rest: np.ndarray, half: float, palm_top: float, theta: float, x_cent
     return np.concatenate([pos, (Rotation.from_euler("y", -theta) * Rotation.from_quat(rest[3:7])).as_quat()])
 
 
-def phase_targets(
-    task: Task, kind: str, start: str, cfg: LibraryConfig, offset: float = 0.0
-) -> list[tuple[str, np.ndarray]]:
+def phase_targets(task: Task, kind: str, start: str, cfg: LibraryConfig) -> list[tuple[str, np.ndarray]]:
     """The object poses a primitive's phases push toward, each with its finger set ("all": the
-    task's own sets). `offset`: m toward the wrist (+x) of the start; the end is at the palm's
-    centre (the pitch is what brings a cube from the wrist side back to it)."""
-    centre = start_pose(task, start)
-    p0 = centre + np.array([offset, 0, 0, 0, 0, 0, 0])
+    task's own sets). The end is at the palm's centre, also from a wrist-side start (the pitch is
+    what brings a cube from the wrist side back toward the fingers)."""
+    centre = start_pose(task, "turned" if start == "turned" else "canonical")
+    p0 = start_pose(task, start, cfg)
     end = se3.with_rotation(centre[:3], primitive_rotation(cfg.graph, kind) * Rotation.from_quat(p0[3:7]))
     if kind != "pitch":
         return [("all", end)]
@@ -205,16 +236,14 @@ def phase_targets(
     return ([("all", shifted)] if cfg.pitch_shift else []) + [tip, ("all", end)]
 
 
-def build_candidate(
-    cm: ContactModel, task: Task, kind: str, start: str, cfg: LibraryConfig, seed: int, offset: float = 0.0
-) -> Plan | None:
-    """One build of a primitive from its open-hand nominal start, `offset` m toward the wrist
-    (None if a phase does not reach its target)."""
+def build_candidate(cm: ContactModel, task: Task, kind: str, start: str, cfg: LibraryConfig, seed: int) -> Plan | None:
+    """One build of a primitive from its open-hand nominal start (None if a phase does not reach
+    its target)."""
     from factory.tasks.allegro_hand import open_pose  # the hand's open pose (the task's park pose)
 
     rng = np.random.default_rng([cfg.seed, seed])
     open_ = np.asarray(task.park if task.park is not None else open_pose(task.scene), float)
-    q0 = np.concatenate([start_pose(task, start) + np.array([offset, 0, 0, 0, 0, 0, 0]), open_])
+    q0 = np.concatenate([start_pose(task, start, cfg), open_])
     lb = np.asarray(task.pose_lb, float).copy()
     lb[0] = min(lb[0], float(q0[0]) - 0.09)  # the cube tips onto the knuckles, past the palm's edge
     base = replace(task, pose_lb=lb)
@@ -223,7 +252,7 @@ def build_candidate(
         hand = replace(hand, grasp={**hand.grasp, "resting_overlap": cfg.resting_overlap})
         base = replace(base, regrasp=hand)
     q, segs = q0, list[Segment]()
-    phases = phase_targets(task, kind, start, cfg, offset)
+    phases = phase_targets(task, kind, start, cfg)
     recentred = True
     for i, (fingers, target) in enumerate(phases):
         t = replace(base, goal=target)

@@ -14,7 +14,7 @@ from factory.planning.plan import Plan
 from factory.planning.registry import PLANNERS, task_settings
 from factory.sim.mujoco_model import MujocoWorld, build_mujoco_world
 from factory.sim.primitives import prepare_roadmap
-from factory.sim.rollout import Rollout, RolloutConfig, rollout_plan
+from factory.sim.rollout import NoResetOutcome, Rollout, RolloutConfig, execute_without_resets, rollout_plan
 from factory.tasks import Task
 from factory.tasks.base import Split
 
@@ -84,6 +84,8 @@ class DemoResult:
     plan_seconds: float
     rollout_seconds: float
     goal: np.ndarray  # the demo's goal (the task's, or drawn for it)
+    # The whole plan run once in MuJoCo without resets (make_demo's `no_reset`), else None.
+    no_reset: NoResetOutcome | None = None
 
     def summary(self, task: Task) -> dict:
         task = replace(task, goal=self.goal)
@@ -110,6 +112,15 @@ class DemoResult:
             "plan_seconds": round(self.plan_seconds, 4),
             "rollout_seconds": round(self.rollout_seconds, 4),
             "goal": [float(x) for x in self.goal],
+            **(
+                {}
+                if self.no_reset is None
+                else {
+                    "no_reset_success": bool(self.no_reset.success),
+                    "no_reset_position_error": float(self.no_reset.position_error),
+                    "no_reset_orientation_error": float(self.no_reset.orientation_error),
+                }
+            ),
         }
 
 
@@ -141,10 +152,13 @@ def make_demo(
     rollout_cfg: RolloutConfig = RolloutConfig(),
     q0: np.ndarray | None = None,
     split: Split | None = None,
+    no_reset: bool = False,
 ) -> DemoResult:
     """Plan and execute one demo with `planner`'s settings `planner_cfg` (its defaults when None);
     everything random is drawn from `seed`. `split`: one of the paper's data splits
-    (Task.sample_episode), None for the task's own start and goal rule."""
+    (Task.sample_episode), None for the task's own start and goal rule. `no_reset`: also run the
+    whole plan once without resets (execute_without_resets, the same execution mode) and keep
+    its outcome; the demo's data are the chunked rollout's either way."""
     entry = PLANNERS.get(planner)
     cfg = planner_config(task, planner, planner_cfg)
     cm = cm or ContactModel(task.scene)
@@ -163,5 +177,6 @@ def make_demo(
     plan = entry.plan(cm, task, start, rng, cfg)
     t1 = time.perf_counter()
     ro = rollout_plan(task, world, plan, rollout_cfg, cm)
+    nr = execute_without_resets(task, world, plan, rollout_cfg, cm) if no_reset else None
     t2 = time.perf_counter()
-    return DemoResult(planner, seed, plan, ro, t1 - t0, t2 - t1, goal)
+    return DemoResult(planner, seed, plan, ro, t1 - t0, t2 - t1, goal, nr)

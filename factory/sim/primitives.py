@@ -6,6 +6,9 @@ a job records, with the library's sha256 filled in (built first if it is missing
 
 from __future__ import annotations
 
+import multiprocessing
+import os
+from concurrent.futures import ProcessPoolExecutor
 from dataclasses import asdict, replace
 from pathlib import Path
 
@@ -17,7 +20,6 @@ from factory.fsio import atomic_write_bytes
 from factory.planning.plan import Plan
 from factory.planning.roadmap import RoadmapConfig
 from factory.planning.roadmap_library import (
-    PRIMITIVES,
     Library,
     LibraryBuildFailed,
     LibraryConfig,
@@ -25,6 +27,7 @@ from factory.planning.roadmap_library import (
     build_candidate,
     encode,
     jsonable,
+    library_primitives,
     library_bytes,
     library_path,
     load_library,
@@ -52,32 +55,58 @@ def validate(task: Task, plan: Plan, cfg: LibraryConfig, world, cm: ContactModel
     return ok / starts
 
 
-def build_library(task: Task, cfg: LibraryConfig = LibraryConfig(), log=None) -> Library:
-    """Build every primitive: `cfg.candidates` seeded builds each, the one that ends at its planned
-    end from most perturbed MuJoCo starts kept (ties: the first)."""
+def build_library(task: Task, cfg: LibraryConfig = LibraryConfig(), log=None, workers: int | None = None) -> Library:
+    """Build every primitive (library_primitives): `cfg.candidates` seeded builds each
+    (`wrist_candidates` for a wrist-side pitch), screened from `validation_starts` perturbed MuJoCo
+    starts; the one that ends at its planned end from most is kept (ties: the first) and checked
+    again from `confirm_starts`, the figure recorded. A wrist-side pitch that no build makes is
+    left out (the query then uses the wrist-side start nearest it); any other is LibraryBuildFailed.
+    The primitives are built in `workers` processes (default: up to 2, the CPUs there are); each
+    has its own seeds, so the library's bytes do not depend on how many."""
+    jobs = [(task, cfg, i, kind, start) for i, (kind, start) in enumerate(library_primitives(cfg))]
+    n = workers or min(2, os.cpu_count() or 1)
+    if n > 1:
+        # spawn: a job service may call this from a threaded process, which fork does not copy safely
+        with ProcessPoolExecutor(n, mp_context=multiprocessing.get_context("spawn")) as ex:
+            results = list(ex.map(_build_primitive, jobs))
+    else:
+        results = [_build_primitive(j) for j in jobs]
+    prims = {}
+    for (_, _, _, kind, start), (prim, lines) in zip(jobs, results):
+        for line in lines:
+            if log:
+                log(line)
+        if prim is None:
+            if start.startswith("wrist"):
+                continue
+            raise LibraryBuildFailed(f"no build of the {kind} primitive from a {start} slot reached its targets")
+        prims[(kind, start)] = prim
+    return encode(cfg.key(task), jsonable(asdict(cfg)), prims)
+
+
+def _build_primitive(job) -> tuple[Primitive | None, list[str]]:
+    task, cfg, i, kind, start = job
     cm = ContactModel(task.scene)
     world = build_mujoco_world(task.scene)
-    prims = {}
-    for i, (kind, start) in enumerate(PRIMITIVES):
-        best: tuple[float, Plan] | None = None
-        for c in range(cfg.candidates):
-            plan = build_candidate(cm, task, kind, start, cfg, 1000 * i + c)
-            if plan is None:
-                if log:
-                    log(f"{kind} from {start}: candidate {c} did not reach its phase targets")
-                continue
-            score = validate(task, plan, cfg, world, cm, cfg.validation_starts, 1000 * i + c)
-            if log:
-                log(f"{kind} from {start}: candidate {c} ends at its plan from {score:.0%} of MuJoCo starts")
-            if best is None or score > best[0]:
-                best = (score, plan)
-            if score == 1.0:
-                break
-        if best is None:
-            raise LibraryBuildFailed(f"no build of the {kind} primitive from a {start} slot reached its targets")
-        score, plan = best
-        prims[(kind, start)] = Primitive(kind, start, relative(plan.segments, plan.q0[:7]), score)
-    return encode(cfg.key(task), jsonable(asdict(cfg)), prims)
+    lines: list[str] = []
+    best: tuple[float, int, Plan] | None = None
+    for c in range(cfg.wrist_candidates if start.startswith("wrist") else cfg.candidates):
+        plan = build_candidate(cm, task, kind, start, cfg, 1000 * i + c)
+        if plan is None:
+            lines.append(f"{kind} from {start}: candidate {c} did not reach its phase targets")
+            continue
+        score = validate(task, plan, cfg, world, cm, cfg.validation_starts, 1000 * i + c)
+        lines.append(f"{kind} from {start}: candidate {c} ends at its plan from {score:.0%} of MuJoCo starts")
+        if best is None or score > best[0]:
+            best = (score, c, plan)
+        if score == 1.0:
+            break
+    if best is None:
+        return None, lines
+    _, c, plan = best
+    confirmed = validate(task, plan, cfg, world, cm, cfg.confirm_starts, 1000 * i + c + 500)
+    lines.append(f"{kind} from {start}: kept candidate {c}, ends at its plan from {confirmed:.0%} of {cfg.confirm_starts} starts")
+    return Primitive(kind, start, relative(plan.segments, plan.q0[:7]), confirmed), lines
 
 
 def ensure_library(task: Task, cfg: LibraryConfig, root: Path | None = None, log=None) -> Library:
