@@ -9,9 +9,9 @@ then one roadmap demo per seed of a task and data split.
 The library is the one `factory roadmap build` makes (built here if missing; $FACTORY_HOME or
 $FACTORY_ROADMAP_DIR say where). Reported per demo and summarised: whether the plan meets the
 goal (3 cm, 0.4 rad), whether the chunked execution does (chunks reset to their planned starts),
-whether the whole plan executed once without resets does, the plan time and where a failing plan
-stopped (the start connection, a primitive, or the final adjustment). The last line is one JSON
-object.
+whether the whole plan executed once without resets does (make_demo's no_reset, as a job records
+it), the plan time and where a failing plan stopped (the start connection, which primitive, or the
+final adjustment). The last line is one JSON object.
 """
 
 from __future__ import annotations
@@ -21,6 +21,7 @@ import json
 import os
 import sys
 import time
+from collections import Counter
 from concurrent.futures import ProcessPoolExecutor
 
 import numpy as np
@@ -59,30 +60,30 @@ def _one(args):
     from factory.contact import ContactModel
     from factory.sim.demo import make_demo
     from factory.sim.mujoco_model import build_mujoco_world
-    from factory.sim.rollout import RolloutConfig, execute_without_resets
     from factory.tasks import get_task
 
     task = get_task(task_name)
     cm, world = ContactModel(task.scene), build_mujoco_world(task.scene)
-    d = make_demo(task, "roadmap", seed, cm, world, split=split)
+    d = make_demo(task, "roadmap", seed, cm, world, split=split, no_reset=True)
     t = replace(task, goal=d.goal)
-    nr = execute_without_resets(t, world, d.plan, RolloutConfig(), cm)
+    nr = d.no_reset
+    assert nr is not None
     info = d.plan.info
-    stopped = (
-        "none"
-        if t.is_success(d.plan.final_q[:7])
-        else "connect"
-        if not info["connect_reached"]
-        else "primitive"
-        if info["nodes_reached"] < len(info["path"])
-        else "final adjustment"
-    )
+    plan_ok = bool(t.is_success(d.plan.final_q[:7]))
+    stopped = "none" if plan_ok else info["stage"]
+    if stopped == "primitive":  # which one: the last that did not end where it should
+        stopped = f"primitive {info.get('failed', '?')}"
+    elif stopped == "goal":  # the planner's own test (half the thresholds) passed, the task's did not
+        stopped = "final adjustment"
     s = d.summary(task)
     return {
         "seed": seed,
         "path": info["path"],
-        "primitives_made": info["nodes_reached"],
-        "plan_success": bool(t.is_success(d.plan.final_q[:7])),
+        "wrist_start": info.get("wrist_start"),
+        "leaned": bool(info.get("leaned", False)),
+        "primitives_made": info["made"],
+        "replans": info["replans"],
+        "plan_success": plan_ok,
         "stopped_at": stopped,
         "plan_seconds": round(d.plan_seconds, 2),
         "rollout_seconds": round(d.rollout_seconds, 2),
@@ -128,9 +129,7 @@ def main() -> None:
             "no_reset_success_rate": sum(r["no_reset_success"] for r in rows) / n,
             "median_plan_seconds": float(np.median([r["plan_seconds"] for r in rows])),
             "median_rollout_seconds": float(np.median([r["rollout_seconds"] for r in rows])),
-            "stopped_at": {
-                k: sum(r["stopped_at"] == k for r in rows) for k in ("connect", "primitive", "final adjustment")
-            },
+            "stopped_at": dict(Counter(r["stopped_at"] for r in rows if r["stopped_at"] != "none")),
         }
     )
     print(json.dumps(report))

@@ -190,3 +190,68 @@ def test_roadmap_build_is_refused_for_a_task_it_does_not_plan():
         [sys.executable, "-m", "api.cli", "roadmap", "build", "--task", "iiwa_bimanual"], capture_output=True, text=True
     )
     assert out.returncode == 2 and "--task" in out.stderr
+
+
+def test_a_tilted_goal_is_met_by_a_held_lean_and_the_fingers_hold_it_at_the_end(task, cm, small_library, monkeypatch):
+    """A goal 0.7 rad off every resting pose (on an edge: no face-down cube meets 0.4 rad): the
+    final adjustment ends with the cube held tilted, and the plan's last segment holds that
+    push's last command still."""
+    from factory.planning.roadmap import RoadmapConfig, roadmap_plan
+    from factory.planning.roadmap_library import DIR_ENV
+
+    root, lib_cfg, lib = small_library
+    monkeypatch.setenv(DIR_ENV, str(root))
+    cfg = RoadmapConfig(library=lib_cfg, library_sha256=lib.sha256)
+    goal = se3.with_rotation(task.init_pose[:3], Rotation.from_euler("x", 0.7))
+    t = replace(get_task("allegro_hand_hard"), goal=goal)
+    plan = roadmap_plan(cm, t, np.concatenate([task.init_pose, task.park]), np.random.default_rng(1), cfg)
+    assert plan.info["path"] == [] and plan.info["leaned"]
+    assert t.is_success(plan.final_q[:7]) and se3.face_tilt(plan.final_q[:7]) > 0.3
+    push, hold = plan.segments[-2:]
+    assert push.kind == CONTACT and hold.kind == TRANSIT and hold.num_steps == cfg.hold_steps
+    np.testing.assert_array_equal(hold.u, np.repeat(push.u[-1:], cfg.hold_steps, axis=0))
+    np.testing.assert_array_equal(hold.q, np.repeat(push.q[-1:], cfg.hold_steps + 1, axis=0))
+
+
+def test_a_primitive_grasp_closes_again_onto_a_cube_off_its_nominal_pose(task, cm, small_library):
+    """Re-closing a stored grasp where the cube was built gives the stored grasp; on a cube 4 mm
+    and 0.06 rad off, each finger of it ends the grasp gap from the cube (the stored joints would
+    stand off or press in), and one that the cube has left keeps its stored joints."""
+    from factory.contact.detection import clearance
+    from factory.planning.regrasp import finger_regrasp
+    from factory.planning.roadmap import RoadmapConfig, _reclose
+    from factory.planning.roadmap_library import start_pose
+
+    _, lib_cfg, lib = small_library
+    cfg = RoadmapConfig(library=lib_cfg)
+    rg = finger_regrasp(task)
+    prim = lib.get("yaw-", "canonical")
+    p0 = start_pose(task, "canonical")
+    grasp = next(s for s in prim.anchored(p0) if s.kind == TRANSIT and not np.allclose(s.q[-1, 7:], rg.open))
+    stored = grasp.q[-1, 7:]
+    np.testing.assert_allclose(_reclose(cm, rg, p0, stored, cfg), stored, atol=1e-4)
+    off = se3.yaw_goal(p0 + np.array([0.004, -0.003, 0, 0, 0, 0, 0]), 0.06)
+    again = _reclose(cm, rg, off, stored, cfg)
+    d_new = clearance(cm.pm, np.concatenate([off, again]))[0]
+    for f in rg.fingers(cm, tuple(rg.groups)):
+        j = list(f.joints)
+        if np.allclose(stored[j], np.asarray(rg.open)[j]):
+            continue
+        if not np.allclose(again[j], stored[j]):
+            assert rg.grasp.min_gap <= d_new[list(f.contact)].min() <= rg.grasp.max_gap
+    assert not np.allclose(again, stored)
+
+
+def test_a_start_on_the_wrist_side_begins_with_the_pitch_built_from_there(task):
+    from factory.planning.roadmap import RoadmapConfig, _wrist_start
+
+    cfg = RoadmapConfig(library=LibraryConfig(wrist_offsets=(0.014, 0.021)))
+    both = {"canonical", "turned", "wrist0", "wrist1"}
+    at = lambda dx: task.init_pose + np.array([dx, 0, 0, 0, 0, 0, 0])  # noqa: E731
+    assert _wrist_start(task, at(0.005), cfg, both) is None  # within recenter of the centre
+    assert _wrist_start(task, at(-0.02), cfg, both) is None  # toward the fingers
+    assert _wrist_start(task, at(0.01), cfg, both) == "wrist0"  # pushed 4 mm toward the wrist to it
+    assert _wrist_start(task, at(0.019), cfg, both) == "wrist0"  # within recenter of it
+    assert _wrist_start(task, at(0.025), cfg, both) == "wrist1"
+    assert _wrist_start(task, at(0.03), cfg, both) == "wrist1"  # the furthest there is
+    assert _wrist_start(task, at(0.025), cfg, both - {"wrist1"}) == "wrist0"  # a pitch the build left out

@@ -73,6 +73,9 @@ class RoadmapConfig:
     # cube: nothing on this hand brings a cube back from the wrist side.
     wrist_bound: float = 0.005
     push_support_points: int = 4  # Task.support_points of the pushes toward a slot
+    # Times a query plans again from where a primitive that did not end at its anchored end left
+    # the cube (its nearest slot, a new shortest path) before it gives up.
+    max_replans: int = 3
     # The final lean (_lean): grasps tried, the palm contacts it keeps (1: a corner), and the
     # planner steps the fingers then hold the cube for (each lasts at least the rollout's
     # min_step, 0.1 s: 1 s of holding in MuJoCo before the end is judged).
@@ -114,7 +117,8 @@ def roadmap_plan(cm: ContactModel, task: Task, q0: np.ndarray, rng: np.random.Ge
     """Plan from q0 to the task's goal through the roadmap (see the module docstring).
 
     `Plan.info["stage"]` says where a plan that does not reach its goal stopped: "connect", "primitive"
-    (`nodes_reached` of the path made), "final adjustment"; "goal" when it reached it."""
+    (`failed` names the last primitive that did not end where it should; `made` lists those that
+    did), "final adjustment"; "goal" when it reached it."""
     n_o = cm.pm.n_obj_q
     calls = [0]  # PlanContact calls, summed over the pushes
     lib = load_library(task, cfg.library, cfg.library_sha256)
@@ -128,23 +132,24 @@ def roadmap_plan(cm: ContactModel, task: Task, q0: np.ndarray, rng: np.random.Ge
     info: dict = {"library": lib.sha256, "path": [], "connect_reached": False, "nodes_reached": 0}
     q = np.asarray(q0, float)
     pusher = _pushing_task(task, cfg)
-    wrist = _wrist_start(task, q[:n_o], cfg, {s for _, s in lib.primitives})
-    if wrist is None:
-        # Nearest of all 48 slots: a start turned 30 degrees is 15 from a 45 degree slot.
-        start_slot = nearest_slot(graph, Rotation.from_quat(q[3:7]), canonical_only=False)
-        first: tuple = ()
-    else:
-        # A cube on the wrist side: its first primitive is the pitch built from there, which
-        # tips it toward the fingers; then a shortest path from where the pitch leaves it.
-        start_slot = nearest_slot(graph, Rotation.from_quat(q[3:7]), canonical_only=True)
-        first = (("pitch", slot_after(graph, start_slot, "pitch")),)
+    starts = {s for _, s in lib.primitives}
     goal_slot = nearest_slot(graph, Rotation.from_quat(goal[3:7]), canonical_only=False)
-    path = first + shortest_path(graph, first[-1][1] if first else start_slot, goal_slot, rng)
-    info["path"] = [k for k, _ in path]
-    info["wrist_start"] = wrist
 
-    def nominal(i: int, slot: int, q_obj) -> np.ndarray:  # where primitive i starts from
-        if i == 0 and wrist is not None:
+    def route(q_obj):
+        """The wrist-side start (or None), the slot the cube is connected to, and the path."""
+        wrist = _wrist_start(task, q_obj, cfg, starts)
+        if wrist is None:
+            # Nearest of all 48 slots: a start turned 30 degrees is 15 from a 45 degree slot.
+            slot = nearest_slot(graph, Rotation.from_quat(q_obj[3:7]), canonical_only=False)
+            return None, slot, shortest_path(graph, slot, goal_slot, rng)
+        # A cube on the wrist side: its first primitive is the pitch built from there, which tips
+        # it toward the fingers; then a shortest path from where the pitch leaves it.
+        slot = nearest_slot(graph, Rotation.from_quat(q_obj[3:7]), canonical_only=True)
+        first = ("pitch", slot_after(graph, slot, "pitch"))
+        return wrist, slot, (first,) + shortest_path(graph, first[1], goal_slot, rng)
+
+    def nominal(wrist, slot: int, q_obj) -> np.ndarray:  # where the next primitive starts from
+        if wrist is not None:
             return se3.with_rotation(start_pose(task, wrist, cfg.library)[:3], graph.slots[slot])
         return _slot_pose(task, graph, slot, q_obj, cfg)
 
@@ -156,22 +161,27 @@ def roadmap_plan(cm: ContactModel, task: Task, q0: np.ndarray, rng: np.random.Ge
         info["stage"] = "goal" if ok else stage
         return Plan("roadmap", np.asarray(q0, float), tuple(segments), ok, calls[0], info)
 
+    wrist, slot, path = route(q[:n_o])
+    info["path"] = [k for k, _ in path]
+    info["wrist_start"] = wrist
+    info["made"] = []  # the primitives made, in order (after a failed one, the path from where it left the cube)
+    info["replans"] = 0
     if done(q):
         info["connect_reached"] = True
         return finish(q, "goal")
     # The start connection: PlanContact toward the start slot's resting pose.
-    q, ok = _push_to(cm, pusher, q, nominal(0, start_slot, q[:n_o]), rng, cfg, segments, calls)
+    q, ok = _push_to(cm, pusher, q, nominal(wrist, slot, q[:n_o]), rng, cfg, segments, calls)
     info["connect_reached"] = ok
     if not ok:
         return finish(q, "connect")
-    slot = start_slot
-    for i, (kind, nxt) in enumerate(path):
+    while path:
         if done(q):
             return finish(q, "goal")
+        kind, nxt = path[0]
         q, ok = release(cm, task, q, segments)
         if not ok:
             return finish(q, "primitive")
-        there = nominal(i, slot, q[:n_o])
+        there = nominal(wrist, slot, q[:n_o])
         dp, dr = se3.pose_errors(q[:n_o], there)
         if dp > cfg.recenter[0] or dr > cfg.recenter[1]:
             q, ok = _push_to(cm, pusher, q, there, rng, cfg, segments, calls)
@@ -179,16 +189,30 @@ def roadmap_plan(cm: ContactModel, task: Task, q0: np.ndarray, rng: np.random.Ge
                 q, ok = release(cm, task, q, segments)
             if not ok:
                 return finish(q, "primitive")
-        prim = lib.get(kind, wrist if i == 0 and wrist is not None else "canonical" if is_canonical(slot) else "turned")
+        prim = lib.get(kind, wrist if wrist is not None else "canonical" if is_canonical(slot) else "turned")
         # Re-anchored at the pose the cube rests at now: the stored motion is a world-frame one,
         # and a uniform cube at any canonical (or 45 degree) orientation is the one it was built on.
         q, ok = _track(cm, task, q, prim.anchored(q[:n_o]), cfg, segments, calls, done)
         if done(q):
             return finish(q, "goal")
+        if ok:
+            info["made"].append(kind)
+            info["nodes_reached"] += 1
+            wrist, slot, path = None, nxt, path[1:]
+            continue
+        # The primitive ended elsewhere: every state so far is the planning model's, so plan
+        # again from where the cube comes to rest (its nearest slot, a new shortest path).
+        info["replans"] += 1
+        info["failed"] = kind + (" (wrist side)" if wrist is not None else "")  # the last primitive that failed
+        if info["replans"] > cfg.max_replans:
+            return finish(q, "primitive")
+        q, ok = release(cm, task, q, segments)
         if not ok:
             return finish(q, "primitive")
-        slot = nxt
-        info["nodes_reached"] += 1
+        wrist, slot, path = route(q[:n_o])
+        q, ok = _push_to(cm, pusher, q, nominal(wrist, slot, q[:n_o]), rng, cfg, segments, calls)
+        if not ok:
+            return finish(q, "primitive")
     q, _ = release(cm, task, q, segments)
     if not done(q):
         q, _ = _push_to(cm, pusher, q, goal, rng, cfg, segments, calls, final=True)  # the final adjustment
