@@ -219,7 +219,7 @@ def test_a_primitive_grasp_closes_again_onto_a_cube_off_its_nominal_pose(task, c
     stand off or press in), and one that the cube has left keeps its stored joints."""
     from factory.contact.detection import clearance
     from factory.planning.regrasp import finger_regrasp
-    from factory.planning.roadmap import RoadmapConfig, _reclose
+    from factory.planning.roadmap import RoadmapConfig, reclose_grasp
     from factory.planning.roadmap_library import start_pose
 
     _, lib_cfg, lib = small_library
@@ -229,9 +229,9 @@ def test_a_primitive_grasp_closes_again_onto_a_cube_off_its_nominal_pose(task, c
     p0 = start_pose(task, "canonical")
     grasp = next(s for s in prim.anchored(p0) if s.kind == TRANSIT and not np.allclose(s.q[-1, 7:], rg.open))
     stored = grasp.q[-1, 7:]
-    np.testing.assert_allclose(_reclose(cm, rg, p0, stored, cfg), stored, atol=1e-4)
+    np.testing.assert_allclose(reclose_grasp(cm, rg, p0, stored, cfg), stored, atol=1e-4)
     off = se3.yaw_goal(p0 + np.array([0.004, -0.003, 0, 0, 0, 0, 0]), 0.06)
-    again = _reclose(cm, rg, off, stored, cfg)
+    again = reclose_grasp(cm, rg, off, stored, cfg)
     d_new = clearance(cm.pm, np.concatenate([off, again]))[0]
     for f in rg.fingers(cm, tuple(rg.groups)):
         j = list(f.joints)

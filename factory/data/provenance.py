@@ -48,7 +48,10 @@ def _plain(obj):
     import numpy as np
 
     if dataclasses.is_dataclass(obj) and not isinstance(obj, type):
-        return {f.name: _plain(getattr(obj, f.name)) for f in dataclasses.fields(obj)}
+        # A field marked {"fingerprint": False} (factory.tasks.base.VIEW_ONLY) only changes how a
+        # task looks: it is left out, so adding one changes no fingerprint.
+        fields = [f for f in dataclasses.fields(obj) if f.metadata.get("fingerprint", True)]
+        return {f.name: _plain(getattr(obj, f.name)) for f in fields}
     if isinstance(obj, np.ndarray):
         return _plain(obj.tolist())
     if isinstance(obj, np.generic):
@@ -63,7 +66,8 @@ def _plain(obj):
 
 
 def fingerprint(obj) -> str:
-    """sha256 of a dataclass tree's every field (a task: its scene, goal, bounds and samplers)."""
+    """sha256 of a dataclass tree's every field but the view-only ones (a task: its scene, goal,
+    bounds and samplers)."""
     import hashlib
     import json
 

@@ -7,6 +7,7 @@ are recorded in each dataset's manifest and are part of its data identity.
 
 from __future__ import annotations
 
+from collections.abc import Callable
 from dataclasses import dataclass
 from typing import Any, Protocol
 
@@ -15,7 +16,7 @@ import numpy as np
 from factory.contact import ContactModel
 from factory.planning.greedy import GreedyConfig, greedy_search
 from factory.planning.plan import Plan
-from factory.planning.roadmap import RoadmapConfig, roadmap_plan
+from factory.planning.roadmap import RoadmapConfig, execution_regrasp, roadmap_plan
 from factory.planning.rrt import RRTConfig, contact_rrt
 from factory.registry import Registry, overridden
 from factory.tasks.base import Task
@@ -30,6 +31,10 @@ class PlannerEntry:
     plan: Planner
     config_type: type  # a frozen dataclass; `config_type()` is the default the factory uses
     summary: str
+    # How a whole plan run without resets regrasps (factory.sim.rollout.execute_without_resets):
+    # (cm, task, cfg) -> a callable (executed object pose, planned grasp joints) -> joints, or
+    # None: the planned joints as they are.
+    execution_regrasp: Callable[..., Any] | None = None
 
     def config(self, cfg: Any = None) -> Any:
         """`cfg`, or the default settings; TypeError when `cfg` belongs to another planner."""
@@ -58,6 +63,7 @@ PLANNERS.register(
         roadmap_plan,
         RoadmapConfig,
         "Roadmap: shortest paths of pre-computed primitives between canonical cube orientations (AllegroHand)",
+        execution_regrasp,
     ),
 )
 

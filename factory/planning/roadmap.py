@@ -18,12 +18,11 @@ from scipy.spatial.transform import Rotation
 
 from factory import se3
 from factory.contact import ContactModel, SolverError
+from factory.contact.detection import clearance
 from factory.errors import BadConfig
 from factory.planning.greedy import GreedyConfig, greedy_search, push_segment, reached, transit_segment
-from factory.planning.plan_contact import object_error
-from factory.contact.detection import clearance
 from factory.planning.plan import CONTACT, TRANSIT, Plan, Segment
-from factory.planning.plan_contact import ROUND_DECIMALS, PlanContactConfig, plan_contact
+from factory.planning.plan_contact import ROUND_DECIMALS, PlanContactConfig, object_error, plan_contact
 from factory.planning.regrasp import finger_regrasp
 from factory.planning.roadmap_graph import build_graph, is_canonical, nearest_slot, shortest_path, slot_after
 from factory.planning.roadmap_library import (
@@ -35,7 +34,6 @@ from factory.planning.roadmap_library import (
     start_pose,
 )
 from factory.tasks.base import Task
-
 
 # Finger sets of the connection, recentring and final adjustment pushes: the task's own sets all
 # hold index and middle, which cannot close on a cube 1.5 cm toward the thumb's side or 3 cm toward
@@ -94,7 +92,7 @@ class RoadmapConfig:
             squeeze_weight=0.0, trust_region=0.04, selection="first", bounds_margin=0.0, weights=(1.0,)
         )
     )
-    # Each transit of a primitive closes its fingers again onto the cube where it is (_reclose),
+    # Each transit of a primitive closes its fingers again onto the cube where it is (reclose_grasp),
     # along the stored line from the open hand, up to this multiple of the stored one's length.
     reclose: bool = True
     reclose_reach: float = 1.5
@@ -253,7 +251,7 @@ def _track(cm, task, q, anchored, cfg: RoadmapConfig, segments: list[Segment], c
             if not ok:
                 return q, False
             stored = seg.q[-1, n_o:]
-            goal_joints = _reclose(cm, rg, q[:n_o], stored, cfg) if cfg.reclose else stored
+            goal_joints = reclose_grasp(cm, rg, q[:n_o], stored, cfg) if cfg.reclose else stored
             if not rg.clear_of(cm, q[:n_o], [q[n_o:], goal_joints]):
                 return q, False
             if not np.allclose(q[n_o:], goal_joints):
@@ -288,7 +286,16 @@ def _track(cm, task, q, anchored, cfg: RoadmapConfig, segments: list[Segment], c
     return q, bool(dp < 3 * cfg.recenter[0] and dr < 3 * cfg.recenter[1])
 
 
-def _reclose(cm, rg, q_obj: np.ndarray, stored: np.ndarray, cfg: RoadmapConfig) -> np.ndarray:
+def execution_regrasp(cm: ContactModel, task: Task, cfg: RoadmapConfig):
+    """For a whole plan run without resets: each grasp closed again onto the cube where MuJoCo
+    left it, as the query closes them in the planning model (None when `reclose` is off)."""
+    if not cfg.reclose:
+        return None
+    rg = finger_regrasp(task)
+    return lambda q_obj, joints: reclose_grasp(cm, rg, np.asarray(q_obj, float), np.asarray(joints, float), cfg)
+
+
+def reclose_grasp(cm, rg, q_obj: np.ndarray, stored: np.ndarray, cfg: RoadmapConfig) -> np.ndarray:
     """The stored grasp's fingers closed again from the open hand onto the cube at q_obj: each
     finger that the stored grasp closes moves along its stored line from the open hand (up to
     `reclose_reach` times its length) to the first point where one of its contact spheres is the
@@ -305,7 +312,7 @@ def _reclose(cm, rg, q_obj: np.ndarray, stored: np.ndarray, cfg: RoadmapConfig) 
         if np.allclose(line, 0.0, atol=1e-9):
             continue  # not part of the grasp
 
-        def at(t, j=j, line=line):
+        def at(t, j=j, line=line, x=x):
             y = x.copy()
             y[j] = np.clip(open_[j - n_o] + t * line, cm.lower[j - n_o], cm.upper[j - n_o])
             return y

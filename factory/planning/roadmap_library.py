@@ -38,7 +38,9 @@ from factory.planning.plan_contact import PlanContactConfig
 from factory.planning.roadmap_graph import GraphConfig, primitive_rotation
 from factory.tasks.base import Task
 
-LIBRARY_FORMAT = 1
+# 2: a candidate is checked as the query makes it again from a perturbed start, then executed in
+# MuJoCo (factory.sim.primitives.validate, with RoadmapConfig's defaults: a change to those bumps it).
+LIBRARY_FORMAT = 2
 HOME_ENV = "FACTORY_HOME"
 DIR_ENV = "FACTORY_ROADMAP_DIR"
 # The primitives and the slot they start from: "canonical" (the identity) or "turned" (Rz(45)).
@@ -73,7 +75,7 @@ class LibraryConfig:
     seed: int = 0
     candidates: int = 8  # builds per primitive (different seeds); the best in MuJoCo is kept
     wrist_candidates: int = 16  # builds of a wrist-side pitch: its tip reaches the cube's top face only just
-    validation_starts: int = 5  # perturbed MuJoCo starts per candidate (the screen) ...
+    validation_starts: int = 6  # perturbed starts per candidate (the screen) ...
     confirm_starts: int = 20  # ... and for the kept one: the figure the library records
     # m (x and y each), rad (yaw) of those starts: the query's own tolerance (RoadmapConfig.recenter),
     # the furthest from its nominal start that a primitive is made from.

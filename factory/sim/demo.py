@@ -177,6 +177,9 @@ def make_demo(
     plan = entry.plan(cm, task, start, rng, cfg)
     t1 = time.perf_counter()
     ro = rollout_plan(task, world, plan, rollout_cfg, cm)
-    nr = execute_without_resets(task, world, plan, rollout_cfg, cm) if no_reset else None
+    nr = None
+    if no_reset:
+        regrasp = entry.execution_regrasp(cm, task, cfg) if entry.execution_regrasp is not None else None
+        nr = execute_without_resets(task, world, plan, rollout_cfg, cm, regrasp)
     t2 = time.perf_counter()
     return DemoResult(planner, seed, plan, ro, t1 - t0, t2 - t1, goal, nr)

@@ -145,6 +145,35 @@ def _add_render_geoms(spec: mujoco.MjSpec, scene: Scene) -> None:
         g.size = [grow * s / 2 for s in obj.shape.size]
     _visual(g, GHOST_RGBA)
     _object_markers(ghost, obj.shape, [1.0, 0.85, 0.1, 0.4], [0.9, 0.15, 0.1, 0.4])
+    _add_render_lights(spec)
+
+
+# Render-only lighting (docs/rendering.md). Without lights of its own a model is lit by MuJoCo's
+# headlight alone (ambient 0.1, diffuse 0.4) in front of a black background: the hand's dark
+# palm and links came out nearly black. Directional lights have no position, so the same set
+# suits a 25 cm hand and a 2 m table; lights are visual only (no physics reads them), and the
+# simulated model has none.
+HEADLIGHT = {"ambient": 0.25, "diffuse": 0.35, "specular": 0.1}
+LIGHTS = (  # (direction it shines in, diffuse, specular, casts a shadow)
+    ((0.3, 0.2, -1.0), 0.4, 0.2, True),  # key: from above
+    ((-0.6, -0.7, -0.4), 0.2, 0.0, False),  # fill: from the other side, low
+)
+SKY_RGB = ([0.82, 0.86, 0.92], [0.42, 0.45, 0.5])  # the background's gradient, top to bottom
+
+
+def _add_render_lights(spec: mujoco.MjSpec) -> None:
+    hl = spec.visual.headlight
+    hl.ambient, hl.diffuse, hl.specular = ([v] * 3 for v in HEADLIGHT.values())
+    for direction, diffuse, specular, shadow in LIGHTS:
+        light = spec.worldbody.add_light()
+        light.type = mujoco.mjtLightType.mjLIGHT_DIRECTIONAL
+        light.dir = np.asarray(direction) / np.linalg.norm(direction)
+        light.diffuse, light.specular, light.ambient = [diffuse] * 3, [specular] * 3, [0.0] * 3
+        light.castshadow = shadow
+    sky = spec.add_texture()
+    sky.name, sky.type, sky.builtin = "sky", mujoco.mjtTexture.mjTEXTURE_SKYBOX, mujoco.mjtBuiltin.mjBUILTIN_GRADIENT
+    sky.rgb1, sky.rgb2 = SKY_RGB
+    sky.width = sky.height = 256
 
 
 def build_mujoco_spec(scene: Scene, render: bool = False) -> mujoco.MjSpec:

@@ -27,9 +27,9 @@ from factory.planning.roadmap_library import (
     build_candidate,
     encode,
     jsonable,
-    library_primitives,
     library_bytes,
     library_path,
+    library_primitives,
     load_library,
     relative,
 )
@@ -39,18 +39,38 @@ from factory.tasks.base import Task
 
 
 def validate(task: Task, plan: Plan, cfg: LibraryConfig, world, cm: ContactModel, starts: int, seed: int) -> float:
-    """Fraction of `starts` perturbed starts from which the primitive, executed in MuJoCo without
-    resets (closed loop), ends within 1 cm and 0.2 rad of its planned end."""
+    """Fraction of `starts` perturbed starts (the cube +-perturbation in x, y and yaw off the
+    primitive's nominal start) from which the primitive, made again there as a query makes it
+    (roadmap._track: re-anchored, its grasps closed again onto the cube, each step PlanContact from
+    the actual state, with RoadmapConfig's default settings, which LIBRARY_FORMAT stands for),
+    both ends near its anchored end in the planning model and, executed in MuJoCo without resets
+    (closed loop), ends within 1 cm and 0.2 rad of that plan's end."""
+    from factory.planning.roadmap import RoadmapConfig, _track, execution_regrasp
+
+    rcfg = RoadmapConfig(library=cfg)
+    prim = Primitive("", "", relative(plan.segments, plan.q0[:7]), 0.0)
     rng = np.random.default_rng([cfg.seed, seed, 7])
-    q_end = plan.final_q[:7]
     ok = 0
     for _ in range(starts):
         dp = np.zeros(7)
         dp[:2] = rng.uniform(-cfg.perturbation[0], cfg.perturbation[0], 2)
-        q0 = plan.q0.copy()
-        q0[:7] = se3.yaw_goal(plan.q0[:7] + dp, rng.uniform(-cfg.perturbation[1], cfg.perturbation[1]))
-        out = execute_chunks_without_resets(replace(task, goal=q_end), world, chunk_plan(plan), q0, RolloutConfig(), cm)
-        dp_err, dr_err = se3.pose_errors(out.final_pose, q_end)
+        q_obj = se3.yaw_goal(plan.q0[:7] + dp, rng.uniform(-cfg.perturbation[1], cfg.perturbation[1]))
+        q0 = np.concatenate([q_obj, plan.q0[7:]])
+        segments: list = []
+        q_end, made = _track(cm, task, q0, prim.anchored(q_obj), rcfg, segments, [0])
+        if not made or not segments:
+            continue
+        remade = Plan("roadmap-primitive", q0, tuple(segments), True, 0)
+        out = execute_chunks_without_resets(
+            replace(task, goal=q_end[:7]),
+            world,
+            chunk_plan(remade),
+            q0,
+            RolloutConfig(),
+            cm,
+            execution_regrasp(cm, task, rcfg),
+        )
+        dp_err, dr_err = se3.pose_errors(out.final_pose, q_end[:7])
         ok += int(dp_err < 0.01 and dr_err < 0.2 and out.divergences == 0)
     return ok / starts
 
@@ -96,7 +116,9 @@ def _build_primitive(job) -> tuple[Primitive | None, list[str]]:
             lines.append(f"{kind} from {start}: candidate {c} did not reach its phase targets")
             continue
         score = validate(task, plan, cfg, world, cm, cfg.validation_starts, 1000 * i + c)
-        lines.append(f"{kind} from {start}: candidate {c} ends at its plan from {score:.0%} of MuJoCo starts")
+        lines.append(
+            f"{kind} from {start}: candidate {c} made again and executed to its end from {score:.0%} of starts"
+        )
         if best is None or score > best[0]:
             best = (score, c, plan)
         if score == 1.0:
@@ -105,7 +127,9 @@ def _build_primitive(job) -> tuple[Primitive | None, list[str]]:
         return None, lines
     _, c, plan = best
     confirmed = validate(task, plan, cfg, world, cm, cfg.confirm_starts, 1000 * i + c + 500)
-    lines.append(f"{kind} from {start}: kept candidate {c}, ends at its plan from {confirmed:.0%} of {cfg.confirm_starts} starts")
+    lines.append(
+        f"{kind} from {start}: kept candidate {c}, made again and executed to its end from {confirmed:.0%} of {cfg.confirm_starts} starts"
+    )
     return Primitive(kind, start, relative(plan.segments, plan.q0[:7]), confirmed), lines
 
 

@@ -1,4 +1,5 @@
-"""Pictures of a demo: an offscreen MuJoCo video (or frames) and a top-view plot of the object path."""
+"""Pictures of a demo: an offscreen MuJoCo video (or frames, or a strip of frames in one PNG) and a
+top-view plot of the object path."""
 
 from __future__ import annotations
 
@@ -45,6 +46,22 @@ class Clip:
         return cls(pose, q, ends, None if goal is None else np.asarray(goal, float), label)
 
 
+def view_camera(task: Task, world):
+    """The free camera of a task's renders: its Camera's elevation and azimuth, looking at the
+    workspace (workspace_camera) or, with `framing` "fixed", at the Camera's own `lookat` from
+    its `distance`."""
+    import mujoco
+
+    cam = mujoco.MjvCamera()
+    c = task.camera
+    if c.framing == "fixed":
+        cam.lookat[:], cam.distance = c.lookat, c.distance
+    else:
+        cam.lookat[:], cam.distance = workspace_camera(task, world)
+    cam.elevation, cam.azimuth = c.elevation, c.azimuth
+    return cam
+
+
 def workspace_camera(task: Task, world) -> tuple[np.ndarray, float]:
     """Where to look from so the whole workspace is in view: the centre of the object's pose
     bounds and the robots' bases, and a distance that takes them all in."""
@@ -75,23 +92,21 @@ def _overlay(frame: np.ndarray, lines: list[str]) -> np.ndarray:
     return np.asarray(img)
 
 
-def _frames(task: Task, clips: list[Clip], width: int, height: int, stride: int = 1):
-    """Frames of the clips side by side (each `width` x `height`), every `stride`-th sample, with
-    the arms' links, the object's orientation marker, the goal ghost and an overlay of time,
-    chunk and distance to the goal."""
+def _frames(task: Task, clips: list[Clip], width: int, height: int, stride: int = 1, samples=None):
+    """Frames of the clips side by side (each `width` x `height`), every `stride`-th sample (or
+    the sample indices `samples`), with the arms' links, the object's orientation marker, the
+    goal ghost and an overlay of time, chunk and distance to the goal."""
     import mujoco
 
     from factory.sim.mujoco_model import build_mujoco_world
 
     world = build_mujoco_world(task.scene, render=True)
     mujoco.mj_forward(world.model, world.data)
-    cam = mujoco.MjvCamera()
-    cam.lookat[:], cam.distance = workspace_camera(task, world)
-    cam.elevation, cam.azimuth = task.camera.elevation, task.camera.azimuth
+    cam = view_camera(task, world)
     n = max(len(c.object_pose) for c in clips)
     goal_task = {id(c): replace(task, goal=np.asarray(c.goal, float)) if c.goal is not None else task for c in clips}
     with mujoco.Renderer(world.model, height, width) as r:
-        for k in range(0, n, stride):
+        for k in range(0, n, stride) if samples is None else samples:
             panels = []
             for c in clips:
                 i = min(k, len(c.object_pose) - 1)
@@ -141,6 +156,39 @@ def write_frames(task: Task, ro: Rollout | Recorded, folder: str | Path, width: 
     for n, frame in enumerate(_frames(task, [Clip.of(ro)], width, height), start=1):
         imageio.imwrite(folder / f"frame_{n - 1:05d}.png", frame)
     return n
+
+
+STRIP_GAP = 4  # px of white between the frames of a strip
+
+
+def strip_samples(n_samples: int, n: int) -> list[int]:
+    """`n` sample indices spread evenly over a clip of `n_samples`, its first and last among
+    them (fewer where the clip is shorter)."""
+    if n < 1:
+        raise ValueError(f"a strip needs at least 1 frame, got {n}")
+    return sorted({int(i) for i in np.linspace(0, n_samples - 1, n).round()})
+
+
+def strip_image(task: Task, ro: Rollout | Recorded | Clip, n: int = 8, width: int = 320, height: int = 240):
+    """`n` frames of a demo evenly spread over it (strip_samples), side by side with
+    STRIP_GAP white pixels between them: one (height, k * width + (k - 1) * gap, 3) image."""
+    clip = ro if isinstance(ro, Clip) else Clip.of(ro)
+    frames = list(_frames(task, [clip], width, height, samples=strip_samples(len(clip.object_pose), n)))
+    gap = np.full((height, STRIP_GAP, 3), 255, np.uint8)
+    parts = [p for f in frames for p in (gap, f)][1:]
+    return np.concatenate(parts, axis=1)
+
+
+def write_strip(
+    task: Task, ro: Rollout | Recorded | Clip, path: str | Path, n: int = 8, width: int = 320, height: int = 240
+) -> int:
+    """A PNG of `n` frames of a demo side by side (strip_image), for docs; returns the number
+    of frames in it."""
+    import imageio.v2 as imageio
+
+    img = strip_image(task, ro, n, width, height)
+    imageio.imwrite(str(path), img)
+    return (img.shape[1] + STRIP_GAP) // (width + STRIP_GAP)
 
 
 def plot_top_view(task: Task, ro: Rollout, path: str | Path, title: str = "") -> None:

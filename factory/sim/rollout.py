@@ -11,6 +11,7 @@ sample time. The planned trajectory is sampled on the same grid.
 
 from __future__ import annotations
 
+from collections.abc import Callable
 from dataclasses import dataclass
 
 import mujoco
@@ -384,6 +385,7 @@ def execute_chunks_without_resets(
     q0: np.ndarray,
     cfg: RolloutConfig = RolloutConfig(),
     cm: ContactModel | None = None,
+    regrasp: Callable[[np.ndarray, np.ndarray], np.ndarray] | None = None,
 ) -> NoResetOutcome:
     """Put the world at planned configuration `q0` once, then run `chunks` in sequence with no
     reset: each through `execute_chunk` (so open loop replays the planned command timeline and
@@ -396,6 +398,11 @@ def execute_chunks_without_resets(
     commands are first ramped from it to those joints at the contact speed (`v_contact`, at least
     `min_step`), so the position command never jumps; the executed joints themselves are never
     reset, whatever their lag.
+
+    `regrasp(q_obj, joints)`: a transit alone in its chunk (the hand closing on a new grasp) closes
+    instead on `regrasp(executed object pose, its planned last joints)`, the grasp made again for
+    the object where MuJoCo left it (the roadmap's re-closed grasps), and the chunk's contact
+    segment, if any, is then linearised from the executed state as always.
     """
     if cfg.execution == "closed-loop" and cm is None:
         cm = ContactModel(task.scene)
@@ -426,6 +433,8 @@ def execute_chunks_without_resets(
             samples += n
             command = q_plan[n_o:].copy()
         starts.append(world.plan_state())
+        if regrasp is not None and chunk.contact is None and chunk.transit is not None:
+            chunk = Chunk(None, _regrasped(chunk.transit, regrasp(starts[-1][:n_o], chunk.transit.u[-1]), n_o))
         # (a MujocoWorld view: everything but its reset)
         e = execute_chunk(view, chunk, dt, cfg, task, cm)  # type: ignore[arg-type]
         diverged += e.divergences
@@ -452,9 +461,26 @@ def execute_chunks_without_resets(
     )
 
 
+def _regrasped(tr: Segment, joints: np.ndarray, n_o: int) -> Segment:
+    """The transit with its last waypoint (and every trailing one equal to it) moved to `joints`."""
+    last = tr.u[-1]
+    u, q = tr.u.copy(), tr.q.copy()
+    for k in range(len(u) - 1, -1, -1):
+        if not np.array_equal(u[k], last):
+            break
+        u[k] = joints
+        q[k + 1, n_o:] = joints
+    return Segment(tr.kind, q, u)
+
+
 def execute_without_resets(
-    task: Task, world: MujocoWorld, plan: Plan, cfg: RolloutConfig = RolloutConfig(), cm: ContactModel | None = None
+    task: Task,
+    world: MujocoWorld,
+    plan: Plan,
+    cfg: RolloutConfig = RolloutConfig(),
+    cm: ContactModel | None = None,
+    regrasp: Callable[[np.ndarray, np.ndarray], np.ndarray] | None = None,
 ) -> NoResetOutcome:
     """Execute every chunk of `plan` once from `plan.q0` with no reset between chunks (closed loop
     uses `cm`, built if not given); see `execute_chunks_without_resets`."""
-    return execute_chunks_without_resets(task, world, chunk_plan(plan), plan.q0, cfg, cm)
+    return execute_chunks_without_resets(task, world, chunk_plan(plan), plan.q0, cfg, cm, regrasp)

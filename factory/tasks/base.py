@@ -19,14 +19,27 @@ Split = Literal["main", "adjustment", "adjustment-uniform"]
 SPLITS: tuple[str, ...] = get_args(Split)
 
 
+# Metadata of a field that only changes how a task looks: it stays out of the task's fingerprint
+# (factory.data.provenance.fingerprint), so a new view setting changes no version's data identity.
+VIEW_ONLY = {"fingerprint": False}
+
+
 @dataclass(frozen=True)
 class Camera:
-    """Where the offscreen renderer looks from (MuJoCo's free camera)."""
+    """Where the offscreen renderer looks from (MuJoCo's free camera). With `framing`
+    "workspace" it looks at the object's pose bounds and the robots' bases from `elevation` and
+    `azimuth`, from as far as takes them all in (factory.sim.render.workspace_camera), and
+    `lookat` and `distance` are unused; with "fixed" it looks at `lookat` from `distance`."""
 
     lookat: tuple[float, float, float] = (0.55, 0.0, 0.3)
     distance: float = 2.6
     elevation: float = -60.0
     azimuth: float = 180.0
+    framing: str = field(default="workspace", metadata=VIEW_ONLY)
+
+    def __post_init__(self):
+        if self.framing not in ("workspace", "fixed"):
+            raise BadConfig(f"Camera.framing must be 'workspace' or 'fixed', got {self.framing!r}")
 
 
 @dataclass(frozen=True)
