@@ -40,10 +40,14 @@ def _cmd_push(args) -> int:
 
 def _cmd_plan(args) -> int:
     from factory.sim.demo import make_demo
-    from factory.sim.render import plot_top_view, write_frames, write_video
+    from factory.sim.render import plot_top_view, write_frames, write_strip, write_video
     from factory.sim.rollout import RolloutConfig
     from factory.tasks import TASKS, UnsupportedPair, UnsupportedSplit, check_pair, check_split, get_task
 
+    if args.strip is not None and not args.strip.endswith(".png"):
+        return _usage_error("plan", f"--strip must name a .png file, got {args.strip!r}")
+    if args.strip_frames < 1:
+        return _usage_error("plan", f"--strip-frames must be at least 1, got {args.strip_frames}")
     planners = TASKS.get(args.task).planners
     if args.planner is None:
         if not planners:
@@ -84,6 +88,9 @@ def _cmd_plan(args) -> int:
     if args.frames:
         n = write_frames(task, demo.rollout, args.frames)
         print(f"  frames: {args.frames} ({n} PNG files)", file=sys.stderr if args.json else sys.stdout)
+    if args.strip:
+        n = write_strip(task, demo.rollout, args.strip, n=args.strip_frames)
+        print(f"  strip: {args.strip} ({n} frames)", file=sys.stderr if args.json else sys.stdout)
     if args.plot:
         plot_top_view(task, demo.rollout, args.plot, f"{task.name}, {args.planner}, seed {args.seed}")
         print(f"  plot: {args.plot}", file=sys.stderr if args.json else sys.stdout)
@@ -554,6 +561,10 @@ def build_parser() -> argparse.ArgumentParser:
     plan.add_argument("--json", action="store_true", help="print only the JSON summary")
     plan.add_argument("--video", metavar="PATH.mp4", help="render the executed demo offscreen to an MP4")
     plan.add_argument("--frames", metavar="DIR", help="render the executed demo as PNG frames")
+    plan.add_argument(
+        "--strip", metavar="PATH.png", help="frames of the executed demo spread evenly over it, side by side in one PNG"
+    )
+    plan.add_argument("--strip-frames", type=int, default=8, metavar="N", help="frames in the --strip (default 8)")
     plan.add_argument("--plot", metavar="PATH.png", help="top view of the object path, planned vs executed")
     plan.set_defaults(func=_cmd_plan)
 

@@ -14,7 +14,7 @@ from fastapi.responses import FileResponse, HTMLResponse, JSONResponse, Response
 from fastapi.templating import Jinja2Templates
 
 from api.errors import store_http_error
-from api.figures import dataset_figures
+from api.figures import dataset_figures, se3_poses
 from api.report import ROWS, format_lineage
 from factory.data.format import VERSION_PATTERN, DatasetStore, StoreError
 from factory.fsio import atomic_target
@@ -34,14 +34,20 @@ PLOTS = (
 # The top views (the first three) share a row on a version's own page: each is framed on its data
 # at one scale on both axes (api/figures.py), which a whole row of a wide page would leave mostly empty.
 TOP_VIEWS = 3
+# Versions whose object poses are SE(3) (AllegroHand) add where the object's orientations went.
+ORIENTATION_PLOTS = (
+    ("orientations", "Object z axis (the cube's red face) at the goals and the executed ends"),
+    ("orientation_error", "Final orientation error per demo; dashed: the success threshold"),
+)
 
 
-def plot_rows(versions: list[str]) -> list[tuple]:
-    """The rows of plots of a page: one version's top views side by side, then one plot a row;
-    a comparison gives every plot its own row, the versions side by side."""
+def plot_rows(versions: list[str], se3: bool = False) -> list[tuple]:
+    """The rows of plots of a page: one version's top views side by side, its orientation plots
+    side by side (`se3`: some version's poses are SE(3)), then one plot a row; a comparison gives
+    every plot its own row, the versions side by side."""
     if len(versions) == 1:
-        return [PLOTS[:TOP_VIEWS], *((p,) for p in PLOTS[TOP_VIEWS:])]
-    return [(p,) for p in PLOTS]
+        return [PLOTS[:TOP_VIEWS], *([ORIENTATION_PLOTS] if se3 else []), *((p,) for p in PLOTS[TOP_VIEWS:])]
+    return [(p,) for p in PLOTS + (ORIENTATION_PLOTS if se3 else ())]
 
 
 @functools.lru_cache(maxsize=1)
@@ -103,8 +109,67 @@ class Previews:
                 self._busy.discard(version)
 
 
+class EndPoses:
+    """Each demo's executed end pose of a version (api.demo_data.demo_end_poses), read from its
+    arrays once in a background thread and kept beside the previews, as Previews does: a page
+    request itself reads no arrays, and shows the goals alone until the ends are ready."""
+
+    def __init__(self, store: DatasetStore):
+        self.store = store
+        self._busy: set[str] = set()
+        self._failed: dict[str, str] = {}  # version -> why its ends cannot be read (not retried)
+        self._lock = threading.Lock()
+
+    def path(self, version: str) -> Path:
+        return self.store.local / "previews" / f"{version}-end-poses.json"
+
+    def request(self, version: str) -> tuple[list | None, str]:
+        """(the end poses, "") once read; (None, why not) before."""
+        p = self.path(version)
+        if p.exists():
+            return json.loads(p.read_text()), ""
+        with self._lock:
+            if version in self._failed:
+                return None, f"executed ends unavailable: {self._failed[version]}"
+            if version not in self._busy:
+                self._busy.add(version)
+                threading.Thread(target=self._read, args=(version,), daemon=True).start()
+        return None, "executed ends: being read, reload in a few seconds"
+
+    def _read(self, version: str) -> None:
+        from api.demo_data import demo_end_poses
+
+        try:
+            ends = demo_end_poses(self.store, version)
+            out = self.path(version)
+            out.parent.mkdir(parents=True, exist_ok=True)
+            with atomic_target(out) as tmp:
+                tmp.write_text(json.dumps(ends))
+        except Exception as e:  # a version whose arrays cannot be read: the page says so
+            first = str(e).strip().splitlines()
+            with self._lock:
+                self._failed[version] = f"{type(e).__name__}: {first[0] if first else ''}"
+        finally:
+            with self._lock:
+                self._busy.discard(version)
+
+
+def _success_orientation(task: str) -> float:
+    from factory.tasks import get_task
+
+    return get_task(task).success_orientation
+
+
 def add_dashboard(app: FastAPI, store: DatasetStore) -> None:
     previews = Previews(store)
+    end_poses = EndPoses(store)
+
+    def figures(m: Manifest) -> dict:
+        views = load_views(store, m.version)
+        if not se3_poses(m):
+            return dataset_figures(m, views)
+        ends, note = end_poses.request(m.version)
+        return dataset_figures(m, views, ends, note, _success_orientation(m.task))
 
     def manifest(version: str) -> Manifest:
         try:
@@ -123,7 +188,7 @@ def add_dashboard(app: FastAPI, store: DatasetStore) -> None:
             )
         rows.append(("size", [_size(s.size_bytes) for s in sums]))
         try:
-            figs = {m.version: dataset_figures(m, load_views(store, m.version)) for m in mans}
+            figs = {m.version: figures(m) for m in mans}
         except StoreError as e:
             raise store_http_error(e) from None
         return TEMPLATES.TemplateResponse(
@@ -132,7 +197,8 @@ def add_dashboard(app: FastAPI, store: DatasetStore) -> None:
             {
                 "versions": versions,
                 "rows": rows,
-                "plot_rows": plot_rows(versions),
+                "plot_rows": plot_rows(versions, se3=any(se3_poses(m) for m in mans)),
+                "drawn": {v: set(f) for v, f in figs.items()},
                 "figures_json": json.dumps(figs),
                 "lineage": {
                     m.version: {"text": format_lineage(m), "sources": [x.version for x in m.lineage.sources]}

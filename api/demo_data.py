@@ -37,6 +37,23 @@ def demo_clips(store: DatasetStore, version: str, demo: int):
     )
 
 
+def demo_end_poses(store: DatasetStore, version: str) -> list[list[float] | None]:
+    """Each demo's executed end pose: the last object pose of its last chunk (None for a demo
+    without chunks, which only versions published before those were rejected hold)."""
+    g = store.open(version)
+    n = int(g["meta/demo_seed"].shape[0])
+    ends = np.asarray(g["meta/episode_ends"][:], np.int64)
+    demo = np.asarray(g["meta/episode_demo"][:], np.int64)
+    last = np.full(n, -1, np.int64)
+    np.maximum.at(last, demo, np.arange(len(demo)))  # each demo's last episode
+    have = np.flatnonzero(last >= 0)
+    poses = np.asarray(g["data/object_pose"].oindex[ends[last[have]] - 1, :], float)
+    out: list[list[float] | None] = [None] * n
+    for i, p in zip(have, poses):
+        out[int(i)] = [round(float(x), 6) for x in p]
+    return out
+
+
 def demo_trajectories(store: DatasetStore, version: str, demo: int, manifest: Manifest) -> DemoTrajectories:
     g = store.open(version)
     a, b, idx = demo_span(g, demo)

@@ -224,12 +224,207 @@ def example_paths(manifest: Manifest, views: DatasetViews) -> dict:
     }
 
 
-def dataset_figures(manifest: Manifest, views: DatasetViews) -> dict[str, dict]:
-    ent = manifest.entropy
+def se3_poses(manifest: Manifest) -> bool:
+    """Whether the version's object poses are SE(3) [x, y, z, qx, qy, qz, qw] (AllegroHand),
+    not planar [x, y, yaw]."""
+    return len(manifest.goal) == 7
+
+
+def up_axes(poses) -> np.ndarray:
+    """(n, 3): the world direction of the body z axis of SE(3) poses (quaternions xyzw)."""
+    q = np.asarray(poses, float).reshape(-1, 7)[:, 3:7]
+    x, y, z, w = (q / np.linalg.norm(q, axis=1, keepdims=True)).T
+    return np.stack([2 * (x * z + w * y), 2 * (y * z - w * x), 1 - 2 * (x * x + y * y)], axis=1)
+
+
+def equal_area(u: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """Unit vectors on two unit discs by Lambert's azimuthal equal-area projection: the upper
+    hemisphere (z >= 0) about +z, the lower about -z, both seen from above (x to the right, y
+    up; the lower one through the sphere). Returns (px, py, upper); the equator is the rim."""
+    s = np.sqrt(1.0 / (1.0 + np.abs(u[:, 2])))
+    return u[:, 0] * s, u[:, 1] * s, u[:, 2] >= 0
+
+
+def _disc_axes(domain: list[float], anchor: str) -> tuple[dict, dict]:
+    hidden = {"range": [-1.12, 1.12], "showgrid": False, "zeroline": False, "showticklabels": False}
+    return {**hidden, "domain": domain, "constrain": "domain"}, {**hidden, "scaleanchor": anchor, "constrain": "domain"}
+
+
+def orientation_map(manifest: Manifest, end_poses: list | None, note: str = "") -> dict:
+    """Where the object's body z axis (the cube's red face) points at each demo's goal (open
+    circles) and at its executed end (dots: green a success, red not), on equal-area
+    hemispheres (equal_area); a grey line joins a goal to its end, for the first
+    MAX_CURVE_DEMOS demos whose two lie on one hemisphere. `end_poses`: each demo's executed end
+    pose (None: not read; `note` says why)."""
+    demos = manifest.demos
+    goals = up_axes([d.goal if d.goal is not None else manifest.goal for d in demos]) if demos else np.zeros((0, 3))
+    have = [i for i, p in enumerate(end_poses or []) if p is not None and i < len(demos)]
+    ends = up_axes([end_poses[i] for i in have]) if end_poses and have else np.zeros((0, 3))
+    gx, gy, gup = equal_area(goals)
+    ex, ey, eup = equal_area(ends)
+    data: list[dict] = []
+    for k, (axes, upper) in enumerate((("x", True), ("x2", False))):
+        y_of = "y" if axes == "x" else "y2"
+        gi = [i for i in range(len(demos)) if gup[i] == upper]
+        ei = [j for j in range(len(have)) if eup[j] == upper]
+        lx: list = []
+        ly: list = []
+        for j in ei:
+            i = have[j]
+            if i < MAX_CURVE_DEMOS and gup[i] == upper:
+                lx += [round(float(gx[i]), 4), round(float(ex[j]), 4), None]
+                ly += [round(float(gy[i]), 4), round(float(ey[j]), 4), None]
+        if lx:
+            data.append(
+                {
+                    "type": "scatter",
+                    "mode": "lines",
+                    "x": lx,
+                    "y": ly,
+                    "xaxis": axes,
+                    "yaxis": y_of,
+                    "line": {"color": "rgba(128,128,128,0.5)", "width": 1},
+                    "hoverinfo": "skip",
+                    "showlegend": False,
+                }
+            )
+        data.append(
+            {
+                "type": "scatter",
+                "mode": "markers",
+                "x": [round(float(gx[i]), 4) for i in gi],
+                "y": [round(float(gy[i]), 4) for i in gi],
+                "xaxis": axes,
+                "yaxis": y_of,
+                "marker": {"symbol": "circle-open", "size": 9, "color": "black"},
+                "name": "goal",
+                "legendgroup": "goal",
+                "showlegend": k == 0,
+                "text": [f"demo {i}: goal" for i in gi],
+                "hoverinfo": "text",
+            }
+        )
+        data.append(
+            {
+                "type": "scatter",
+                "mode": "markers",
+                "x": [round(float(ex[j]), 4) for j in ei],
+                "y": [round(float(ey[j]), 4) for j in ei],
+                "xaxis": axes,
+                "yaxis": y_of,
+                "marker": {"size": 6, "color": ["#2ca02c" if demos[have[j]].success else "#d62728" for j in ei]},
+                "name": "executed end (green: success)",
+                "legendgroup": "end",
+                "showlegend": k == 0,
+                "text": [
+                    f"demo {have[j]}: end, {np.degrees(demos[have[j]].orientation_error):.1f} deg from the goal"
+                    for j in ei
+                ],
+                "hoverinfo": "text",
+            }
+        )
+    xaxis, yaxis = _disc_axes([0.0, 0.47], "x")
+    xaxis2, yaxis2 = _disc_axes([0.53, 1.0], "x2")
+    rim = {"type": "circle", "x0": -1, "y0": -1, "x1": 1, "y1": 1, "line": {"color": "gray", "width": 1}}
+    labels = [
+        {
+            "text": text,
+            "xref": f"{x} domain",
+            "yref": "paper",
+            "x": 0.5,
+            "y": 1.0,
+            "showarrow": False,
+            "yanchor": "bottom",
+        }
+        for x, text in (("x", "z axis up (seen from above)"), ("x2", "z axis down (seen from above, through)"))
+    ] + [
+        {"text": t, "xref": x, "yref": y, "x": px, "y": py, "showarrow": False, "font": {"size": 10, "color": "gray"}}
+        for x, y in (("x", "y"), ("x2", "y2"))
+        for t, px, py in (("+x", 1.08, 0.0), ("+y", 0.0, 1.07))
+    ]
+    title = "object z axis at the goals and the executed ends (equal-area hemispheres)"
     return {
+        "data": data,
+        "layout": _layout(
+            title + (f" ({note})" if note else ""),
+            xaxis=xaxis,
+            yaxis=yaxis,
+            xaxis2=xaxis2,
+            yaxis2=yaxis2,
+            shapes=[rim, {**rim, "xref": "x2", "yref": "y2"}],
+            annotations=labels,
+            legend={"orientation": "h", "y": -0.05},
+        ),
+    }
+
+
+def orientation_error_histogram(manifest: Manifest, success_orientation: float | None = None) -> dict:
+    """The executed ends' orientation errors (degrees) per demo, with the task's success threshold."""
+    err = np.degrees([d.orientation_error for d in manifest.demos])
+    title = "final orientation error"
+    if len(err):
+        title += f" (median {np.median(err):.1f}°"
+        if success_orientation is not None:
+            thr = float(np.degrees(success_orientation))
+            title += f", {np.mean(err <= thr):.0%} within {thr:.0f}°"
+        title += ")"
+    shapes = []
+    hi = 1.25 * max([*err, np.degrees(success_orientation or 0.0), 4.0])
+    if success_orientation is not None:
+        x = round(float(np.degrees(success_orientation)), 3)
+        shapes.append(
+            {
+                "type": "line",
+                "x0": x,
+                "x1": x,
+                "yref": "paper",
+                "y0": 0,
+                "y1": 1,
+                "line": {"dash": "dash", "color": "gray"},
+            }
+        )
+    return {
+        "data": [
+            {
+                "type": "histogram",
+                "x": [round(float(e), 3) for e in err],
+                "xbins": {"start": 0, "size": 5},
+                "marker": {"color": "#1f77b4"},
+                "hovertemplate": "%{x} deg: %{y} demos<extra></extra>",
+            }
+        ],
+        "layout": _layout(
+            title,
+            # Out to past the threshold, so that its line never sits on the edge.
+            xaxis={
+                "title": {"text": "orientation error at the end (degrees)"},
+                "range": [0, float(5 * np.ceil(hi / 5))],
+            },
+            yaxis={"title": {"text": "demos"}},
+            shapes=shapes,
+            bargap=0.05,
+        ),
+    }
+
+
+def dataset_figures(
+    manifest: Manifest,
+    views: DatasetViews,
+    end_poses: list | None = None,
+    end_note: str = "",
+    success_orientation: float | None = None,
+) -> dict[str, dict]:
+    """The figures of a version's page; an SE(3) version (se3_poses) adds its orientations
+    (orientation_map of `end_poses`, each demo's executed end pose, and the error histogram)."""
+    ent = manifest.entropy
+    figs = {
         "velocity_linear": entropy_heatmap(ent.velocity_linear, "linear velocity-direction entropy"),
         "velocity_angular": entropy_heatmap(ent.velocity_angular, "angular velocity-direction entropy"),
         "distance": distance_curves(manifest, views),
         "progress": progress_histogram(manifest),
         "examples": example_paths(manifest, views),
     }
+    if se3_poses(manifest):
+        figs["orientations"] = orientation_map(manifest, end_poses, end_note)
+        figs["orientation_error"] = orientation_error_histogram(manifest, success_orientation)
+    return figs

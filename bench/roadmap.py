@@ -91,6 +91,7 @@ def _one(args):
         "accepted": bool(s["accepted"]),
         "no_reset_success": bool(nr.success),
         "no_reset_errors": [round(nr.position_error, 4), round(nr.orientation_error, 3)],
+        "no_reset_plans": d.no_reset_plans,
     }
 
 

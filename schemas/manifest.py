@@ -102,6 +102,7 @@ class DemoRecord(_Frozen):
     no_reset_success: bool | None = None
     no_reset_position_error: float | None = None
     no_reset_orientation_error: float | None = None
+    no_reset_plans: int | None = None  # plans that run was made of (the roadmap plans again at each primitive)
     # A derived version's demo: the index of its source in `lineage.sources` and its index there.
     source: int | None = None
     source_demo: int | None = None

@@ -35,6 +35,9 @@ class PlannerEntry:
     # (cm, task, cfg) -> a callable (executed object pose, planned grasp joints) -> joints, or
     # None: the planned joints as they are.
     execution_regrasp: Callable[..., Any] | None = None
+    # Whether such a run plans again from the simulator's state at each boundary the plan marks
+    # in `Plan.info["boundaries"]` (factory.sim.replan).
+    replans_without_resets: bool = False
 
     def config(self, cfg: Any = None) -> Any:
         """`cfg`, or the default settings; TypeError when `cfg` belongs to another planner."""
@@ -64,6 +67,7 @@ PLANNERS.register(
         RoadmapConfig,
         "Roadmap: shortest paths of pre-computed primitives between canonical cube orientations (AllegroHand)",
         execution_regrasp,
+        replans_without_resets=True,
     ),
 )
 

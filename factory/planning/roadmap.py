@@ -164,6 +164,7 @@ def roadmap_plan(cm: ContactModel, task: Task, q0: np.ndarray, rng: np.random.Ge
     info["wrist_start"] = wrist
     info["made"] = []  # the primitives made, in order (after a failed one, the path from where it left the cube)
     info["replans"] = 0
+    info["boundaries"] = []  # len(segments) after each primitive made: where an executor may plan again
     if done(q):
         info["connect_reached"] = True
         return finish(q, "goal")
@@ -195,6 +196,7 @@ def roadmap_plan(cm: ContactModel, task: Task, q0: np.ndarray, rng: np.random.Ge
             return finish(q, "goal")
         if ok:
             info["made"].append(kind)
+            info["boundaries"].append(len(segments))
             info["nodes_reached"] += 1
             wrist, slot, path = None, nxt, path[1:]
             continue
@@ -240,7 +242,8 @@ def _track(cm, task, q, anchored, cfg: RoadmapConfig, segments: list[Segment], c
                 return q, False
             open_ = q[n_o:]
             fall = np.array([np.concatenate([p, open_]) for p in path])
-            segments.append(Segment(TRANSIT, fall, np.tile(open_, (len(path) - 1, 1))))
+            if len(path) > 1:  # (a cube at rest already does not fall)
+                segments.append(Segment(TRANSIT, fall, np.tile(open_, (len(path) - 1, 1))))
             q = fall[-1]
             continue
         if seg.kind == TRANSIT:

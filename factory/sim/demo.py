@@ -14,6 +14,7 @@ from factory.planning.plan import Plan
 from factory.planning.registry import PLANNERS, task_settings
 from factory.sim.mujoco_model import MujocoWorld, build_mujoco_world
 from factory.sim.primitives import prepare_roadmap
+from factory.sim.replan import execute_replanning
 from factory.sim.rollout import NoResetOutcome, Rollout, RolloutConfig, execute_without_resets, rollout_plan
 from factory.tasks import Task
 from factory.tasks.base import Split
@@ -84,8 +85,10 @@ class DemoResult:
     plan_seconds: float
     rollout_seconds: float
     goal: np.ndarray  # the demo's goal (the task's, or drawn for it)
-    # The whole plan run once in MuJoCo without resets (make_demo's `no_reset`), else None.
+    # The whole plan run once in MuJoCo without resets (make_demo's `no_reset`), else None, and
+    # the plans that run was made of (the roadmap plans again at each primitive boundary).
     no_reset: NoResetOutcome | None = None
+    no_reset_plans: int = 0
 
     def summary(self, task: Task) -> dict:
         task = replace(task, goal=self.goal)
@@ -119,6 +122,7 @@ class DemoResult:
                     "no_reset_success": bool(self.no_reset.success),
                     "no_reset_position_error": float(self.no_reset.position_error),
                     "no_reset_orientation_error": float(self.no_reset.orientation_error),
+                    "no_reset_plans": int(self.no_reset_plans),
                 }
             ),
         }
@@ -157,8 +161,9 @@ def make_demo(
     """Plan and execute one demo with `planner`'s settings `planner_cfg` (its defaults when None);
     everything random is drawn from `seed`. `split`: one of the paper's data splits
     (Task.sample_episode), None for the task's own start and goal rule. `no_reset`: also run the
-    whole plan once without resets (execute_without_resets, the same execution mode) and keep
-    its outcome; the demo's data are the chunked rollout's either way."""
+    whole plan once without resets (the same execution mode; a planner that marks primitive
+    boundaries plans again from the simulator's state at each, factory.sim.replan) and keep its
+    outcome; the demo's data are the chunked rollout's either way."""
     entry = PLANNERS.get(planner)
     cfg = planner_config(task, planner, planner_cfg)
     cm = cm or ContactModel(task.scene)
@@ -177,9 +182,14 @@ def make_demo(
     plan = entry.plan(cm, task, start, rng, cfg)
     t1 = time.perf_counter()
     ro = rollout_plan(task, world, plan, rollout_cfg, cm)
-    nr = None
+    nr, rounds = None, 0
     if no_reset:
         regrasp = entry.execution_regrasp(cm, task, cfg) if entry.execution_regrasp is not None else None
-        nr = execute_without_resets(task, world, plan, rollout_cfg, cm, regrasp)
+        if entry.replans_without_resets:
+            nr, rounds = execute_replanning(
+                task, world, plan, lambda state: entry.plan(cm, task, state, rng, cfg), rollout_cfg, cm, regrasp
+            )
+        else:
+            nr, rounds = execute_without_resets(task, world, plan, rollout_cfg, cm, regrasp), 1
     t2 = time.perf_counter()
-    return DemoResult(planner, seed, plan, ro, t1 - t0, t2 - t1, goal, nr)
+    return DemoResult(planner, seed, plan, ro, t1 - t0, t2 - t1, goal, nr, rounds)

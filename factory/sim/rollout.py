@@ -386,8 +386,10 @@ def execute_chunks_without_resets(
     cfg: RolloutConfig = RolloutConfig(),
     cm: ContactModel | None = None,
     regrasp: Callable[[np.ndarray, np.ndarray], np.ndarray] | None = None,
+    reset: bool = True,
 ) -> NoResetOutcome:
-    """Put the world at planned configuration `q0` once, then run `chunks` in sequence with no
+    """Put the world at planned configuration `q0` once (`reset` False: leave it where it is, q0
+    giving only the command in force), then run `chunks` in sequence with no
     reset: each through `execute_chunk` (so open loop replays the planned command timeline and
     closed loop commands its contact steps from the executed state, exactly as in `rollout_plan`),
     starting from the state the previous chunk left.
@@ -408,7 +410,8 @@ def execute_chunks_without_resets(
         cm = ContactModel(task.scene)
     n_o, dt = world.n_obj_q, task.data_dt
     q0 = np.asarray(q0, float)
-    world.set_plan_state(q0)
+    if reset:
+        world.set_plan_state(q0)
     view = _KeepState(world)
     starts: list[np.ndarray] = []
     inside, tilt, diverged, samples, bridged = True, 0.0, 0, 0, 0
@@ -433,7 +436,7 @@ def execute_chunks_without_resets(
             samples += n
             command = q_plan[n_o:].copy()
         starts.append(world.plan_state())
-        if regrasp is not None and chunk.contact is None and chunk.transit is not None:
+        if regrasp is not None and chunk.contact is None and chunk.transit is not None and len(chunk.transit.u):
             chunk = Chunk(None, _regrasped(chunk.transit, regrasp(starts[-1][:n_o], chunk.transit.u[-1]), n_o))
         # (a MujocoWorld view: everything but its reset)
         e = execute_chunk(view, chunk, dt, cfg, task, cm)  # type: ignore[arg-type]

@@ -254,13 +254,13 @@ def make_task(name: str = "allegro_hand_yaw", goal_sampler: str | None = None) -
         entropy_cell_size=0.01,
         upright=False,  # any face of the cube may end up down; leaving the palm is what fails
         support_points=2,  # the cube stays on the palm: a face or at least an edge on it
-        # Framed on the hand (docs/rendering.md): from above the index finger's side, the fingers
-        # to the upper left, the thumb to the right, the cube in the middle; the workspace framing
-        # (the pose bounds and the palm, from 0.3 m further off) showed the hand a fifth as wide
-        # as the frame.
+        # Framed on the hand (docs/rendering.md): from above the wrist on the ring finger's side,
+        # the fingers to the upper left, the thumb to the right, the cube in the middle, the hand
+        # about 3/4 of the frame's height through a demo; the workspace framing (the pose bounds
+        # and the palm, from 0.3 m further off) showed it a fifth of the frame.
         camera=Camera(
             lookat=(float(rest[0]) - 0.02, float(rest[1]) + 0.04, float(rest[2]) - 0.016),
-            distance=0.38,
+            distance=0.34,
             elevation=-50.0,
             azimuth=160.0,
             framing="fixed",

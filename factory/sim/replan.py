@@ -1,0 +1,80 @@
+"""A whole plan run once in MuJoCo without resets, planned again from the simulator's state at
+each primitive boundary (the roadmap's `Plan.info["boundaries"]`).
+
+Chained primitives compound each one's MuJoCo error: the plan's next primitive was planned from
+where the planning model left the cube, not from where MuJoCo did. Here the executor runs the
+plan up to the end of its first primitive, reads the executed state, and asks the planner for a
+new plan from there (the same goal, the demo's generator drawn on), until a plan has no primitive
+left (its final adjustment is run whole), the goal is met, or `max_rounds` plans were made.
+"""
+
+from __future__ import annotations
+
+from collections.abc import Callable
+from dataclasses import replace
+
+import numpy as np
+
+from factory.contact import ContactModel
+from factory.planning.plan import Plan
+from factory.sim.mujoco_model import MujocoWorld
+from factory.sim.rollout import NoResetOutcome, RolloutConfig, chunk_plan, execute_chunks_without_resets
+from factory.tasks import Task
+
+
+def execute_replanning(
+    task: Task,
+    world: MujocoWorld,
+    plan: Plan,
+    replan: Callable[[np.ndarray], Plan],
+    cfg: RolloutConfig = RolloutConfig(),
+    cm: ContactModel | None = None,
+    regrasp: Callable[[np.ndarray, np.ndarray], np.ndarray] | None = None,
+    max_rounds: int = 8,
+) -> tuple[NoResetOutcome, int]:
+    """Run `plan` from its start without resets, planning again with `replan(executed state)` at
+    each primitive boundary; the outcome over the whole run (as execute_without_resets reports
+    it) and how many plans were made in all."""
+    n_o = world.n_obj_q
+    q0 = np.asarray(plan.q0, float)
+    reset, rounds = True, 1
+    parts: list[NoResetOutcome] = []
+    while True:
+        cut = plan.info.get("boundaries") or []
+        last = not cut or rounds >= max_rounds
+        segments = plan.segments if last else plan.segments[: cut[0]]
+        out = execute_chunks_without_resets(
+            task, world, chunk_plan(replace(plan, segments=segments)), q0, cfg, cm, regrasp, reset
+        )
+        parts.append(out)
+        if last or out.reached_goal or not out.accepted:
+            break
+        state = out.final_state
+        # The next run starts where MuJoCo is, with the last command still in force.
+        q0 = np.concatenate([state[:n_o], _last_command(segments, state[n_o:])])
+        reset = False
+        plan = replan(np.asarray(state, float))
+        rounds += 1
+    return _joined(task, parts, cfg), rounds
+
+
+def _last_command(segments, fallback: np.ndarray) -> np.ndarray:
+    for s in reversed(segments):
+        if len(s.u):
+            return np.asarray(s.u[-1], float)
+    return fallback
+
+
+def _joined(task: Task, parts: list[NoResetOutcome], cfg: RolloutConfig) -> NoResetOutcome:
+    end = parts[-1]
+    tilt = max(p.max_tilt for p in parts)
+    return replace(
+        end,
+        chunk_starts=tuple(s for p in parts for s in p.chunk_starts),
+        within_bounds=all(p.within_bounds for p in parts),
+        max_tilt=tilt,
+        upright=not task.upright or tilt <= cfg.max_tilt,
+        divergences=sum(p.divergences for p in parts),
+        num_samples=sum(p.num_samples for p in parts),
+        bridged_chunks=sum(p.bridged_chunks for p in parts),
+    )
