@@ -201,18 +201,18 @@ def roadmap_plan(cm: ContactModel, task: Task, q0: np.ndarray, rng: np.random.Ge
             wrist, slot, path = None, nxt, path[1:]
             continue
         # The primitive ended elsewhere: every state so far is the planning model's, so plan
-        # again from where the cube comes to rest (its nearest slot, a new shortest path).
-        info["replans"] += 1
+        # again from where the cube comes to rest (its nearest slot, a new shortest path); a
+        # push there that does not arrive is one more try, from where it left the cube.
         info["failed"] = kind + (" (wrist side)" if wrist is not None else "")  # the last primitive that failed
-        if info["replans"] > cfg.max_replans:
-            return finish(q, "primitive")
-        q, ok = release(cm, task, q, segments)
-        if not ok:
-            return finish(q, "primitive")
-        wrist, slot, path = route(q[:n_o])
-        q, ok = _push_to(cm, pusher, q, nominal(wrist, slot, q[:n_o]), rng, cfg, segments, calls)
-        if not ok:
-            return finish(q, "primitive")
+        while not ok:
+            info["replans"] += 1
+            if info["replans"] > cfg.max_replans:
+                return finish(q, "primitive")
+            q, ok = release(cm, task, q, segments)
+            if not ok:
+                return finish(q, "primitive")
+            wrist, slot, path = route(q[:n_o])
+            q, ok = _push_to(cm, pusher, q, nominal(wrist, slot, q[:n_o]), rng, cfg, segments, calls)
     q, _ = release(cm, task, q, segments)
     if not done(q):
         q, _ = _push_to(cm, pusher, q, goal, rng, cfg, segments, calls, final=True)  # the final adjustment
