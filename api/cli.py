@@ -120,6 +120,7 @@ def _job_spec(args):
         "name": args.name,
         "execution": args.execution,
         "split": args.split,
+        "no_reset": getattr(args, "no_reset", None),
     }
     if getattr(args, "starts", None):
         starts, problem = _read_starts(args.starts)
@@ -578,6 +579,13 @@ def build_parser() -> argparse.ArgumentParser:
     gen.add_argument("--seed", type=int, default=0)
     gen.add_argument("--execution", default=None, help=f"one of: {', '.join(EXECUTION_MODES)} (default closed-loop)")
     gen.add_argument("--split", default=None, help=f"one of: {', '.join(SPLITS)}; {split_help}")
+    gen.add_argument(
+        "--no-reset",
+        default=None,
+        help="off, record or require: also run each whole plan once in MuJoCo without resets, record its "
+        "outcome per demo, and with require accept only demos whose whole plan met the goal so "
+        "(default: record for the roadmap planner, off otherwise)",
+    )
     gen.add_argument("--workers", type=int, default=None, help="shards run at once (default 2)")
     gen.add_argument("--shard-size", type=int, default=None, help="demo attempts per shard (default 2)")
     gen.add_argument(

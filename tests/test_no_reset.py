@@ -46,3 +46,24 @@ def test_a_job_that_requires_it_accepts_only_demos_whose_whole_plan_met_the_goal
         assert req["accepted"] == (rec["accepted"] and rec["no_reset_success"])
         if rec["accepted"] and not req["accepted"]:
             assert req["reject_reason"].startswith("no reset: the whole plan without resets missed the goal")
+
+
+def test_a_plan_that_says_it_is_no_demo_is_a_rejection_with_its_reason():
+    """A roadmap start that never connected (Plan.info["reject"]) is not published, whatever its
+    execution did, and the job counts it under the planner's reason."""
+    import numpy as np
+
+    from factory.planning.plan import Plan
+    from factory.sim.demo import DemoResult
+    from factory.sim.rollout import Rollout
+    from factory.tasks import get_task
+    from workers.schedule import reason_kind
+
+    task = get_task("allegro_hand_easy")
+    q0 = np.concatenate([task.init_pose, task.park])
+    executed = Rollout((), True, "", True, 0.0, 0.0)
+    for info, accepted in (({}, True), ({"reject": "the start connection did not arrive"}, False)):
+        plan = Plan("roadmap", q0, (), False, 0, info)
+        s = DemoResult("roadmap", 1, plan, executed, 0.0, 0.0, task.goal).summary(task)
+        assert s["accepted"] is accepted and s["success"] is accepted
+    assert reason_kind(s["reject_reason"]) == "the start connection did not arrive"

@@ -31,6 +31,7 @@ class Plan:
     segments: tuple[Segment, ...]
     reached_goal: bool
     iterations: int  # PlanContact calls (greedy) or tree nodes (Contact-RRT)
+    # What the planner reports; "reject": why this plan is no demo (the job counts it as a rejection)
     info: dict = field(default_factory=dict)
 
     @property

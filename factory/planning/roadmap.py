@@ -172,6 +172,8 @@ def roadmap_plan(cm: ContactModel, task: Task, q0: np.ndarray, rng: np.random.Ge
     q, ok = _push_to(cm, pusher, q, nominal(wrist, slot, q[:n_o]), rng, cfg, segments, calls)
     info["connect_reached"] = ok
     if not ok:
+        # Nothing of the path was made: not a demo (the job counts it as a rejection).
+        info["reject"] = "the start connection did not arrive"
         return finish(q, "connect")
     while path:
         if done(q):

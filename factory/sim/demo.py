@@ -94,14 +94,16 @@ class DemoResult:
         task = replace(task, goal=self.goal)
         pe, oe = task.pose_errors(self.plan.final_q[: task.pose_size])
         r = self.rollout
+        # A plan that says it is no demo (Plan.info["reject"]: a roadmap start that never connected)
+        refused = self.plan.info.get("reject", "")
         return {
             "task": task.name,
             "planner": self.planner,
             "seed": self.seed,
             "plan_success": bool(self.plan.reached_goal),
-            "accepted": bool(r.accepted),
-            "reject_reason": r.reject_reason,
-            "success": bool(r.success and r.accepted),
+            "accepted": bool(r.accepted and not refused),
+            "reject_reason": f"plan: {refused}" if refused else r.reject_reason,
+            "success": bool(r.success and r.accepted and not refused),
             "position_error": float(r.position_error),
             "orientation_error": float(r.orientation_error),
             "plan_position_error": float(pe),
