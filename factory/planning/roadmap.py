@@ -74,9 +74,9 @@ class RoadmapConfig:
     # Times a query plans again from where a primitive that did not end at its anchored end left
     # the cube (its nearest slot, a new shortest path) before it gives up.
     max_replans: int = 3
-    # The final lean (_lean): grasps tried, the palm contacts it keeps (1: a corner), and the
-    # planner steps the fingers then hold the cube for (each lasts at least the rollout's
-    # min_step, 0.1 s: 1 s of holding in MuJoCo before the end is judged).
+    # The final lean (_lean): grasps tried, the palm contacts it keeps (1: a corner); and the
+    # planner steps the fingers hold a cube that ends off a face for (_hold; each lasts at least
+    # the rollout's min_step, 0.1 s: 1 s of holding in MuJoCo before the end is judged).
     lean_grasps: int = 12
     lean_support_points: int = 1
     hold_steps: int = 10
@@ -157,6 +157,7 @@ def roadmap_plan(cm: ContactModel, task: Task, q0: np.ndarray, rng: np.random.Ge
     def finish(q, stage: str) -> Plan:
         ok = reached(task, q[:n_o], cfg.connect.goal_fraction)
         info["stage"] = "goal" if ok else stage
+        _hold(cm, task, segments, cfg)
         return Plan("roadmap", np.asarray(q0, float), tuple(segments), ok, calls[0], info)
 
     wrist, slot, path = route(q[:n_o])
@@ -219,8 +220,9 @@ def roadmap_plan(cm: ContactModel, task: Task, q0: np.ndarray, rng: np.random.Ge
     if not done(q):
         q, _ = _push_to(cm, pusher, q, goal, rng, cfg, segments, calls, final=True)  # the final adjustment
     if not done(q) and cfg.lean_grasps:
+        n_lean = len(segments)
         q = _lean(cm, pusher, q, rng, cfg, segments, calls)
-        info["leaned"] = bool(segments) and segments[-1].kind == TRANSIT
+        info["leaned"] = len(segments) > n_lean
     return finish(q, "final adjustment")
 
 
@@ -377,8 +379,7 @@ def _lean(cm, task, q, rng, cfg: RoadmapConfig, segments: list[Segment], calls: 
     met by a cube the fingers hold tilted. From the cube let go where it is, `lean_grasps` grasps
     each push toward the goal itself with an edge or a corner on the palm (`lean_support_points`)
     and no regrasp after, since letting go drops a tilted cube; the push that ends nearest the
-    goal is kept if it is nearer than the cube is now, and the fingers then hold its last command
-    for `hold_steps` planner steps (a transit that moves nothing), so that the end is judged with the cube held."""
+    goal is kept if it is nearer than the cube is now (the plan then ends held: _hold)."""
     n_o = cm.pm.n_obj_q
     held, ok = release(cm, task, q, [])
     if not ok:
@@ -407,10 +408,23 @@ def _lean(cm, task, q, rng, cfg: RoadmapConfig, segments: list[Segment], calls: 
     if path is None:
         return q
     release(cm, task, q, segments)  # the same opening again, now kept
-    n = max(1, cfg.hold_steps)
-    hold = Segment(TRANSIT, np.repeat(push.q[-1:], n + 1, axis=0), np.repeat(push.u[-1:], n, axis=0))
-    segments.extend([transit_segment(held, path, n_o), push, hold])
+    segments.extend([transit_segment(held, path, n_o), push])
     return push.q[-1]
+
+
+def _hold(cm, task: Task, segments: list[Segment], cfg: RoadmapConfig) -> None:
+    """A plan that ends with the fingers holding the cube off a face (a lean, or a final push that
+    left it tilted) ends with `hold_steps` planner steps of holding still: a contact segment whose
+    command and state stay those of the last push (executed closed loop, each step a correction
+    toward the held pose), so that its end is judged once the cube has been held, not as the last
+    push lets go of it. Nothing is added when the cube rests on a face."""
+    if not segments or segments[-1].kind != CONTACT:
+        return
+    last = segments[-1]
+    if finger_regrasp(task).rests(cm, last.q[-1][: cm.pm.n_obj_q]):
+        return
+    n = max(1, cfg.hold_steps)
+    segments.append(Segment(CONTACT, np.repeat(last.q[-1:], n + 1, axis=0), np.repeat(last.u[-1:], n, axis=0)))
 
 
 def _pushing_task(task: Task, cfg: RoadmapConfig) -> Task:

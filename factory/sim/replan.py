@@ -1,11 +1,12 @@
 """A whole plan run once in MuJoCo without resets, planned again from the simulator's state at
-each primitive boundary (the roadmap's `Plan.info["boundaries"]`).
+each primitive boundary (the roadmap's `Plan.info["boundaries"]`) and after its final adjustment.
 
 Chained primitives compound each one's MuJoCo error: the plan's next primitive was planned from
 where the planning model left the cube, not from where MuJoCo did. Here the executor runs the
 plan up to the end of its first primitive, reads the executed state, and asks the planner for a
-new plan from there (the same goal, the demo's generator drawn on), until a plan has no primitive
-left (its final adjustment is run whole), the goal is met, or `max_rounds` plans were made.
+new plan from there (the same goal, the demo's generator drawn on); a plan with no primitive left
+runs whole (its final adjustment) and is followed by another if the goal is still unmet; it stops
+when the goal is met, a plan is empty, or `max_rounds` plans were made.
 """
 
 from __future__ import annotations
@@ -41,13 +42,15 @@ def execute_replanning(
     parts: list[NoResetOutcome] = []
     while True:
         cut = plan.info.get("boundaries") or []
-        last = not cut or rounds >= max_rounds
-        segments = plan.segments if last else plan.segments[: cut[0]]
+        last = rounds >= max_rounds
+        segments = plan.segments if last or not cut else plan.segments[: cut[0]]
         out = execute_chunks_without_resets(
             task, world, chunk_plan(replace(plan, segments=segments)), q0, cfg, cm, regrasp, reset
         )
         parts.append(out)
-        if last or out.reached_goal or not out.accepted:
+        # A plan run whole (its final adjustment) that left the goal unmet is planned again too:
+        # MuJoCo's pushes fall short of the planned ones by a few hundredths of a radian each.
+        if last or out.reached_goal or not out.accepted or not segments:
             break
         state = out.final_state
         # The next run starts where MuJoCo is, with the last command still in force.
