@@ -39,6 +39,8 @@ def _cmd_push(args) -> int:
 
 
 def _cmd_plan(args) -> int:
+    from dataclasses import replace
+
     from factory.sim.demo import make_demo
     from factory.sim.render import plot_top_view, write_frames, write_strip, write_video
     from factory.sim.rollout import RolloutConfig
@@ -82,6 +84,9 @@ def _cmd_plan(args) -> int:
             f"steps in {s['num_episodes']} chunks; planning {s['plan_seconds']:.2f} s, rollout "
             f"{s['rollout_seconds']:.2f} s"
         )
+    # Rendered against the demo's own goal (the ghost cube and the overlay's distance to it): a
+    # task that draws one per demo has a placeholder goal of its own.
+    task = replace(task, goal=demo.goal)
     if args.video:
         n = write_video(task, demo.rollout, args.video)
         print(f"  video: {args.video} ({n} frames)", file=sys.stderr if args.json else sys.stdout)

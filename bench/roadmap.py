@@ -66,8 +66,7 @@ def _one(args):
     cm, world = ContactModel(task.scene), build_mujoco_world(task.scene)
     d = make_demo(task, "roadmap", seed, cm, world, split=split, no_reset=True)
     t = replace(task, goal=d.goal)
-    nr = d.no_reset
-    assert nr is not None
+    nr = d.no_reset  # None: the plan is no demo (its start never connected)
     info = d.plan.info
     plan_ok = bool(t.is_success(d.plan.final_q[:7]))
     stopped = "none" if plan_ok else info["stage"]
@@ -89,8 +88,8 @@ def _one(args):
         "rollout_seconds": round(d.rollout_seconds, 2),
         "chunked_success": bool(s["success"]),
         "accepted": bool(s["accepted"]),
-        "no_reset_success": bool(nr.success),
-        "no_reset_errors": [round(nr.position_error, 4), round(nr.orientation_error, 3)],
+        "no_reset_success": bool(nr is not None and nr.success),
+        "no_reset_errors": None if nr is None else [round(nr.position_error, 4), round(nr.orientation_error, 3)],
         "no_reset_plans": d.no_reset_plans,
     }
 

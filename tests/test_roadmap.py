@@ -195,7 +195,7 @@ def test_roadmap_build_is_refused_for_a_task_it_does_not_plan():
 def test_a_tilted_goal_is_met_by_a_held_lean_and_the_fingers_hold_it_at_the_end(task, cm, small_library, monkeypatch):
     """A goal 0.7 rad off every resting pose (on an edge: no face-down cube meets 0.4 rad): the
     final adjustment ends with the cube held tilted, and the plan's last segment holds that
-    push's last command still."""
+    push's last command and state still (executed closed loop: a correction at every step)."""
     from factory.planning.roadmap import RoadmapConfig, roadmap_plan
     from factory.planning.roadmap_library import DIR_ENV
 
@@ -208,7 +208,7 @@ def test_a_tilted_goal_is_met_by_a_held_lean_and_the_fingers_hold_it_at_the_end(
     assert plan.info["path"] == [] and plan.info["leaned"]
     assert t.is_success(plan.final_q[:7]) and se3.face_tilt(plan.final_q[:7]) > 0.3
     push, hold = plan.segments[-2:]
-    assert push.kind == CONTACT and hold.kind == TRANSIT and hold.num_steps == cfg.hold_steps
+    assert push.kind == CONTACT and hold.kind == CONTACT and hold.num_steps == cfg.hold_steps
     np.testing.assert_array_equal(hold.u, np.repeat(push.u[-1:], cfg.hold_steps, axis=0))
     np.testing.assert_array_equal(hold.q, np.repeat(push.q[-1:], cfg.hold_steps + 1, axis=0))
 

@@ -185,7 +185,7 @@ def make_demo(
     t1 = time.perf_counter()
     ro = rollout_plan(task, world, plan, rollout_cfg, cm)
     nr, rounds = None, 0
-    if no_reset:
+    if no_reset and not plan.info.get("reject"):  # (a plan that is no demo is not run again)
         regrasp = entry.execution_regrasp(cm, task, cfg) if entry.execution_regrasp is not None else None
         if entry.replans_without_resets:
             nr, rounds = execute_replanning(
