@@ -250,6 +250,26 @@ def _disc_axes(domain: list[float], anchor: str) -> tuple[dict, dict]:
     return {**hidden, "domain": domain, "constrain": "domain"}, {**hidden, "scaleanchor": anchor, "constrain": "domain"}
 
 
+def _markers(
+    xs, ys, xaxis: str, yaxis: str, marker: dict, name: str, legend: bool, text: list[str], group: str = "goal"
+) -> dict:
+    """One scatter trace of points on a hemisphere disc (the orientation view)."""
+    return {
+        "type": "scatter",
+        "mode": "markers",
+        "x": [round(float(v), 4) for v in xs],
+        "y": [round(float(v), 4) for v in ys],
+        "xaxis": xaxis,
+        "yaxis": yaxis,
+        "marker": marker,
+        "name": name,
+        "legendgroup": group,
+        "showlegend": legend,
+        "text": text,
+        "hoverinfo": "text",
+    }
+
+
 def orientation_map(manifest: Manifest, end_poses: list | None, note: str = "") -> dict:
     """Where the object's body z axis (the cube's red face) points at each demo's goal (open
     circles) and at its executed end (dots: green a success, red not), on equal-area
@@ -289,39 +309,32 @@ def orientation_map(manifest: Manifest, end_poses: list | None, note: str = "") 
                 }
             )
         data.append(
-            {
-                "type": "scatter",
-                "mode": "markers",
-                "x": [round(float(gx[i]), 4) for i in gi],
-                "y": [round(float(gy[i]), 4) for i in gi],
-                "xaxis": axes,
-                "yaxis": y_of,
-                "marker": {"symbol": "circle-open", "size": 9, "color": "black"},
-                "name": "goal",
-                "legendgroup": "goal",
-                "showlegend": k == 0,
-                "text": [f"demo {i}: goal" for i in gi],
-                "hoverinfo": "text",
-            }
+            _markers(
+                gx[gi],
+                gy[gi],
+                axes,
+                y_of,
+                {"symbol": "circle-open", "size": 9, "color": "black"},
+                "goal",
+                k == 0,
+                [f"demo {i}: goal" for i in gi],
+            )
         )
         data.append(
-            {
-                "type": "scatter",
-                "mode": "markers",
-                "x": [round(float(ex[j]), 4) for j in ei],
-                "y": [round(float(ey[j]), 4) for j in ei],
-                "xaxis": axes,
-                "yaxis": y_of,
-                "marker": {"size": 6, "color": ["#2ca02c" if demos[have[j]].success else "#d62728" for j in ei]},
-                "name": "executed end (green: success)",
-                "legendgroup": "end",
-                "showlegend": k == 0,
-                "text": [
+            _markers(
+                ex[ei],
+                ey[ei],
+                axes,
+                y_of,
+                {"size": 6, "color": ["#2ca02c" if demos[have[j]].success else "#d62728" for j in ei]},
+                "executed end (green: success)",
+                k == 0,
+                [
                     f"demo {have[j]}: end, {np.degrees(demos[have[j]].orientation_error):.1f} deg from the goal"
                     for j in ei
                 ],
-                "hoverinfo": "text",
-            }
+                group="end",
+            )
         )
     xaxis, yaxis = _disc_axes([0.0, 0.47], "x")
     xaxis2, yaxis2 = _disc_axes([0.53, 1.0], "x2")
