@@ -36,9 +36,9 @@ from factory.planning.roadmap_library import (
 from factory.tasks.base import Task
 
 # Finger sets of the connection, recentring and final adjustment pushes: the task's own sets all
-# hold index and middle, which cannot close on a cube 1.5 cm toward the thumb's side or 3 cm toward
-# the fingers (16 of 35 cells over the main split's +-3 cm square have no grasp with them; the thumb
-# closes everywhere: ../shared/notes, measured again in docs/roadmap.md).
+# hold index and middle, which cannot close on a cube far toward the thumb's side or the fingers;
+# with these sets, tried until one closes, and a 0.45 rad abduction band every single finger
+# closes at 24 of 25 cells of a 5 x 5 grid over the main split's +-3 cm square (docs/roadmap.md).
 CONNECT_FINGERS: tuple[tuple[str, ...], ...] = (
     ("index", "middle", "thumb"),
     ("index", "middle", "ring", "thumb"),
