@@ -123,7 +123,7 @@ def _copy_version(store: Store, v: str, tmp_path: Path, edit) -> Store:
 
 
 @pytest.mark.parametrize("fmt", [1, FORMAT_VERSION + 1])
-def test_other_manifest_formats_are_refused_everywhere(tiny_dataset, tmp_path, fmt):
+def test_other_manifest_formats_are_refused_everywhere(tiny_dataset, ray_info, tmp_path, fmt):
     store, v = tiny_dataset
     other = _copy_version(store, v, tmp_path, lambda m: m.update(format_version=fmt))
     with pytest.raises(
@@ -156,7 +156,7 @@ def test_other_manifest_formats_are_refused_everywhere(tiny_dataset, tmp_path, f
     assert out.returncode == 0 and "reads format" in out.stderr
 
 
-def test_the_catalog_lists_the_registries(tmp_path):
+def test_the_catalog_lists_the_registries(ray_info, tmp_path):
     from api.app import create_app
 
     with TestClient(create_app(tmp_path, max_running=0)) as client:
@@ -177,7 +177,7 @@ def test_a_manifest_that_does_not_fit_the_schema_is_one_clear_error(tiny_dataset
         load_manifest(other, v)
 
 
-def test_a_damaged_manifest_or_views_document_is_a_clear_error_not_a_crash(tiny_dataset, tmp_path):
+def test_a_damaged_manifest_or_views_document_is_a_clear_error_not_a_crash(tiny_dataset, ray_info, tmp_path):
     from api.app import create_app
 
     store, v = tiny_dataset

@@ -222,7 +222,7 @@ def test_trainer_refuses_a_flipped_byte_in_the_bucket(bucket_dataset, s3_server,
     assert r.returncode == 2 and "failed verification" in r.stderr and "sha256 mismatch" in r.stderr
 
 
-def test_the_service_and_dashboard_read_a_bucket_home(bucket_dataset, tmp_path, monkeypatch):
+def test_the_service_and_dashboard_read_a_bucket_home(bucket_dataset, ray_info, tmp_path, monkeypatch):
     from fastapi.testclient import TestClient
 
     from api.app import create_app
