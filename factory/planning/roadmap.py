@@ -381,7 +381,8 @@ def _lean(cm, task, q, rng, cfg: RoadmapConfig, segments: list[Segment], calls: 
     and no regrasp after, since letting go drops a tilted cube; the push that ends nearest the
     goal is kept if it is nearer than the cube is now (the plan then ends held: _hold)."""
     n_o = cm.pm.n_obj_q
-    held, ok = release(cm, task, q, [])
+    opening: list[Segment] = []  # kept only if a lean is kept
+    held, ok = release(cm, task, q, opening)
     if not ok:
         return q
     lt = replace(task, support_points=cfg.lean_support_points)
@@ -407,8 +408,7 @@ def _lean(cm, task, q, rng, cfg: RoadmapConfig, segments: list[Segment], calls: 
     path = rg.transit(cm, lt, held[:n_o], held[n_o:], grasp, rng, g)
     if path is None:
         return q
-    release(cm, task, q, segments)  # the same opening again, now kept
-    segments.extend([transit_segment(held, path, n_o), push])
+    segments.extend([*opening, transit_segment(held, path, n_o), push])
     return push.q[-1]
 
 
