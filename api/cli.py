@@ -226,7 +226,11 @@ def _cmd_generate(args) -> int:
 
     def on_progress(p):
         bar.n = min(p.accepted, spec.num_demos)
-        bar.set_postfix_str(f"done {p.attempted}, rejected {p.rejected}, {p.demos_per_minute:.1f} attempts/min")
+        bar.set_postfix_str(
+            f"attempted {p.attempted}, rejected {p.rejected}"
+            + (f", discarded {p.discarded}" if p.discarded else "")
+            + f", {p.demos_per_minute:.1f} attempts/min"
+        )
 
     try:
         result = run_job(spec, args.home, on_progress=on_progress)
@@ -244,7 +248,9 @@ def _cmd_generate(args) -> int:
     gen = man.generation
     print(
         f"published {man.version}: {man.num_demos} demos ({man.num_demos_attempted} attempted, "
-        f"rejected: {man.rejected or 'none'}), {man.num_steps} steps, "
+        f"rejected: {man.rejected or 'none'}"
+        + (f"; {gen.discarded_attempts} finished past the last demo, discarded" if gen.discarded_attempts else "")
+        + f"), {man.num_steps} steps, "
         f"{gen.wall_seconds:.1f} s, {gen.demos_per_minute or 0:.1f} attempts/min"
     )
     print(format_table([DatasetSummary.from_manifest(man)]))

@@ -28,6 +28,7 @@ CREATE TABLE IF NOT EXISTS jobs (
     attempted INTEGER NOT NULL DEFAULT 0,
     accepted INTEGER NOT NULL DEFAULT 0,
     rejected INTEGER NOT NULL DEFAULT 0,
+    discarded INTEGER NOT NULL DEFAULT 0,
     demos_per_minute REAL NOT NULL DEFAULT 0,
     error TEXT,
     version TEXT,
@@ -54,11 +55,15 @@ COLUMNS = (
     "attempted",
     "accepted",
     "rejected",
+    "discarded",
     "demos_per_minute",
     "error",
     "version",
     "idempotency_key",
 )
+
+# Columns added after the first schema: name -> declaration.
+ADDED_COLUMNS = {"discarded": "INTEGER NOT NULL DEFAULT 0"}
 
 
 class KeyConflict(ApiError):
@@ -73,6 +78,11 @@ class JobDB:
         self._con.execute("PRAGMA journal_mode=WAL")
         self._con.execute("PRAGMA synchronous=NORMAL")
         self._con.executescript(SCHEMA)
+        # A database made before a column existed gets it (SQLite adds it with its default).
+        have = {r[1] for r in self._con.execute("PRAGMA table_info(jobs)")}
+        for name, decl in ADDED_COLUMNS.items():
+            if name not in have:
+                self._con.execute(f"ALTER TABLE jobs ADD COLUMN {name} {decl}")
 
     def close(self) -> None:
         with self._lock:

@@ -24,6 +24,12 @@ def _get(url: str, timeout: float = 5.0):
         return json.loads(r.read())
 
 
+def _counts(d: dict, target: int) -> str:
+    """A job's counters in one phrase (the live ones and the final ones read alike)."""
+    extra = f", {d['discarded']} finished past the last demo and discarded" if d.get("discarded") else ""
+    return f"{d['accepted']}/{target} accepted of {d['attempted']} attempts ({d['rejected']} rejected{extra})"
+
+
 def _healthy(url: str) -> bool:
     try:
         return _get(url + "/healthz", 2.0)["status"] == "ok"
@@ -111,18 +117,13 @@ def main() -> int:
             ev = json.loads(line[6:])
             d = ev["data"]
             if ev["type"] == "progress":
-                print(
-                    f"  {d['accepted']}/{args.num_demos} accepted, {d['attempted']} done, {d['rejected']} rejected, "
-                    f"{d['demos_per_minute']:.1f} attempts/min",
-                    flush=True,
-                )
+                print(f"  {_counts(d, args.num_demos)}, {d['demos_per_minute']:.1f} attempts/min", flush=True)
             elif "state" in d:
                 print(f"  state {d['state']}", flush=True)
     job = _get(url + location)
     if job["state"] != "succeeded":
         sys.exit(f"job {job['id']} {job['state']}: {job['error']}")
-    # The live counters also count attempts that finished past the last demo the version takes.
-    print(f"  {job['version']}: {job['accepted']} demos of {job['attempted']} attempts ({job['rejected']} rejected)")
+    print(f"  {job['version']}: {_counts(job, args.num_demos)}")
     print(f"dashboard: {url}/   dataset page: {url}/ui/datasets/{job['version']}")
     print("the service keeps running in the background; stop it with `make stop`")
     print(job["version"])

@@ -189,6 +189,7 @@ class JobManager:
                     attempted=p.attempted,
                     accepted=p.accepted,
                     rejected=p.rejected,
+                    discarded=p.discarded,
                     demos_per_minute=round(p.demos_per_minute, 3),
                 )
 
@@ -219,8 +220,7 @@ class JobManager:
                 self._threads.pop(job_id, None)
 
     def _record(self, job_id: str, res: JobResult) -> None:
-        """SUCCEEDED with the version and the manifest's counters (not the live ones, which
-        also count shards finished past the last demo taken)."""
+        """SUCCEEDED with the version and the manifest's counters (the live ones' last values)."""
         counts = res.counts
         note = "published by an earlier run of the job" if res.already_published else None
         try:

@@ -27,6 +27,8 @@ class Job(BaseModel):
     attempted: int = 0
     accepted: int = 0
     rejected: int = 0
+    # Finished attempts past the version's last demo (a shard that ran on): made, not counted.
+    discarded: int = 0
     demos_per_minute: float = 0.0
     error: str | None = None
     version: str | None = None

@@ -115,6 +115,9 @@ class Generation(_Frozen):
     # (`resumed_attempts` of them) count for neither the attempts nor the time.
     demos_per_minute: float | None
     resumed_attempts: int = 0
+    # Attempts finished (in shards that ran past the version's last demo) that the version does
+    # not count: made, then left out.
+    discarded_attempts: int = 0
 
 
 class CodeVersion(_Frozen):

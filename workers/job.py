@@ -97,7 +97,9 @@ def _published(store, job_id: str, identity: dict, staging=None) -> JobResult | 
         attempted=man.num_demos_attempted,
         accepted=man.num_demos,
         rejected=man.num_demos_attempted - man.num_demos,
-        resumed=man.num_demos_attempted,
+        discarded=man.generation.discarded_attempts,
+        made=man.num_demos_attempted + man.generation.discarded_attempts,
+        resumed=man.num_demos_attempted + man.generation.discarded_attempts,
         target=man.job.num_demos if man.job is not None else man.num_demos,
     )
     return JobResult(version, man, progress, already_published=True)

@@ -48,7 +48,7 @@ def build_manifest(
     data, meta = layout.data, layout.meta
     n_att = len(attempted)
     # Attempts this run made (all it attempted, used or not) and those reused from an earlier run.
-    made, resumed = (progress.attempted, progress.resumed) if progress is not None else (n_att, 0)
+    made, resumed = (progress.made, progress.resumed) if progress is not None else (n_att, 0)
     reasons = Counter(reason_kind(s["reject_reason"]) for s in attempted if not s["accepted"])
     keep = DemoRecord.model_fields
     return ManifestBody(
@@ -88,6 +88,7 @@ def build_manifest(
             "workers": spec.workers,
             "demos_per_minute": round(60 * (made - resumed) / wall_s, 3) if wall_s > 0 else None,
             "resumed_attempts": resumed,
+            "discarded_attempts": made - n_att,
         },
     )
 
@@ -99,5 +100,6 @@ def final_counts(m: Manifest) -> dict:
         "attempted": m.num_demos_attempted,
         "accepted": m.num_demos,
         "rejected": m.num_demos_attempted - m.num_demos,
+        "discarded": m.generation.discarded_attempts,
         "demos_per_minute": m.generation.demos_per_minute or 0.0,
     }

@@ -36,11 +36,16 @@ def forwarded_env() -> dict[str, str]:
 
 @dataclass
 class Progress:
-    """Live counters of a job (what the progress bar and the service show)."""
+    """Live counters of a job (what the progress bar and the service show), counted as the
+    version will count them (`select_attempts` over the shards finished so far): attempts in
+    attempt order up to the last demo it takes, never more accepted than the target; a finished
+    shard's attempts past that are `discarded` (made, but no part of the version)."""
 
     attempted: int = 0
     accepted: int = 0
     rejected: int = 0
+    discarded: int = 0
+    made: int = 0  # every attempt of the finished shards (this run's and reused ones)
     shards_done: int = 0
     resumed: int = 0  # attempts finished by an earlier run of the job (reused shards)
     elapsed_s: float = 0.0
@@ -50,13 +55,24 @@ class Progress:
     @property
     def demos_per_minute(self) -> float:
         """Attempts made by this run per minute of this run (reused shards count for neither)."""
-        return 60.0 * (self.attempted - self.resumed) / self.elapsed_s if self.elapsed_s > 0 else 0.0
+        return 60.0 * (self.made - self.resumed) / self.elapsed_s if self.elapsed_s > 0 else 0.0
+
+    def tally(self, done: dict[int, list]) -> None:
+        """Count the finished shards `done` (shard -> summaries) as the version would take them."""
+        taken, attempted = select(done, self.target)
+        self.attempted, self.accepted = len(attempted), len(taken)
+        self.rejected = self.attempted - self.accepted
+        self.made = sum(len(v) for v in done.values())
+        self.discarded = self.made - self.attempted
+        self.shards_done = len(done)
+        self.reasons = Counter(reason_kind(s["reject_reason"]) for s in attempted if not s["accepted"])
 
     def to_dict(self) -> dict:
         return {
             "attempted": self.attempted,
             "accepted": self.accepted,
             "rejected": self.rejected,
+            "discarded": self.discarded,
             "shards_done": self.shards_done,
             "elapsed_s": round(self.elapsed_s, 3),
             "demos_per_minute": round(self.demos_per_minute, 3),
@@ -93,20 +109,13 @@ def schedule_shards(
 
     def record(shard, summaries):
         done[shard] = summaries
-        progress.shards_done += 1
-        for s in summaries:
-            progress.attempted += 1
-            if s["accepted"]:
-                progress.accepted += 1
-            else:
-                progress.rejected += 1
-                progress.reasons[reason_kind(s["reject_reason"])] += 1
+        progress.tally(done)
 
     # Resume: shards already written to staging by an earlier run of this job are reused.
     for k in shard_indices(staging.shards_dir):
         if k < max_shards:
             record(k, load_shard(staging.shards_dir, k)["summaries"])
-    progress.resumed = progress.attempted
+    progress.resumed = progress.made
     if done and on_progress:
         on_progress(progress)
 
@@ -159,21 +168,26 @@ def schedule_shards(
         reasons = ", ".join(f"{n} {r}" for r, n in progress.reasons.most_common()) or "none"
         raise JobFailed(
             f"only {progress.accepted} of {spec.num_demos} demos accepted after "
-            f"{progress.attempted} attempts, the cap for this job (num_demos x "
+            f"{progress.made} attempts, the cap for this job (num_demos x "
             f"max_attempts_factor {spec.max_attempts_factor:g}); rejected: {reasons}"
         )
     return done
 
 
-def select_attempts(spec: JobSpec, done: dict[int, list]) -> tuple[list[dict], list[dict]]:
+def select(done: dict[int, list], num_demos: int) -> tuple[list[dict], list[dict]]:
     """The first num_demos accepted attempts (in attempt order) and every attempt up to the last one."""
     taken: list[dict] = []
     attempted: list[dict] = []
     for k in sorted(done):
         for s in done[k]:
-            if len(taken) == spec.num_demos:
+            if len(taken) == num_demos:
                 return taken, attempted
             attempted.append(s)
             if s["accepted"]:
                 taken.append(s)
     return taken, attempted
+
+
+def select_attempts(spec: JobSpec, done: dict[int, list]) -> tuple[list[dict], list[dict]]:
+    """`select` with the job's count."""
+    return select(done, spec.num_demos)
