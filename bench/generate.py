@@ -1,20 +1,28 @@
-"""Dataset generation speed on the embedded Ray: demos per minute with 1 and 2 workers, the
-speed-up, and the wall time of a full 100-demo greedy dataset.
+"""Dataset generation speed: demos per minute with 1 and 2 workers on the embedded Ray, and 2
+workers on a two-node Ray cluster on loopback; the parallel efficiency; the wall time of a full
+100-demo greedy dataset.
 
     python bench/generate.py [--num-demos 40] [--full-demos 100] [--planner greedy] [--seed 0]
+                             [--cluster] [--task iiwa_bimanual]
 
 The same job runs with 1 and then 2 workers into fresh home folders; the published data of the
-two must be byte-identical (reported as `identical`). Times exclude Ray's start-up (about 3 s,
-paid once per process). Last line: one JSON object.
+two must be byte-identical (reported as `identical`). `--cluster` runs it once more with 2
+workers on a head and a worker node of 1 CPU each (cluster.loopback: real `ray start` nodes on
+127.0.0.1, shards scheduled across both), through `factory generate` with RAY_ADDRESS set, and
+checks its bytes too. Rates are of the job's own wall time (the manifest's
+generation.wall_seconds: from the first shard to the manifest; Ray's start, about 2 s once per
+process, is not in it). Parallel efficiency: the 2-worker rate over twice the 1-worker rate,
+both counting accepted demos. The load average at start and end is printed. Last line: one JSON
+object.
 """
 
 from __future__ import annotations
 
 import argparse
 import json
+import os
 import sys
 import tempfile
-import time
 from pathlib import Path
 
 sys.path.insert(0, str(Path(__file__).resolve().parent.parent))
@@ -28,10 +36,42 @@ from workers.job import run_job  # noqa: E402
 
 def timed_job(spec: JobSpec, home: Path) -> tuple[float, Manifest, Store]:
     store = Store(home)
-    t = time.perf_counter()
     res = run_job(spec, home)
-    wall = time.perf_counter() - t
-    return wall, res.manifest, store
+    return res.manifest.generation.wall_seconds, res.manifest, store
+
+
+def cluster_job(args, home: Path, work: Path) -> tuple[float, Manifest]:
+    """The job with 2 workers on a two-node loopback cluster (one CPU per node), as a user runs it."""
+    import subprocess
+
+    from cluster.loopback import loopback_cluster
+
+    with loopback_cluster(work, nodes=2, cpus_per_node=1) as c:
+        cmd = [
+            sys.executable,
+            "-m",
+            "api.cli",
+            "generate",
+            "--home",
+            str(home),
+            "--task",
+            args.task,
+            "--planner",
+            args.planner,
+            "--num-demos",
+            str(args.num_demos),
+            "--seed",
+            str(args.seed),
+            "--workers",
+            "2",
+            "--quiet",
+        ]
+        p = subprocess.run(cmd, env=c.env, capture_output=True, text=True, cwd=Path(__file__).resolve().parent.parent)
+        if p.returncode != 0:
+            raise SystemExit(f"generate.py: the cluster job failed: {p.stderr[-2000:]}")
+    store = Store(home)
+    man = Manifest.model_validate(store.manifest(p.stdout.strip().splitlines()[-1]))
+    return man.generation.wall_seconds, man
 
 
 def main() -> int:
@@ -41,29 +81,50 @@ def main() -> int:
     ap.add_argument("--planner", default="greedy")
     ap.add_argument("--seed", type=int, default=0)
     ap.add_argument("--full-home", default=None, help="publish the full-size dataset here (default: a temp folder)")
+    ap.add_argument("--task", default="iiwa_bimanual")
+    ap.add_argument("--cluster", action="store_true", help="also run on a two-node loopback Ray cluster")
     args = ap.parse_args()
+    load0 = os.getloadavg()
+    print(f"load average at start: {load0[0]:.2f} {load0[1]:.2f} {load0[2]:.2f} ({os.cpu_count()} cores)", flush=True)
 
     root = Path(tempfile.mkdtemp(prefix="cf-bench-"))
     ensure_ray(root, num_cpus=2)
-    out = {"planner": args.planner, "num_demos": args.num_demos}
+    out = {
+        "planner": args.planner,
+        "task": args.task,
+        "num_demos": args.num_demos,
+        "seed": args.seed,
+        "load_start": round(load0[0], 2),
+    }
     files = {}
-    for workers in (1, 2):
-        spec = JobSpec(planner=args.planner, num_demos=args.num_demos, seed=args.seed, workers=workers)
-        wall, man, store = timed_job(spec, root / f"w{workers}")
-        dpm = 60.0 * man.num_demos_attempted / wall
-        files[workers] = man.files
-        out[f"demos_per_minute_{workers}_worker" + ("s" if workers > 1 else "")] = round(dpm, 2)
-        out[f"wall_s_{workers}"] = round(wall, 1)
+    runs = [("1", 1), ("2", 2)] + ([("2 on the loopback cluster", 2)] if args.cluster else [])
+    for name, workers in runs:
+        spec = JobSpec(task=args.task, planner=args.planner, num_demos=args.num_demos, seed=args.seed, workers=workers)
+        key = name.split()[0] + ("_cluster" if "cluster" in name else "")
+        if "cluster" in name:
+            wall, man = cluster_job(args, root / "cluster", root / "cluster-ray")
+        else:
+            wall, man, _ = timed_job(spec, root / f"w{workers}")
+        files[key] = man.files
+        dpm = 60.0 * man.num_demos / wall
+        out[f"accepted_per_minute_{key}"] = round(dpm, 2)
+        out[f"attempts_per_minute_{key}"] = round(60.0 * man.num_demos_attempted / wall, 2)
+        out[f"wall_s_{key}"] = round(wall, 1)
         print(
-            f"{workers} worker(s): {man.num_demos} demos ({man.num_demos_attempted} attempted) in "
-            f"{wall:.1f} s = {dpm:.1f} demos/min",
+            f"{name} worker(s): {man.num_demos} demos ({man.num_demos_attempted} attempted) in "
+            f"{wall:.1f} s = {dpm:.1f} accepted demos/min",
             flush=True,
         )
-    out["speedup"] = round(out["demos_per_minute_2_workers"] / out["demos_per_minute_1_worker"], 3)
-    out["identical"] = files[1] == files[2]
-    print(f"speed-up 2 workers over 1: {out['speedup']:.2f}x; published data identical: {out['identical']}")
+    one = out["accepted_per_minute_1"]
+    out["efficiency_2"] = round(out["accepted_per_minute_2"] / (2 * one), 3)
+    out["identical"] = len({json.dumps(f, sort_keys=True) for f in files.values()}) == 1
+    print(f"parallel efficiency, 2 workers: {100 * out['efficiency_2']:.0f} %", end="")
+    if args.cluster:
+        out["efficiency_2_cluster"] = round(out["accepted_per_minute_2_cluster"] / (2 * one), 3)
+        print(f"; on the two-node cluster: {100 * out['efficiency_2_cluster']:.0f} %", end="")
+    print(f"; published data identical: {out['identical']}")
     if args.full_demos:
-        spec = JobSpec(planner=args.planner, num_demos=args.full_demos, seed=args.seed, workers=2)
+        spec = JobSpec(task=args.task, planner=args.planner, num_demos=args.full_demos, seed=args.seed, workers=2)
         wall, man, _ = timed_job(spec, Path(args.full_home) if args.full_home else root / "full")
         out["full_demos"] = args.full_demos
         out["full_wall_s"] = round(wall, 1)
@@ -73,6 +134,9 @@ def main() -> int:
             f"({wall / 60:.1f} min, {man.num_demos_attempted} attempted), published as {man.version}"
         )
     print(f"(data left in {root})")
+    load1 = os.getloadavg()
+    out["load_end"] = round(load1[0], 2)
+    print(f"load average at end: {load1[0]:.2f} {load1[1]:.2f} {load1[2]:.2f}")
     print(json.dumps(out))
     return 0
 

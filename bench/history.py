@@ -32,13 +32,29 @@ PUBLISHED = re.compile(r"published (\S+): (\d+) demos \((\d+) attempted")
 
 def run_commit(commit: str, args, tmp: Path) -> dict:
     tree = tmp / f"tree-{commit}"
-    subprocess.run(["git", "-C", str(ROOT), "worktree", "add", "--detach", "-f", str(tree), commit],
-                   check=True, capture_output=True)
+    subprocess.run(
+        ["git", "-C", str(ROOT), "worktree", "add", "--detach", "-f", str(tree), commit],
+        check=True,
+        capture_output=True,
+    )
     try:
         env = dict(os.environ, PYTHONPATH=str(tree), FACTORY_HOME=str(tmp / f"home-{commit}"), OMP_NUM_THREADS="1")
-        cmd = [sys.executable, "-c", "import sys; from api.cli import main; sys.exit(main())", "generate",
-               "--task", args.task, "--planner", args.planner, "--num-demos", str(args.num_demos),
-               "--seed", str(args.seed), "--workers", str(args.workers)]
+        cmd = [
+            sys.executable,
+            "-c",
+            "import sys; from api.cli import main; sys.exit(main())",
+            "generate",
+            "--task",
+            args.task,
+            "--planner",
+            args.planner,
+            "--num-demos",
+            str(args.num_demos),
+            "--seed",
+            str(args.seed),
+            "--workers",
+            str(args.workers),
+        ]
         load0 = os.getloadavg()[0]
         t = time.perf_counter()
         p = subprocess.run(cmd, env=env, cwd=tree, capture_output=True, text=True)
@@ -73,8 +89,9 @@ def main() -> int:
     out = {}
     with tempfile.TemporaryDirectory(prefix="cf-history-") as tmp:
         for c in args.commits:
-            sha = subprocess.run(["git", "-C", str(ROOT), "rev-parse", "--short", c], check=True,
-                                 capture_output=True, text=True).stdout.strip()
+            sha = subprocess.run(
+                ["git", "-C", str(ROOT), "rev-parse", "--short", c], check=True, capture_output=True, text=True
+            ).stdout.strip()
             r = run_commit(sha, args, Path(tmp))
             out[sha] = r
             print(sha, r, flush=True)

@@ -92,7 +92,7 @@ TIMED = {
     ],
     GRASP: [
         ("factory.planning.grasp", "sample_grasp"),
-        ("factory.planning.grasp", "sample_arm"),
+        ("factory.planning.grasp", "sample_arms"),
         ("factory.planning.hand_grasp", "sample_hand_grasp"),
         ("factory.planning.hand_grasp", "close_finger"),
     ],
@@ -454,15 +454,23 @@ def main() -> int:
     if sizes:
         out["jobs"] = profile_jobs(sizes, args.job_seed, args.job_workers, "greedy", "iiwa_bimanual")
         print(f"\ngreedy jobs on iiwa_bimanual, {args.job_workers} workers, job seed {args.job_seed}:")
-        print(f"  {'demos':>5s} {'wall s':>7s} {'/min':>6s} {'demos/workers s':>15s} {'sched s':>8s} "
-              f"{'layout+views+manifest+publish s':>32s} {'fixed s':>8s}")
+        print(
+            f"  {'demos':>5s} {'wall s':>7s} {'/min':>6s} {'demos/workers s':>15s} {'sched s':>8s} "
+            f"{'layout+views+manifest+publish s':>32s} {'fixed s':>8s}"
+        )
         for j in out["jobs"]:
             st = j["steps_s"]
             tail = st["assemble"] + st["layout"] + st["views"] + st["manifest (entropy)"] + st["publish"]
-            print(f"  {j['num_demos']:5d} {j['wall_s']:7.1f} {j['accepted_per_min']:6.1f} "
-                  f"{j['demo_compute_over_workers_s']:15.1f} {j['scheduling_s']:8.1f} {tail:32.2f} {j['fixed_s']:8.1f}")
-        print("  steps: " + "; ".join(f"{j['num_demos']}: " + ", ".join(f"{k} {v}" for k, v in j["steps_s"].items())
-                                      for j in out["jobs"]))
+            print(
+                f"  {j['num_demos']:5d} {j['wall_s']:7.1f} {j['accepted_per_min']:6.1f} "
+                f"{j['demo_compute_over_workers_s']:15.1f} {j['scheduling_s']:8.1f} {tail:32.2f} {j['fixed_s']:8.1f}"
+            )
+        print(
+            "  steps: "
+            + "; ".join(
+                f"{j['num_demos']}: " + ", ".join(f"{k} {v}" for k, v in j["steps_s"].items()) for j in out["jobs"]
+            )
+        )
         if "ray_start_s" in out["jobs"][0]:
             print(f"  Ray start (once per process): {out['jobs'][0]['ray_start_s']} s")
     load1 = os.getloadavg()

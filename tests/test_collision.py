@@ -103,3 +103,27 @@ def test_contact_rrt_plans_the_bytes_recorded_before_the_collision_speed_ups(rec
         h.update(np.ascontiguousarray(seg.u).tobytes())
     assert [s.kind for s in plan.segments] == golden["segments"]
     assert h.hexdigest() == golden["sha256"]
+
+
+def test_grasp_draws_made_in_step_equal_draws_made_one_by_one():
+    """sample_arms batches the collision checks of its draws (sweeps, walks, bisection rounds);
+    each draw's grasp must be what drawing them one after another from the same generator gives."""
+    from factory.planning.grasp import GraspConfig, sample_arms
+
+    task = get_task("iiwa_bimanual")
+    cm = ContactModel(task.scene)
+    cfg = GraspConfig()
+    found = 0
+    for seed in range(12):
+        q_obj = task.sample_object_pose(np.random.default_rng(seed), None)
+        for robot in (0, 1):
+            together = sample_arms(cm, task, q_obj, robot, np.random.default_rng(100 + seed), cfg, tries=5)
+            rng = np.random.default_rng(100 + seed)
+            alone = [sample_arms(cm, task, q_obj, robot, rng, cfg, tries=1)[0] for _ in range(5)]
+            for a, b in zip(together, alone):
+                assert (a is None) == (b is None)
+                if a is not None:
+                    found += 1
+                    for x, y in zip(a, b):
+                        assert x.tobytes() == y.tobytes()
+    assert found >= 20  # most draws find a grasp: the comparison is not of Nones

@@ -14,7 +14,7 @@ import numpy as np
 
 from factory.contact import ContactModel
 from factory.errors import BadConfig, require_positive
-from factory.planning.collision import first_failure, min_clearance, min_clearances, object_clearance
+from factory.planning.collision import min_clearance, min_clearances, object_clearance
 from factory.tasks import Task
 
 
@@ -56,12 +56,19 @@ def robot_slices(cm: ContactModel) -> list[slice]:
     return out
 
 
-def _bisect(free_at, a: float, b: float, tol: float) -> float:
-    """Last free value between a (free) and b (not free)."""
-    while abs(b - a) > tol:
-        m = 0.5 * (a + b)
-        a, b = (m, b) if free_at(m) else (a, m)
-    return a
+def _bisect_many(free_at, a: np.ndarray, b: np.ndarray, tol: float) -> np.ndarray:
+    """Last free value between each a[i] (free) and b[i] (not free): the bisections run in step,
+    one batched check per round (`free_at(values, rows)` -> bool per row), each stopping at its
+    own tolerance, so every one takes the midpoints a bisection of its own would."""
+    a, b = a.astype(float), b.astype(float)
+    while True:
+        rows = np.flatnonzero(np.abs(b - a) > tol)
+        if not len(rows):
+            return a
+        m = 0.5 * (a[rows] + b[rows])
+        ok = free_at(m, rows)
+        a[rows[ok]] = m[ok]
+        b[rows[~ok]] = m[~ok]
 
 
 @dataclass(frozen=True)
@@ -79,69 +86,97 @@ class Grasp:
         return released if self.q_obj is None else self.q_obj
 
 
-def sample_arm(
+def sample_arms(
     cm: ContactModel,
     task: Task,
     q_obj: np.ndarray,
     robot: int,
     rng: np.random.Generator,
     cfg: GraspConfig = GraspConfig(),
-) -> tuple[np.ndarray, np.ndarray, np.ndarray] | None:
-    """One arm's near-contact joints (others parked) with its far and near approach poses, or None."""
+    tries: int = 1,
+) -> list[tuple[np.ndarray, np.ndarray, np.ndarray] | None]:
+    """`tries` draws of one arm's near-contact joints (others parked), each with its far and near
+    approach poses, or None where a draw finds none.
+
+    The draws are made in step: their collision checks are batched (one call per sweep, walk and
+    bisection round, for all of them), which gives the values one draw at a time would give,
+    so the grasps are the same as sampling them one after another with the same generator.
+    """
     assert task.grasp_sweeps is not None and task.park is not None, f"task {task.name} has no grasp sweeps"
     sl = robot_slices(cm)[robot]
     sweeps = task.grasp_sweeps[sl]
-    base = task.park.copy()
-    arm = np.array([rng.uniform(min(r), max(r)) for r in sweeps])
-    arm[0] = sweeps[0, 0]
+    arms = np.array([[rng.uniform(min(r), max(r)) for r in sweeps] for _ in range(tries)]).reshape(tries, len(sweeps))
+    arms[:, 0] = sweeps[0, 0]
 
-    def clear(a):
-        r = base.copy()
-        r[sl] = a
-        q = np.concatenate([q_obj, r])
-        return min_clearance(cm, q, robot) > cfg.min_gap
+    def clear(a: np.ndarray) -> np.ndarray:
+        """Per row of arm joints a (m, n_arm): free of everything by min_gap."""
+        r = np.repeat(task.park[None], len(a), axis=0)
+        r[:, sl] = a
+        q = np.hstack([np.broadcast_to(q_obj, (len(a), len(q_obj))), r])
+        return min_clearances(cm, q, robot) > cfg.min_gap
 
-    def with_joint(j, value):
-        a = arm.copy()
-        a[j] = value
+    def with_joint(rows: np.ndarray, j: int, values: np.ndarray) -> np.ndarray:
+        a = arms[rows].copy()
+        a[:, j] = values
         return a
 
-    def first_hit(j: int, values: np.ndarray) -> int | None:
-        """The first k >= 1 at which joint j set to values[k] is not clear (values[0] is)."""
+    def first_hits(rows: np.ndarray, j: int, values: list[np.ndarray], block: int = 6) -> list[int | None]:
+        """Per row: the first k >= 1 at which joint j set to values[i][k] is not clear (values[i][0]
+        is). The rows' values are checked `block` at a time, all rows in one call, a row leaving
+        once it has its answer (a sweep that hits early costs no more checks)."""
+        out: list[int | None] = [None] * len(values)
+        pos = {i: 1 for i in range(len(values)) if len(values[i]) > 1}
+        while pos:
+            spans = {i: np.arange(k, min(len(values[i]), k + block)) for i, k in pos.items()}
+            a = np.concatenate([with_joint(rows[[i]].repeat(len(ks)), j, values[i][ks]) for i, ks in spans.items()])
+            free, at = clear(a), 0
+            for i, ks in spans.items():
+                bad = np.flatnonzero(~free[at : at + len(ks)])
+                at += len(ks)
+                if len(bad):
+                    out[i] = int(ks[bad[0]])
+                if len(bad) or ks[-1] + 1 >= len(values[i]):
+                    del pos[i]
+                else:
+                    pos[i] = int(ks[-1]) + 1
+        return out
 
-        def fails(lo: int, hi: int) -> np.ndarray:
-            r = np.repeat(base[None], hi - lo, axis=0)
-            r[:, sl] = arm
-            r[:, sl.start + j] = values[1 + lo : 1 + hi]
-            q = np.hstack([np.broadcast_to(q_obj, (hi - lo, len(q_obj))), r])
-            return ~(min_clearances(cm, q, robot) > cfg.min_gap)
-
-        k = first_failure(fails, len(values) - 1)
-        return None if k is None else k + 1
-
-    if not clear(arm):
-        return None
-    far = arm.copy()
+    result: list = [None] * tries
+    live = np.flatnonzero(clear(arms))
+    if not len(live):
+        return result
+    far = arms.copy()
     grid = np.linspace(sweeps[0, 0], sweeps[0, 1], cfg.sweep_samples)
-    hit = first_hit(0, grid)
-    if hit is None:
-        return None  # the sweep never meets the object
-    arm[0] = _bisect(lambda v: clear(with_joint(0, v)), grid[hit - 1], grid[hit], cfg.sweep_tolerance)
-    near = arm.copy()
+    hits = first_hits(live, 0, [grid] * len(live))
+    keep = [i for i, h in enumerate(hits) if h is not None]  # a sweep that never meets the object: none
+    live, hit = live[keep], np.array([hits[i] for i in keep], int)
+    if not len(live):
+        return result
+    arms[live, 0] = _bisect_many(
+        lambda v, rows: clear(with_joint(live[rows], 0, v)), grid[hit - 1], grid[hit], cfg.sweep_tolerance
+    )
+    near = arms.copy()
     # Close the second joint toward its end, walking (not jumping: a free end can lie beyond the
     # object, the elbow having passed through it) and bisecting at the first collision.
     end = sweeps[1, 1]
-    walk = np.linspace(arm[1], end, max(2, int(np.ceil(abs(end - arm[1]) / cfg.envelop_step)) + 1))
-    hit = first_hit(1, walk)
-    if hit is None:
-        arm[1] = end
-    else:
-        arm[1] = _bisect(lambda v: clear(with_joint(1, v)), walk[hit - 1], walk[hit], cfg.envelop_tolerance)
-    r = base.copy()
-    r[sl] = arm
-    if object_clearance(cm, np.concatenate([q_obj, r]), robot) > cfg.max_gap:
-        return None
-    return arm, far, near
+    walks = [
+        np.linspace(arms[i, 1], end, max(2, int(np.ceil(abs(end - arms[i, 1]) / cfg.envelop_step)) + 1)) for i in live
+    ]
+    hits = first_hits(live, 1, walks)
+    stopped = [i for i, h in enumerate(hits) if h is not None]
+    arms[live[[i for i, h in enumerate(hits) if h is None]], 1] = end
+    if stopped:
+        rows = live[stopped]
+        lo = np.array([walks[i][hits[i] - 1] for i in stopped])
+        hi = np.array([walks[i][hits[i]] for i in stopped])
+        arms[rows, 1] = _bisect_many(lambda v, sub: clear(with_joint(rows[sub], 1, v)), lo, hi, cfg.envelop_tolerance)
+    for i in live:
+        r = task.park.copy()
+        r[sl] = arms[i]
+        if object_clearance(cm, np.concatenate([q_obj, r]), robot) > cfg.max_gap:
+            continue  # not near enough to the object to be a grasp
+        result[i] = (arms[i].copy(), far[i].copy(), near[i].copy())
+    return result
 
 
 def sample_grasp(
@@ -151,9 +186,7 @@ def sample_grasp(
     slices = robot_slices(cm)
     candidates = []
     for robot in range(len(slices)):
-        found = [
-            a for a in (sample_arm(cm, task, q_obj, robot, rng, cfg) for _ in range(cfg.tries_per_arm)) if a is not None
-        ]
+        found = [a for a in sample_arms(cm, task, q_obj, robot, rng, cfg, cfg.tries_per_arm) if a is not None]
         if not found:
             return None
         candidates.append(found)

@@ -61,6 +61,10 @@ class _Checker:
     def clearance(self, x) -> float:
         return min_clearance(self.cm, np.concatenate([self.q_obj, x]))
 
+    def clearances(self, xs: np.ndarray) -> np.ndarray:
+        """`clearance` of each row of xs, in one batched check (the same values)."""
+        return min_clearances(self.cm, np.hstack([np.broadcast_to(self.q_obj, (len(xs), len(self.q_obj))), xs]))
+
     def free(self, x, relaxed: bool | None = None) -> bool:
         """relaxed: True/False forces the floor; None relaxes only near the ends."""
         if relaxed is None:
@@ -113,7 +117,7 @@ def retreat(check: _Checker, start: np.ndarray, lo, hi, cfg: TransitConfig) -> l
         if c >= 2 * cfg.margin:
             break
         eps = 1e-3
-        grad = np.array([(check.clearance(np.clip(x + eps * e, lo, hi)) - c) / eps for e in np.eye(len(x))])
+        grad = (check.clearances(np.clip(x + eps * np.eye(len(x)), lo, hi)) - c) / eps  # one batched check
         if not np.any(grad):
             break
         x = np.clip(x + cfg.retreat_step * grad / np.max(np.abs(grad)), lo, hi)
@@ -192,7 +196,7 @@ def _rrt_connect(check: _Checker, start, goal, lo, hi, rng, cfg):
 
     def extend(tree, target):
         nodes, parents = tree
-        i = int(np.argmin([np.max(np.abs(n - target)) for n in nodes]))
+        i = int(np.argmin(np.max(np.abs(np.asarray(nodes) - target), axis=1)))
         new = _steer(nodes[i], target, cfg.rrt_step)
         if check.line(nodes[i], new):
             nodes.append(new)
