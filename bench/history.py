@@ -1,7 +1,7 @@
 """The same generation job on earlier commits: did a change make it slower?
 
     python bench/history.py COMMIT [COMMIT ...] [--num-demos 24] [--seed 39391] [--workers 2]
-                            [--planner greedy] [--task iiwa_bimanual]
+                            [--planner greedy] [--task iiwa_bimanual] [--homes DIR]
 
 Each commit is checked out into a temporary git worktree and runs `factory generate` with this
 environment's packages (PYTHONPATH points at the worktree, so its code is the one imported) into
@@ -38,7 +38,8 @@ def run_commit(commit: str, args, tmp: Path) -> dict:
         capture_output=True,
     )
     try:
-        env = dict(os.environ, PYTHONPATH=str(tree), FACTORY_HOME=str(tmp / f"home-{commit}"), OMP_NUM_THREADS="1")
+        home = Path(args.homes) / commit if args.homes else tmp / f"home-{commit}"
+        env = dict(os.environ, PYTHONPATH=str(tree), FACTORY_HOME=str(home), OMP_NUM_THREADS="1")
         cmd = [
             sys.executable,
             "-c",
@@ -85,6 +86,7 @@ def main() -> int:
     ap.add_argument("--workers", type=int, default=2)
     ap.add_argument("--planner", default="greedy")
     ap.add_argument("--task", default="iiwa_bimanual")
+    ap.add_argument("--homes", default=None, help="keep each commit's dataset in HOMES/<commit> (to compare them)")
     args = ap.parse_args()
     out = {}
     with tempfile.TemporaryDirectory(prefix="cf-history-") as tmp:

@@ -9,8 +9,10 @@ once with every call of the hot path's entry points timed. The timed run splits 
 into exclusive categories that add up to it (the innermost timed call owns each instant):
 
 - kernels: ProxSuite (the QP object's construction, init and solve) and LAPACK (the barrier's
-  Cholesky factor and solves), MuJoCo (mj_step and the other mj_ calls), Pinocchio (forward
-  kinematics, Jacobians, integrate, difference). Their sum is the floor a faster Python leaves.
+  Cholesky factor and solves); MuJoCo (mj_step and the other mj_ calls of the simulation);
+  kinematics (Pinocchio's forward kinematics, Jacobians, integrate, difference, and MuJoCo's
+  mj_kinematics where a collision check calls it, factory.contact.batch_kinematics). Their sum
+  is the floor a faster Python leaves.
 - QP solves (Python): factory.contact.solvers around the kernels;
 - contact-model assembly: contact detection, the step problem, the exact and smoothed steps and
   their linearisation, less the kernels and QPs inside;
@@ -52,8 +54,8 @@ sys.path.insert(0, str(Path(__file__).resolve().parent.parent))
 
 KERNEL_QP = "kernel: ProxSuite + LAPACK"
 KERNEL_MJ = "kernel: MuJoCo"
-KERNEL_PIN = "kernel: Pinocchio"
-KERNELS = (KERNEL_QP, KERNEL_MJ, KERNEL_PIN)
+KERNEL_KIN = "kernel: kinematics"  # Pinocchio, and MuJoCo's mj_kinematics under a collision check
+KERNELS = (KERNEL_QP, KERNEL_MJ, KERNEL_KIN)
 QP = "QP solves (Python)"
 ASSEMBLY = "contact-model assembly"
 COLLISION = "kinematics and collision"
@@ -121,7 +123,15 @@ PHASES = {
         ("factory.sim.rollout", "execute_chunks_without_resets"),
     ],
 }
-COUNTED = {"min_clearances", "solve_qp", "solve_dense_qp", "barrier_newton", "mj_step", "forwardKinematics"}
+COUNTED = {
+    "min_clearances",
+    "solve_qp",
+    "solve_dense_qp",
+    "barrier_newton",
+    "mj_step",
+    "mj_kinematics",
+    "forwardKinematics",
+}
 
 
 class Ledger:
@@ -157,7 +167,8 @@ class Ledger:
                 ledger.calls[name] += 1
                 if name == "min_clearances":
                     ledger.configs += len(a[1])
-            ledger.enter(category)
+            # MuJoCo's kernel serves the simulation and, inside a collision check, the batched kinematics.
+            ledger.enter(KERNEL_KIN if category == KERNEL_MJ and ledger.stack[-1] == COLLISION else category)
             try:
                 return fn(*a, **k)
             finally:
@@ -269,7 +280,7 @@ def instrument(ledger: Ledger) -> Patches:
         if name.startswith("mj_") and callable(getattr(mujoco, name)):
             p.set(mujoco, name, ledger.timed(getattr(mujoco, name), KERNEL_MJ, name))
     for name in ("forwardKinematics", "computeJointJacobians", "integrate", "difference", "updateFramePlacements"):
-        p.set(pinocchio, name, ledger.timed(getattr(pinocchio, name), KERNEL_PIN, name))
+        p.set(pinocchio, name, ledger.timed(getattr(pinocchio, name), KERNEL_KIN, name))
     for mod in (solvers, model):
         for name in ("dpotrf", "dpotrs"):
             if hasattr(mod, name):

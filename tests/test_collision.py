@@ -48,7 +48,10 @@ def test_distance_only_kernels_equal_the_full_queries_bit_for_bit():
 
 
 @pytest.mark.parametrize("task_name", ["iiwa_bimanual", "allegro_hand_yaw"])
-def test_batched_clearances_equal_one_by_one_queries_bit_for_bit(task_name):
+def test_batched_clearances_do_not_depend_on_the_batch_and_equal_the_full_queries(task_name):
+    """The planner's checks (MuJoCo's kinematics kernel, factory.contact.batch_kinematics) give a
+    configuration the same bits in any batch, and the contact model's full query (Pinocchio) to
+    rounding: the sphere model is the same, only the arithmetic's order differs."""
     task = get_task(task_name)
     cm = ContactModel(task.scene)
     pm = cm.pm
@@ -63,8 +66,9 @@ def test_batched_clearances_equal_one_by_one_queries_bit_for_bit(task_name):
     for robot in (None, *range(len(task.scene.robots))):
         batch = min_clearances(cm, qs, robot)
         ref = np.array([_reference(cm, q, robot) for q in qs])
-        assert np.array_equal(batch, ref)
-        assert [min_clearance(cm, q, robot) for q in qs] == ref.tolist()
+        np.testing.assert_allclose(batch, ref, rtol=0, atol=1e-12)
+        assert [min_clearance(cm, q, robot) for q in qs] == batch.tolist()
+        assert min_clearances(cm, qs[::-1][:7], robot).tolist() == batch[::-1][:7].tolist()
         touching += int((ref < 0).sum())
     assert 0 < touching < 40 * (1 + len(task.scene.robots))  # both colliding and free configurations
 

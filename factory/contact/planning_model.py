@@ -14,6 +14,7 @@ from dataclasses import dataclass, field
 import numpy as np
 import pinocchio as pin
 
+from factory.contact.batch_kinematics import compile_kinematics, positions_many
 from factory.contact.scene import Inertial, Scene, link_frames, relative, sphere_name
 from factory.errors import BadConfig
 
@@ -241,15 +242,16 @@ def sphere_positions(pm: PlanningModel, q: np.ndarray) -> np.ndarray:
     return np.einsum("sij,sj->si", T[s, :3, :3], pm.spheres.local) + T[s, :3, 3]
 
 
-def sphere_positions_many(pm: PlanningModel, qs: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
-    """Sphere positions (n, S, 3) and moving-joint placements (n, J, 4, 4) at each configuration of
-    qs (n, nq): `sphere_positions` of each, the same values, with one einsum for all of them."""
-    T = np.empty((len(qs), len(pm.moving_joints), 4, 4))
-    for k, q in enumerate(qs):
-        pin.forwardKinematics(pm.model, pm.data, q)
-        T[k] = _placements(pm)
-    s = pm.sphere_slot
-    return np.einsum("nsij,sj->nsi", T[:, s, :3, :3], pm.spheres.local) + T[:, s, :3][..., 3], T
+def sphere_positions_many(pm: PlanningModel, qs: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """Sphere positions (n, S, 3) and the object's rotation (n, 3, 3) and position (n, 3) at each
+    configuration of qs (n, nq), from one batched kinematics pass (factory.contact.batch_kinematics:
+    `sphere_positions` of each to rounding)."""
+    kin = pm.cache.get("batch_kinematics")
+    if kin is None:
+        kin = pm.cache["batch_kinematics"] = compile_kinematics(
+            pm.model, pm.spheres.joint, pm.spheres.local, pm.obj_joint
+        )
+    return positions_many(kin, np.asarray(qs, float))
 
 
 def _placements(pm: PlanningModel) -> np.ndarray:

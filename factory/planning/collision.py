@@ -47,22 +47,27 @@ def _pairs(pm: PlanningModel, robot: int | None) -> _Pairs:
 
 
 def min_clearances(cm: ContactModel, qs: np.ndarray, robot: int | None = None) -> np.ndarray:
-    """`min_clearance` of each configuration in qs (n, nq): forward kinematics one configuration at
-    a time, then the distances of all of them in one pass of array arithmetic, with no normals or
-    witness points. The values equal, to the bit, those of `clearance` one configuration at a
-    time (tested), so plans do not change; a line check's points cost a quarter as much."""
+    """`min_clearance` of each configuration in qs (n, nq): the sphere centres of all of them from
+    one batched kinematics pass (factory.contact.batch_kinematics), then their distances in one
+    pass of array arithmetic, with no normals or witness points. A configuration's value does
+    not depend on the batch it is checked in (tested), and equals the contact model's `clearance`
+    to rounding (1e-16 m)."""
     pm = cm.pm
     qs = np.asarray(qs, float)
     n = len(qs)
     pairs = _pairs(pm, robot)
-    centers, T = sphere_positions_many(pm, qs)
-    R, t = T[:, pm.obj_slot, :3, :3], T[:, pm.obj_slot, None, :3, 3]
-    local = np.matmul(centers - t, R).reshape(-1, 3)
+    centers, R, t = sphere_positions_many(pm, qs)
+    local = np.matmul(centers - t[:, None], R).reshape(-1, 3)
     phi_o = object_distance_local(local, pm.scene.obj.shape).reshape(n, -1) - pm.spheres.radius
     if robot is not None:
         phi_o = phi_o[:, pairs.spheres]
-    d = (centers[:, pairs.a] - centers[:, pairs.b]).reshape(-1, 3)
-    gap = (np.sqrt(np.einsum("ij,ij->i", d, d)).reshape(n, -1) - pairs.r_a) - pairs.r_b
+    # Coordinates first (3, n, S): gathering pairs along the last axis is 3-4x faster than
+    # along the middle axis of (n, S, 3) for batches of 12-50 (measured). The squares are summed
+    # elementwise in a fixed order: an einsum over the coordinates rounds differently with the
+    # batch's size, and a configuration's clearance must not depend on its batch.
+    ct = np.ascontiguousarray(centers.transpose(2, 0, 1))
+    d = ct[:, :, pairs.a] - ct[:, :, pairs.b]
+    gap = (np.sqrt(d[0] * d[0] + d[1] * d[1] + d[2] * d[2]) - pairs.r_a) - pairs.r_b
     return np.minimum(phi_o.min(axis=1, initial=np.inf), gap.min(axis=1, initial=np.inf))
 
 
