@@ -65,7 +65,7 @@ PLANNER = "planner (Python)"
 CATEGORIES = (*KERNELS, QP, ASSEMBLY, COLLISION, GRASP, EXECUTION, PLANNER)
 
 # (module, attribute [, class]) -> category; each is timed wherever it is called from.
-TIMED = {
+TIMED: dict[str, list[tuple[str, ...]]] = {
     QP: [
         ("factory.contact.solvers", "solve_qp"),
         ("factory.contact.solvers", "solve_dense_qp"),
@@ -110,7 +110,7 @@ TIMED = {
     ],
 }
 # Inclusive phases: timed at their outermost call.
-PHASES = {
+PHASES: dict[str, list[tuple[str, ...]]] = {
     "grasp sampling (with its checks)": [
         ("factory.planning.grasp", "sample_grasp"),
         ("factory.planning.hand_grasp", "sample_hand_grasp"),
@@ -371,7 +371,7 @@ def profile_jobs(sizes: list[int], job_seed: int, workers: int, planner: str, ta
     t = time.perf_counter()
     ensure_ray(root, num_cpus=max(2, workers))
     ray_start = time.perf_counter() - t
-    out = []
+    out: list[dict] = []
     orig, orig_select = job._stage, job.select_attempts
     for n in sizes:
         marks: list[tuple[str, float]] = []
@@ -395,7 +395,7 @@ def profile_jobs(sizes: list[int], job_seed: int, workers: int, planner: str, ta
             t1 = time.perf_counter()
         finally:
             job._stage, job.select_attempts = orig, orig_select
-        first = {}
+        first: dict[str, float] = {}
         for name, ts in marks:
             first.setdefault(name, ts)
         steps = ["assemble", "layout", "views", "manifest", "publish"]

@@ -104,13 +104,13 @@ def sample_arms(
     """
     assert task.grasp_sweeps is not None and task.park is not None, f"task {task.name} has no grasp sweeps"
     sl = robot_slices(cm)[robot]
-    sweeps = task.grasp_sweeps[sl]
+    sweeps, park = task.grasp_sweeps[sl], task.park
     arms = np.array([[rng.uniform(min(r), max(r)) for r in sweeps] for _ in range(tries)]).reshape(tries, len(sweeps))
     arms[:, 0] = sweeps[0, 0]
 
     def clear(a: np.ndarray) -> np.ndarray:
         """Per row of arm joints a (m, n_arm): free of everything by min_gap."""
-        r = np.repeat(task.park[None], len(a), axis=0)
+        r = np.repeat(park[None], len(a), axis=0)
         r[:, sl] = a
         q = np.hstack([np.broadcast_to(q_obj, (len(a), len(q_obj))), r])
         return min_clearances(cm, q, robot) > cfg.min_gap
@@ -163,12 +163,12 @@ def sample_arms(
         np.linspace(arms[i, 1], end, max(2, int(np.ceil(abs(end - arms[i, 1]) / cfg.envelop_step)) + 1)) for i in live
     ]
     hits = first_hits(live, 1, walks)
-    stopped = [i for i, h in enumerate(hits) if h is not None]
+    stopped = {i: h for i, h in enumerate(hits) if h is not None}
     arms[live[[i for i, h in enumerate(hits) if h is None]], 1] = end
     if stopped:
-        rows = live[stopped]
-        lo = np.array([walks[i][hits[i] - 1] for i in stopped])
-        hi = np.array([walks[i][hits[i]] for i in stopped])
+        rows = live[list(stopped)]
+        lo = np.array([walks[i][h - 1] for i, h in stopped.items()])
+        hi = np.array([walks[i][h] for i, h in stopped.items()])
         arms[rows, 1] = _bisect_many(lambda v, sub: clear(with_joint(rows[sub], 1, v)), lo, hi, cfg.envelop_tolerance)
     for i in live:
         r = task.park.copy()
