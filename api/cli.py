@@ -5,6 +5,7 @@ from __future__ import annotations
 import argparse
 import json
 import os
+import re
 import sys
 import time
 from pathlib import Path
@@ -203,10 +204,15 @@ def _cmd_roadmap(args) -> int:
     return 0
 
 
+JOB_ID = re.compile(r"^[A-Za-z0-9][A-Za-z0-9_.-]{0,63}$")
+
+
 def _cmd_generate(args) -> int:
     spec, problem = _job_spec(args)
     if problem:
         return _usage_error("generate", problem)
+    if args.job_id is not None and not JOB_ID.match(args.job_id):
+        return _usage_error("generate", f"--job-id: 1-64 letters, digits, '.', '_' or '-', starting with a letter or digit (got {args.job_id!r})")
     _libraries_in(args.home)
     import signal
 
@@ -232,15 +238,22 @@ def _cmd_generate(args) -> int:
             + f", {p.demos_per_minute:.1f} attempts/min"
         )
 
+    token = None
+    if args.job_id is not None:  # a named run keeps its finished shards when stopped
+        from workers.job import CancelToken
+
+        token = CancelToken()
+        token.keep_staging = True
     try:
-        result = run_job(spec, args.home, on_progress=on_progress)
+        result = run_job(spec, args.home, job_id=args.job_id, on_progress=on_progress, cancel=token)
     except JobFailed as e:
         bar.close()
         print(f"factory generate: failed, nothing published: {e}", file=sys.stderr)
         return 1
     except JobCancelled:
         bar.close()
-        print("factory generate: interrupted, nothing published", file=sys.stderr)
+        kept = f"; the finished shards are kept: run it again with --job-id {args.job_id} to resume" if token else ""
+        print(f"factory generate: interrupted, nothing published{kept}", file=sys.stderr)
         return 130
     bar.n = spec.num_demos
     bar.close()
@@ -612,6 +625,13 @@ def build_parser() -> argparse.ArgumentParser:
         "object with a 'starts' list: each an object pose, or a pose and the robot's joints)",
     )
     gen.add_argument("--name", default=None, help="an optional label recorded in the manifest")
+    gen.add_argument(
+        "--job-id",
+        default=None,
+        help="a name for the run: a run stopped (Ctrl-C, a killed machine) keeps its finished shards "
+        "and the same command with the same --job-id resumes from them; once published, it returns "
+        "that version",
+    )
     gen.add_argument("--home", default=None, help=home_help)
     gen.add_argument("--quiet", action="store_true", help="no progress bar")
     gen.set_defaults(func=_cmd_generate)

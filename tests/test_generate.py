@@ -155,6 +155,7 @@ def cli(*args, home, **kw):
         (["--num-demos", "2", "--seed", "-1"], "--seed"),
         (["--num-demos", "x"], "--num-demos"),
         (["--num-demos", "2", "--execution", "openloop"], "--execution"),
+        (["--num-demos", "2", "--job-id", "../x"], "--job-id"),
     ],
 )
 def test_generate_refuses_bad_input_before_any_work(tmp_path, args, field):
@@ -213,6 +214,30 @@ def test_generate_prints_the_version_last_and_ctrl_c_publishes_nothing(tmp_path)
     assert p.returncode == 130, err
     assert Store(tmp_path).versions() == ["v1"]
     assert not [d for d in (tmp_path / "staging").iterdir() if d.is_dir()]
+
+
+def test_a_named_run_stopped_with_ctrl_c_resumes_from_its_shards(tmp_path):
+    """`factory generate --job-id`: Ctrl-C keeps the finished shards, and the same command
+    resumes from them and publishes."""
+    cmd = [sys.executable, "-m", "api.cli", "generate", "--num-demos", "3", "--seed", "3", "--shard-size", "1"]
+    cmd += ["--workers", "1", "--quiet", "--job-id", "long-run", "--home", str(tmp_path)]
+    p = subprocess.Popen(cmd, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
+    shards = tmp_path / "staging" / "long-run" / "shards"
+    deadline = time.monotonic() + 180
+    while time.monotonic() < deadline and not list(shards.glob("shard-*.npz")):
+        time.sleep(0.2)
+    p.send_signal(signal.SIGINT)
+    out, err = p.communicate(timeout=120)
+    assert p.returncode == 130, err
+    assert "--job-id long-run to resume" in err
+    kept = list(shards.glob("shard-*.npz"))
+    assert kept and Store(tmp_path).versions() == []
+    r = subprocess.run(cmd, capture_output=True, text=True, timeout=300)
+    assert r.returncode == 0, r.stderr
+    assert r.stdout.strip().splitlines()[-1] == "v1"
+    man = Store(tmp_path).manifest("v1")
+    assert man["job_id"] == "long-run" and man["generation"]["resumed_attempts"] >= len(kept)
+    assert not shards.exists()  # published: staging removed
 
 
 def test_resume_reuses_finished_shards_even_with_gaps(one_worker, tmp_path):

@@ -188,6 +188,8 @@ def run_job(
         published = True
         return JobResult(version, load_manifest(store, version), progress)
     except KeyboardInterrupt as e:
+        if cancel is not None:
+            cancel.set()  # a token that keeps staging keeps it on Ctrl-C as on a shutdown
         raise JobCancelled("interrupted") from e
     finally:
         # A service shutting down keeps the job's shards for its next start; a user's cancel,
