@@ -20,13 +20,13 @@ from __future__ import annotations
 
 import argparse
 import json
-import os
 import sys
 import tempfile
 from pathlib import Path
 
 sys.path.insert(0, str(Path(__file__).resolve().parent.parent))
 
+from bench.machine import load  # noqa: E402
 from cluster.ray_runtime import ensure_ray  # noqa: E402
 from factory.data.store import Store  # noqa: E402
 from schemas.job import JobSpec  # noqa: E402
@@ -84,18 +84,11 @@ def main() -> int:
     ap.add_argument("--task", default="iiwa_bimanual")
     ap.add_argument("--cluster", action="store_true", help="also run on a two-node loopback Ray cluster")
     args = ap.parse_args()
-    load0 = os.getloadavg()
-    print(f"load average at start: {load0[0]:.2f} {load0[1]:.2f} {load0[2]:.2f} ({os.cpu_count()} cores)", flush=True)
 
     root = Path(tempfile.mkdtemp(prefix="cf-bench-"))
     ensure_ray(root, num_cpus=2)
-    out = {
-        "planner": args.planner,
-        "task": args.task,
-        "num_demos": args.num_demos,
-        "seed": args.seed,
-        "load_start": round(load0[0], 2),
-    }
+    out: dict = {"planner": args.planner, "task": args.task, "num_demos": args.num_demos, "seed": args.seed}
+    load(out, "start")
     files = {}
     runs = [("1", 1), ("2", 2)] + ([("2 on the loopback cluster", 2)] if args.cluster else [])
     for name, workers in runs:
@@ -134,9 +127,7 @@ def main() -> int:
             f"({wall / 60:.1f} min, {man.num_demos_attempted} attempted), published as {man.version}"
         )
     print(f"(data left in {root})")
-    load1 = os.getloadavg()
-    out["load_end"] = round(load1[0], 2)
-    print(f"load average at end: {load1[0]:.2f} {load1[1]:.2f} {load1[2]:.2f}")
+    load(out, "end")
     print(json.dumps(out))
     return 0
 

@@ -28,6 +28,8 @@ from concurrent.futures import ProcessPoolExecutor
 import numpy as np
 
 sys.path.insert(0, os.path.join(os.path.dirname(__file__), ".."))
+from bench.machine import load  # noqa: E402
+
 os.environ.setdefault("OMP_NUM_THREADS", "1")
 
 
@@ -112,7 +114,9 @@ def main(argv=None) -> int:
     from factory.tasks import TASKS
 
     planners = a.planners.split(",") if a.planners else list(TASKS.get(a.task).planners)
-    out = {}
+    out: dict = {}
+    machine: dict = {}
+    load(machine, "start")
     for planner in planners:
         jobs = [
             (a.task, planner, s, a.rrt_nodes, a.execution, not a.skip_no_reset)
@@ -155,7 +159,8 @@ def main(argv=None) -> int:
         }
         print(json.dumps({planner: out[planner]}), flush=True)
     _print_table(out)
-    print(json.dumps(out))
+    load(machine, "end")
+    print(json.dumps({**out, **machine}))
     return 0
 
 

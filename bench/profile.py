@@ -52,6 +52,8 @@ from pathlib import Path
 os.environ.setdefault("OMP_NUM_THREADS", "1")
 sys.path.insert(0, str(Path(__file__).resolve().parent.parent))
 
+from bench.machine import load  # noqa: E402
+
 KERNEL_QP = "kernel: ProxSuite + LAPACK"
 KERNEL_MJ = "kernel: MuJoCo"
 KERNEL_KIN = "kernel: kinematics"  # Pinocchio, and MuJoCo's mj_kinematics under a collision check
@@ -453,9 +455,8 @@ def main() -> int:
     ap.add_argument("--jobs", default="4,24,100", help="job sizes for the fixed cost ('' skips)")
     ap.add_argument("--job-workers", type=int, default=2)
     args = ap.parse_args()
-    load0 = os.getloadavg()
-    print(f"load average at start: {load0[0]:.2f} {load0[1]:.2f} {load0[2]:.2f} ({os.cpu_count()} cores)")
-    out: dict = {"job_seed": args.job_seed, "load_start": round(load0[0], 2), "cases": []}
+    out: dict = {"job_seed": args.job_seed, "cases": []}
+    load(out, "start")
     for case in filter(None, args.cases.split(",")):
         planner, task_name, *split = case.split(":")
         r = profile_case(planner, task_name, split[0] if split else None, args.job_seed, args.demos)
@@ -484,9 +485,7 @@ def main() -> int:
         )
         if "ray_start_s" in out["jobs"][0]:
             print(f"  Ray start (once per process): {out['jobs'][0]['ray_start_s']} s")
-    load1 = os.getloadavg()
-    out["load_end"] = round(load1[0], 2)
-    print(f"load average at end: {load1[0]:.2f} {load1[1]:.2f} {load1[2]:.2f}")
+    load(out, "end")
     print(json.dumps(out))
     return 0
 

@@ -27,6 +27,8 @@ from concurrent.futures import ProcessPoolExecutor
 import numpy as np
 
 sys.path.insert(0, os.path.join(os.path.dirname(__file__), ".."))
+from bench.machine import load  # noqa: E402
+
 os.environ.setdefault("OMP_NUM_THREADS", "1")
 
 
@@ -106,6 +108,7 @@ def main() -> None:
     a = p.parse_args()
     split = None if a.split == "none" else a.split
     report: dict = {"task": a.task, "split": split}
+    load(report, "start")
     if not a.skip_primitives:
         t0 = time.perf_counter()
         report.update(_primitives(a.task, a.primitive_starts))
@@ -114,6 +117,7 @@ def main() -> None:
             print(f"  {k:16s} {v:.0%} end within 1 cm and 0.2 rad of the plan")
     seeds = range(a.first_seed, a.first_seed + a.seeds)
     if not seeds:  # --seeds 0: the primitives only
+        load(report, "end")
         print(json.dumps(report))
         return
     with ProcessPoolExecutor(a.workers) as ex:
@@ -132,6 +136,7 @@ def main() -> None:
             "stopped_at": dict(Counter(r["stopped_at"] for r in rows if r["stopped_at"] != "none")),
         }
     )
+    load(report, "end")
     print(json.dumps(report))
 
 
