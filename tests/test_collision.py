@@ -1,7 +1,6 @@
 """The planners' collision checks: the batched, distance-only path gives the values of the contact
 model's full distance queries to the bit, so the planners it speeds up plan the same bytes."""
 
-import hashlib
 import json
 from pathlib import Path
 
@@ -17,7 +16,6 @@ from factory.contact.geometry import (
     point_cylinder_local,
 )
 from factory.planning.collision import first_failure, min_clearance, min_clearances
-from factory.planning.rrt import RRTConfig, contact_rrt
 from factory.sim.demo import start_state
 from factory.tasks import get_task
 
@@ -86,27 +84,21 @@ def test_first_failure_stops_at_the_first_failing_index_and_tests_no_further_blo
     assert first_failure(lambda lo, hi: np.ones(hi - lo, bool), 0) is None
 
 
-def test_contact_rrt_plans_the_bytes_recorded_before_the_collision_speed_ups(recorded_here):
+def test_contact_rrt_plans_the_recorded_bytes(recorded_here):
     """Contact-RRT with regrasps (grasp sweeps and transit line checks run the batched path)
-    against the sha256 of its plan recorded before that path existed. Floating-point results
-    may differ with another CPU's vector units or library versions, so the check runs where
-    those match the recording."""
+    against the sha256 of its plan in tests/data/golden_rrt_plan.json: the same seeds, the same
+    plan, in any process. Floating-point results may differ with another CPU's vector units or
+    library versions, so the check runs where those match the recording."""
     import importlib.metadata as md
 
     golden = json.loads(GOLDEN_RRT.read_text())
     rec = golden["recorded_with"]
     recorded_here(rec, {k: md.version(k) for k in rec["packages"]})
-    task = get_task("iiwa_bimanual")
-    cm = ContactModel(task.scene)
-    rng = np.random.default_rng(7)
-    plan = contact_rrt(cm, task, start_state(cm, task, rng), rng, RRTConfig(max_nodes=150))
-    h = hashlib.sha256()
-    for seg in plan.segments:
-        h.update(seg.kind.encode())
-        h.update(np.ascontiguousarray(seg.q).tobytes())
-        h.update(np.ascontiguousarray(seg.u).tobytes())
-    assert [s.kind for s in plan.segments] == golden["segments"]
-    assert h.hexdigest() == golden["sha256"]
+    from record_golden import rrt_plan_sha256  # tests/record_golden.py: the recipe that recorded it
+
+    segments, sha256 = rrt_plan_sha256()
+    assert segments == golden["segments"]
+    assert sha256 == golden["sha256"]
 
 
 def test_grasp_draws_made_in_step_equal_draws_made_one_by_one():
