@@ -38,3 +38,27 @@ def test_progress_reports_the_job_counters_and_the_manifest_agree(ray_info, tmp_
     )
     assert last["discarded"] == man.generation.discarded_attempts == 3 - man.num_demos_attempted
     assert res.counts["discarded"] == last["discarded"] and res.counts["attempted"] == last["attempted"]
+
+
+def test_a_job_database_from_before_the_discarded_counter_gets_it(tmp_path):
+    """A service started on a home whose jobs table predates `discarded` adds the column (its
+    jobs read 0) instead of failing on every query."""
+    import sqlite3
+
+    from api.db import SCHEMA, JobDB
+
+    old = SCHEMA.replace("    discarded INTEGER NOT NULL DEFAULT 0,\n", "")
+    assert old != SCHEMA
+    con = sqlite3.connect(tmp_path / "jobs.db")
+    con.executescript(old)
+    con.execute(
+        "INSERT INTO jobs (id, spec, spec_sha256, state, created_at, attempted, accepted, rejected) "
+        "VALUES ('job-1', '{}', 'x', 'succeeded', 0, 5, 4, 1)"
+    )
+    con.commit()
+    con.close()
+    db = JobDB(tmp_path / "jobs.db")
+    job = db.get("job-1")
+    assert job is not None and (job["attempted"], job["accepted"], job["discarded"]) == (5, 4, 0)
+    assert db.update("job-1", discarded=2) and db.get("job-1")["discarded"] == 2
+    db.close()
