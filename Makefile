@@ -52,7 +52,8 @@ bench: $(STAMP)
 	$(BIN)/python bench/contact_step.py
 	$(BIN)/python bench/planners.py --seeds 50
 	$(BIN)/python bench/fidelity.py --seeds 12
-	$(BIN)/python bench/generate.py
+	$(BIN)/python bench/generate.py --cluster
+	$(BIN)/python bench/profile.py --cases greedy:iiwa_bimanual,rrt:iiwa_bimanual
 
 clean:
 	rm -rf $(VENV)
