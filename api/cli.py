@@ -212,7 +212,10 @@ def _cmd_generate(args) -> int:
     if problem:
         return _usage_error("generate", problem)
     if args.job_id is not None and not JOB_ID.match(args.job_id):
-        return _usage_error("generate", f"--job-id: 1-64 letters, digits, '.', '_' or '-', starting with a letter or digit (got {args.job_id!r})")
+        return _usage_error(
+            "generate",
+            f"--job-id: 1-64 letters, digits, '.', '_' or '-', starting with a letter or digit (got {args.job_id!r})",
+        )
     _libraries_in(args.home)
     import signal
 
