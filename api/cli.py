@@ -263,7 +263,8 @@ def _cmd_generate(args) -> int:
     man = result.manifest
     gen = man.generation
     print(
-        f"published {man.version}: {man.num_demos} demos ({man.num_demos_attempted} attempted, "
+        f"{'already published as' if result.already_published else 'published'} {man.version}: "
+        f"{man.num_demos} demos ({man.num_demos_attempted} attempted, "
         f"rejected: {man.rejected or 'none'}"
         + (f"; {gen.discarded_attempts} finished past the last demo, discarded" if gen.discarded_attempts else "")
         + f"), {man.num_steps} steps, "

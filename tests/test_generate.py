@@ -238,6 +238,10 @@ def test_a_named_run_stopped_with_ctrl_c_resumes_from_its_shards(tmp_path):
     man = Store(tmp_path).manifest("v1")
     assert man["job_id"] == "long-run" and man["generation"]["resumed_attempts"] >= len(kept)
     assert not shards.exists()  # published: staging removed
+    # Once published, the same named run returns that version and makes nothing.
+    r = subprocess.run(cmd, capture_output=True, text=True, timeout=300)
+    assert r.returncode == 0 and r.stdout.strip().splitlines()[-1] == "v1", r.stderr
+    assert "already published as v1" in r.stdout and Store(tmp_path).versions() == ["v1"]
 
 
 def test_resume_reuses_finished_shards_even_with_gaps(one_worker, tmp_path):
