@@ -98,9 +98,10 @@ def sample_arms(
     """`tries` draws of one arm's near-contact joints (others parked), each with its far and near
     approach poses, or None where a draw finds none.
 
-    The draws are made in step: their collision checks are batched (one call per sweep, walk and
-    bisection round, for all of them), which gives the values one draw at a time would give,
-    so the grasps are the same as sampling them one after another with the same generator.
+    The draws are made in step: their collision checks are batched (one call for all of them per
+    block of their sweeps and walks and per bisection round), which gives the values one draw
+    at a time would give, so the grasps are the same as sampling them one after another with
+    the same generator (tests/test_collision.py).
     """
     assert task.grasp_sweeps is not None and task.park is not None, f"task {task.name} has no grasp sweeps"
     sl = robot_slices(cm)[robot]
@@ -171,7 +172,7 @@ def sample_arms(
         hi = np.array([walks[i][h] for i, h in stopped.items()])
         arms[rows, 1] = _bisect_many(lambda v, sub: clear(with_joint(rows[sub], 1, v)), lo, hi, cfg.envelop_tolerance)
     for i in live:
-        r = task.park.copy()
+        r = park.copy()
         r[sl] = arms[i]
         if object_clearance(cm, np.concatenate([q_obj, r]), robot) > cfg.max_gap:
             continue  # not near enough to the object to be a grasp
