@@ -26,6 +26,7 @@ from pathlib import Path
 
 sys.path.insert(0, str(Path(__file__).resolve().parent.parent))
 
+from bench.jobs import generate_command  # noqa: E402
 from bench.machine import load  # noqa: E402
 from cluster.ray_runtime import ensure_ray  # noqa: E402
 from factory.data.store import Store  # noqa: E402
@@ -47,25 +48,7 @@ def cluster_job(args, home: Path, work: Path) -> tuple[float, Manifest]:
     from cluster.loopback import loopback_cluster
 
     with loopback_cluster(work, nodes=2, cpus_per_node=1) as c:
-        cmd = [
-            sys.executable,
-            "-m",
-            "api.cli",
-            "generate",
-            "--home",
-            str(home),
-            "--task",
-            args.task,
-            "--planner",
-            args.planner,
-            "--num-demos",
-            str(args.num_demos),
-            "--seed",
-            str(args.seed),
-            "--workers",
-            "2",
-            "--quiet",
-        ]
+        cmd = generate_command(args.task, args.planner, args.num_demos, args.seed, 2, "--home", str(home), "--quiet")
         p = subprocess.run(cmd, env=c.env, capture_output=True, text=True, cwd=Path(__file__).resolve().parent.parent)
         if p.returncode != 0:
             raise SystemExit(f"generate.py: the cluster job failed: {p.stderr[-2000:]}")

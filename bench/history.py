@@ -27,6 +27,10 @@ import time
 from pathlib import Path
 
 ROOT = Path(__file__).resolve().parent.parent
+sys.path.insert(0, str(ROOT))
+
+from bench.jobs import generate_command  # noqa: E402
+
 PUBLISHED = re.compile(r"published (\S+): (\d+) demos \((\d+) attempted")
 
 
@@ -40,22 +44,7 @@ def run_commit(commit: str, args, tmp: Path) -> dict:
     try:
         home = Path(args.homes) / commit if args.homes else tmp / f"home-{commit}"
         env = dict(os.environ, PYTHONPATH=str(tree), FACTORY_HOME=str(home), OMP_NUM_THREADS="1")
-        cmd = [
-            sys.executable,
-            "-c",
-            "import sys; from api.cli import main; sys.exit(main())",
-            "generate",
-            "--task",
-            args.task,
-            "--planner",
-            args.planner,
-            "--num-demos",
-            str(args.num_demos),
-            "--seed",
-            str(args.seed),
-            "--workers",
-            str(args.workers),
-        ]
+        cmd = generate_command(args.task, args.planner, args.num_demos, args.seed, args.workers)
         load0 = os.getloadavg()[0]
         t = time.perf_counter()
         p = subprocess.run(cmd, env=env, cwd=tree, capture_output=True, text=True)
