@@ -53,7 +53,7 @@ bench: $(STAMP)
 	$(BIN)/python bench/planners.py --seeds 50
 	$(BIN)/python bench/fidelity.py --seeds 12
 	$(BIN)/python bench/generate.py --cluster
-	$(BIN)/python bench/profile.py --cases greedy:iiwa_bimanual,rrt:iiwa_bimanual
+	$(BIN)/python bench/generation_profile.py --cases greedy:iiwa_bimanual,rrt:iiwa_bimanual
 
 clean:
 	rm -rf $(VENV)

@@ -12,7 +12,7 @@ count, taking running shards as all accepted, is short of D; a job ends when the
 accepted attempts in attempt order are finished; a worker pays `--startup` seconds once (its
 process and models), measured here at about 3 s. It leaves out what the replay cannot know:
 Ray's own latency (milliseconds per task) and the driver's assembly and publish (0.1-0.2 s for
-24-100 demos here, bench/profile.py --jobs), and every node is taken as fast as this one.
+24-100 demos here, bench/generation_profile.py --jobs), and every node is taken as fast as this one.
 
 Efficiency: the attempts' compute over W x the wall time. Last line: one JSON object.
 """

@@ -8,7 +8,7 @@ environment's packages (PYTHONPATH points at the worktree, so its code is the on
 a fresh home. The whole command's wall time is measured, Ray's start and the publish included,
 as a user pays them. The seeds a job gives its demos changed once (53-bit demo seeds), so two
 commits on either side of that change run different demos of the same job: compare the per
-attempt rate, and read it beside the seed spread that `bench/profile.py --jobs` reports.
+attempt rate, and read it beside the seed spread that `bench/generation_profile.py --jobs` reports.
 
 The load average at the start and end of each run is printed: a figure from a busy machine is
 not a regression. Last line: one JSON object keyed by commit.

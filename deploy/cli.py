@@ -22,10 +22,10 @@ def server_main(argv=None) -> int:
     p.add_argument("--threads", type=int, default=None, help="torch CPU threads for inference")
     p.add_argument("--log-level", default="warning")
     from trainer.device import add_device_arg, device_or_exit  # torch: the server's side only
-    from trainer.policy import add_inference_steps_arg
+    from trainer.policy import add_sampling_args
 
     add_device_arg(p)
-    add_inference_steps_arg(p)
+    add_sampling_args(p)
     args = p.parse_args(argv)
     if not 0 < args.port < 65536:
         p.error("--port must be in 1..65535")
@@ -42,13 +42,14 @@ def server_main(argv=None) -> int:
 
     from deploy.server import create_app
     from trainer.errors import BadTrainConfig
+    from trainer.policy import sampling_error, sampling_of
 
     if args.threads:
         torch.set_num_threads(args.threads)
     try:
-        app = create_app(checkpoint, args.host, device=device, adjust=adjust, inference_steps=args.inference_steps)
+        app = create_app(checkpoint, args.host, device=device, adjust=adjust, sampling=sampling_of(args))
     except BadTrainConfig as e:
-        p.error(f"--inference-steps: {e}")
+        p.error(sampling_error(e))
     except (RuntimeError, ValueError, KeyError) as e:
         p.error(str(e))
     print(f"policy-server: {args.checkpoint} on http://{args.host}:{args.port} (WebSocket /ws)", flush=True)
@@ -124,6 +125,8 @@ def client_main(argv=None) -> int:
         "warm_start": args.warm_start,
         "ensemble": args.ensemble,
         "inference_steps": md["inference_steps"],
+        "sampler": md.get("sampler"),
+        "sampler_noise": md.get("sampler_noise"),
         "dataset_version": md["dataset_version"],
         "checkpoint_sha256": md["checkpoint_sha256"],
         "task": args.sim,

@@ -27,7 +27,7 @@ from deploy.codec import CodecError, packb, unpackb
 from deploy.validation import MAX_BATCH, ActInput, InputError, Spaces, check_request
 from factory.data.store import sha256_file
 from schemas.policy import ActRequest, ActResponse, AdjustMetadata, Health, Metadata, Space
-from trainer.policy import Policy
+from trainer.policy import Policy, Sampling
 
 TOKEN_ENV = "POLICY_SERVER_TOKEN"
 MAX_FRAME = 4 * 1024 * 1024  # bytes; a batch of 256 observations is about 50 kB
@@ -87,16 +87,16 @@ def load_served(
     checkpoint: str | Path,
     device: str | torch.device = "cpu",
     adjust: str | Path | None = None,
-    inference_steps: int | None = None,
+    sampling: Sampling = Sampling(),
 ) -> Served:
     """The server's policies: `checkpoint`, and with `adjust` the hybrid pair's adjustment policy
-    (of the same task and step; ValueError otherwise); `inference_steps` replaces both
-    checkpoints' sampling steps (Policy.with_inference_steps)."""
+    (of the same task and step; ValueError otherwise); `sampling` replaces both checkpoints'
+    sampling settings where it gives one (Policy.with_sampling)."""
     from factory.tasks import get_task
     from trainer.policy import load_policy
 
     path = Path(checkpoint)
-    policy = load_policy(path, device).with_inference_steps(inference_steps)
+    policy = load_policy(path, device).with_sampling(sampling)
     cfg, meta = policy.cfg, policy.meta
     scene = get_task(meta["task"]).scene
     joints = list(scene.joint_names())[: policy.action_dim]
@@ -104,7 +104,7 @@ def load_served(
     policies, all_spaces = {"main": policy}, {"main": spaces}
     adjust_md = None
     if adjust is not None:
-        second = load_policy(Path(adjust), device).with_inference_steps(inference_steps)
+        second = load_policy(Path(adjust), device).with_sampling(sampling)
         if (second.meta["task"], second.meta["dt"]) != (meta["task"], meta["dt"]):
             raise ValueError(
                 f"--adjust-checkpoint: trained on {second.meta['task']} at {second.meta['dt']} s, "
@@ -117,6 +117,8 @@ def load_served(
             action_horizon=second.cfg.action_horizon,
             execute_horizon=second.cfg.execute,
             inference_steps=second.cfg.inference_steps,
+            sampler=second.cfg.sampler,
+            sampler_noise=second.cfg.sampler_noise,
             dataset_version=second.meta["dataset_version"],
             manifest_sha256=second.meta["manifest_sha256"],
             checkpoint_sha256=sha256_file(Path(adjust)),
@@ -137,6 +139,8 @@ def load_served(
         data_identity_sha256=meta.get("data_identity_sha256"),
         step_seconds=float(meta["dt"]),
         inference_steps=cfg.inference_steps,
+        sampler=cfg.sampler,
+        sampler_noise=cfg.sampler_noise,
         max_batch=MAX_BATCH,
         dataset_version=meta["dataset_version"],
         manifest_sha256=meta["manifest_sha256"],
@@ -155,13 +159,13 @@ def create_app(
     token: str | None = None,
     device: str | torch.device = "cpu",
     adjust: str | Path | None = None,
-    inference_steps: int | None = None,
+    sampling: Sampling = Sampling(),
 ) -> FastAPI:
-    """The app for one checkpoint (or a hybrid pair with `adjust`, each sampled with
-    `inference_steps` when given); refuses to build without a token when it will listen beyond
+    """The app for one checkpoint (or a hybrid pair with `adjust`, each sampled as `sampling`
+    says where it says); refuses to build without a token when it will listen beyond
     loopback."""
     require_token = TokenGuard(host, token, TOKEN_ENV)
-    served = load_served(checkpoint, device, adjust, inference_steps)
+    served = load_served(checkpoint, device, adjust, sampling)
     app = FastAPI(title="contact-factory policy server", version="1")
     app.state.served = served
     # Counts body bytes as they arrive (chunked bodies too) and refuses NaN, Infinity and

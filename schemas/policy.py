@@ -24,6 +24,8 @@ class AdjustMetadata(BaseModel):
     action_horizon: int
     execute_horizon: int
     inference_steps: int
+    sampler: str = "ddpm"
+    sampler_noise: str = "chunk"
     dataset_version: str
     manifest_sha256: str
     checkpoint_sha256: str
@@ -45,6 +47,11 @@ class Metadata(BaseModel):
     execute_horizon: int  # actions the policy was trained to run before replanning
     step_seconds: float
     inference_steps: int
+    # "ddpm" (fresh noise at every denoising step) or "ddim" (deterministic given its start);
+    # sampler_noise "fixed": every chunk starts from one draw, so with ddim the same request
+    # always gets the same chunk and its seed changes nothing.
+    sampler: str = "ddpm"
+    sampler_noise: str = "chunk"
     max_batch: int
     dataset_version: str
     manifest_sha256: str

@@ -16,7 +16,7 @@ import torch
 from deploy.client import PolicyServerError, connect
 from deploy.codec import packb, unpackb
 from factory.data.store import sha256_file
-from trainer.policy import load_policy
+from trainer.policy import Sampling, load_policy
 
 ENV = {**os.environ, "OMP_NUM_THREADS": "1"}  # the same single-thread arithmetic in every process
 
@@ -275,7 +275,7 @@ def test_fewer_inference_steps_are_served_and_evaluated_alike(tiny_checkpoint):
     same seed), the server states it, and the client's episodes equal trainer eval's."""
     policy = load_policy(tiny_checkpoint)
     obs, goal = obs_goal(batch=2)
-    fast = policy.with_inference_steps(3)
+    fast = policy.with_sampling(Sampling(inference_steps=3))
     assert fast.cfg.inference_steps == 3 and policy.cfg.inference_steps != 3
     a = policy.act(obs, goal, torch.Generator().manual_seed(1))
     b = fast.act(obs, goal, torch.Generator().manual_seed(1))
@@ -305,3 +305,32 @@ def test_fewer_inference_steps_are_served_and_evaluated_alike(tiny_checkpoint):
         timeout=120,
     )
     assert r.returncode == 2 and "--inference-steps" in r.stderr and len(r.stderr.strip().splitlines()) == 1
+
+
+def test_the_deterministic_sampler_is_served_and_its_seed_changes_nothing(tiny_checkpoint):
+    """--sampler ddim --noise fixed: every chunk starts from one draw and no step adds noise, so a
+    request gets the same chunk whatever its seed (the fresh-noise sampler does not); the server
+    states the sampler; a sampler it does not know is one line and exit 2."""
+    policy = load_policy(tiny_checkpoint)
+    obs, goal = obs_goal(batch=2)
+    det = policy.with_sampling(Sampling(sampler="ddim", sampler_noise="fixed"))
+    chunk = det.with_sampling(Sampling(sampler_noise="chunk"))
+    a, b = (det.act(obs, goal, torch.Generator().manual_seed(s)) for s in (1, 2))
+    assert np.array_equal(a, b) and np.isfinite(a).all()
+    c, d = (chunk.act(obs, goal, torch.Generator().manual_seed(s)) for s in (1, 2))
+    assert not np.allclose(c, d)
+    url, proc = start_server(tiny_checkpoint, "--sampler", "ddim", "--noise", "fixed")
+    try:
+        md = httpx.get(url + "/metadata").json()
+        assert (md["sampler"], md["sampler_noise"]) == ("ddim", "fixed")
+        body = {"obs": obs[0].tolist(), "goal": goal[0].tolist()}
+        r1, r2 = (httpx.post(url + "/act", json={**body, "seed": s}).json() for s in (1, 2))
+        assert r1["actions"] == r2["actions"]
+        assert np.allclose(r1["actions"], a[0], atol=1e-5)
+    finally:
+        proc.terminate()
+        proc.wait(30)
+    for flag, bad in (("--sampler", "euler"), ("--noise", "none")):
+        r = run_eval("--checkpoint", str(tiny_checkpoint), flag, bad, "--episodes", "1")
+        assert r.returncode == 2 and r.stderr.strip().startswith(f"trainer eval: error: {flag}: "), r.stderr
+        assert len(r.stderr.strip().splitlines()) == 1

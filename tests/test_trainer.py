@@ -1,9 +1,11 @@
 """The trainer: relabelled windows, normalisation, a tiny model that learns, exact resume, the CLI."""
 
+import io
 import json
 import shutil
 import subprocess
 import sys
+from dataclasses import replace
 from pathlib import Path
 
 import numpy as np
@@ -138,6 +140,133 @@ def test_resume_continues_exactly(tiny_dataset, tmp_path):
     assert losses_a == losses_b
     for pa, pb in zip(a.ema.model.parameters(), b.ema.model.parameters()):
         assert torch.equal(pa, pb)
+
+
+def _weights(path) -> dict:
+    ck = torch.load(path, weights_only=True)
+    state = {f"model.{k}": v for k, v in ck["model"].items()}
+    state.update({f"ema.{k}": v for k, v in ck["ema"].items()})
+    for i, st in ck["optimizer"]["state"].items():
+        state.update({f"opt.{i}.{k}": v for k, v in st.items() if isinstance(v, torch.Tensor)})
+    return {"step": ck["step"], "epoch": ck["epoch"], "state": state}
+
+
+def _same_weights(a: dict, b: dict) -> bool:
+    return (
+        (a["step"], a["epoch"]) == (b["step"], b["epoch"])
+        and a["state"].keys() == b["state"].keys()
+        and all(torch.equal(a["state"][k], b["state"][k]) for k in a["state"])
+    )
+
+
+class _Stop(Exception):
+    pass
+
+
+def test_a_run_stopped_anywhere_resumes_to_the_uninterrupted_result(tiny_dataset, tmp_path):
+    """Stopped in the middle of its second epoch (what Ctrl-C or a killed machine does: the last
+    latest.pt is the first epoch's), the run resumed from latest.pt ends with the same weights,
+    EMA and optimiser state, to the bit, as the run that was never stopped."""
+    store, version = tiny_dataset
+    cfg = preset("tiny", seed=5, epochs=3)
+    whole = Trainer(store, version, cfg, tmp_path / "whole", {})
+    whole.run()
+
+    def stop_at(step):
+        def progress(t, loss):
+            if t.step == step:
+                raise _Stop
+
+        return progress
+
+    cut = Trainer(store, version, cfg, tmp_path / "cut", {})
+    with pytest.raises(_Stop):
+        cut.run(stop_at(cut.steps_per_epoch + 3))
+    for stop in (2 * cut.steps_per_epoch + 5, None):  # stopped twice, the second time in epoch 3
+        again = Trainer(store, version, cfg, tmp_path / "cut", {})
+        again.load(tmp_path / "cut" / "latest.pt")
+        if stop is None:
+            again.run()
+        else:
+            with pytest.raises(_Stop):
+                again.run(stop_at(stop))
+    assert _same_weights(_weights(tmp_path / "whole" / "latest.pt"), _weights(tmp_path / "cut" / "latest.pt"))
+
+
+def test_a_constant_schedule_run_extends_to_the_longer_runs_result(tiny_dataset, tmp_path):
+    """Under lr_schedule "constant" a finished 2-epoch run resumed with 3 epochs ends where a
+    3-epoch run does (the cosine schedule refuses: its rate depends on the length)."""
+    from trainer.errors import CheckpointRefused
+
+    store, version = tiny_dataset
+    cfg = preset("tiny", seed=6, epochs=3, lr_schedule="constant", action_error_every=5)
+    Trainer(store, version, cfg, tmp_path / "long", {}).run()
+    short = Trainer(store, version, replace(cfg, epochs=2), tmp_path / "short", {})
+    short.run()
+    longer = Trainer(store, version, cfg, tmp_path / "short", {})
+    longer.load(tmp_path / "short" / "latest.pt")
+    longer.run()
+    assert _same_weights(_weights(tmp_path / "long" / "latest.pt"), _weights(tmp_path / "short" / "latest.pt"))
+    with pytest.raises(CheckpointRefused, match="an extension needs --epochs of at least 3"):
+        Trainer(store, version, replace(cfg, epochs=2), tmp_path / "x", {}).load(tmp_path / "long" / "latest.pt")
+    cosine = replace(cfg, lr_schedule="cosine")
+    Trainer(store, version, replace(cosine, epochs=2), tmp_path / "cos", {}).run()
+    with pytest.raises(CheckpointRefused, match="epochs is 2 in its checkpoint, 3 here"):
+        Trainer(store, version, cosine, tmp_path / "cos2", {}).load(tmp_path / "cos" / "latest.pt")
+
+
+def test_the_gpu_paths_loader_workers_and_bf16_run_on_cpu(tiny_dataset, tmp_path):
+    """The path a CUDA run takes (batches prepared by loader worker processes, the network under
+    bf16 autocast) on the CPU: the workers' batches are the in-process ones, to the bit, and a
+    bf16 run trains (finite, falling loss) and records that it was bf16."""
+    store, version = tiny_dataset
+    cfg = preset("tiny", seed=8, epochs=2)
+    plain = Trainer(store, version, cfg, tmp_path / "plain", {})
+    plain.run()
+    ahead = Trainer(store, version, cfg, tmp_path / "ahead", {}, loader_workers=2)
+    ahead.run()
+    assert _same_weights(_weights(tmp_path / "plain" / "latest.pt"), _weights(tmp_path / "ahead" / "latest.pt"))
+    half = Trainer(store, version, replace(cfg, epochs=4), tmp_path / "bf16", {}, loader_workers=2, bf16=True)
+    log = io.StringIO()
+    half.run(log=log)
+    losses = [json.loads(x)["loss"] for x in log.getvalue().splitlines()]
+    assert np.isfinite(losses).all() and losses[-1] < losses[0], losses
+    ck = torch.load(tmp_path / "bf16" / "latest.pt", weights_only=True)
+    assert ck["meta"]["bf16"] is True and ck["step"] == 4 * half.steps_per_epoch
+    assert all(v.dtype == torch.float32 for v in ck["model"].values() if v.is_floating_point())
+    assert not _same_weights(_weights(tmp_path / "plain" / "latest.pt"), _weights(tmp_path / "bf16" / "latest.pt"))
+
+
+@pytest.mark.parametrize(
+    "args, message",
+    [
+        (
+            ("--action-horizon", "30"),
+            "--action-horizon: action_horizon must be a positive multiple of 4 (the U-Net of 3 levels halves it "
+            "2 times), got 30",
+        ),
+        (("--execute-horizon", "40"), "--execute-horizon: execute_horizon must be in [1, action_horizon=32], got 40"),
+        (
+            ("--action-horizon", "16", "--execute-horizon", "24"),
+            "--execute-horizon: execute_horizon must be in [1, action_horizon=16], got 24",
+        ),
+        (("--lr-schedule", "step"), "--lr-schedule: lr_schedule must be one of cosine, constant, got 'step'"),
+        (("--batch-size", "0"), "--batch-size: batch_size must be at least 1, got 0"),
+        (("--down-dims", "48,x"), "--down-dims: down_dims must be comma-separated widths, got '48,x'"),
+        (
+            ("--down-dims", "48,90,192"),
+            "--down-dims: ModelConfig.down_dims (48, 90, 192) must be multiples of n_groups 8",
+        ),
+    ],
+)
+def test_a_recipe_that_cannot_work_is_refused_naming_the_flag(args, message, tmp_path, capsys):
+    from trainer.cli import main
+
+    with pytest.raises(SystemExit) as e:
+        main(["--dataset", "v1", "--home", str(tmp_path / "none"), "--preset", "cpu", *args])
+    err = capsys.readouterr().err.strip()
+    assert e.value.code == 2 and err == f"trainer: error: {message}", err
+    assert not (tmp_path / "none").exists()
 
 
 def trainer_cli(*args, timeout=600):
@@ -385,6 +514,41 @@ def test_learning_curve_script_draws_the_snapshots(tiny_dataset, tmp_path):
     assert r.returncode == 2 and "no step-*.pt" in r.stderr
 
 
+def test_learning_curve_extends_a_finished_constant_schedule_run(tiny_dataset, tmp_path):
+    """--extend-to trains a finished run on from its latest.pt, adds checkpoints, and evaluates
+    only the new ones; a cosine run is refused with one line and exit 2."""
+    store, version = tiny_dataset
+    script = str(Path(__file__).resolve().parent.parent / "bench" / "learning_curve.py")
+    run = tmp_path / "run"
+    cfg = preset("tiny", seed=5, epochs=1, lr_schedule="constant")
+    Trainer(store, version, cfg, run, {}, snapshot_steps=(4, 8)).run()
+    common = [sys.executable, script, "--run", f"tiny={run}", "--episodes", "1", "--time-limit", "2"]
+    common += ["--png", str(tmp_path / "c.png")]
+    assert subprocess.run(common, capture_output=True, text=True, timeout=600).returncode == 0
+    before = json.loads((run / "curve.json").read_text())
+    r = subprocess.run(
+        [*common, "--extend-to", "16", "--every", "4", "--home", str(store.home)],
+        capture_output=True,
+        text=True,
+        timeout=600,
+    )
+    assert r.returncode == 0, r.stderr
+    assert [p["step"] for p in json.loads(r.stdout.strip().splitlines()[-1])["curves"]["tiny"]] == [4, 8, 12, 16]
+    after = json.loads((run / "curve.json").read_text())
+    assert len(after) == 4 and all(after[k] == v for k, v in before.items())  # the old points are kept
+    assert torch.load(run / "latest.pt", weights_only=True)["step"] == 16
+    cos = tmp_path / "cos"
+    Trainer(store, version, preset("tiny", seed=5, epochs=1), cos, {}, snapshot_steps=(8,)).run()
+    r = subprocess.run(
+        [sys.executable, script, "--run", f"c={cos}", "--extend-to", "16", "--every", "8", "--home", str(store.home)],
+        capture_output=True,
+        text=True,
+        timeout=600,
+    )
+    assert r.returncode == 2 and "only a constant-schedule run can be extended" in r.stderr
+    assert len(r.stderr.strip().splitlines()) == 1
+
+
 def test_scaling_script_trains_nested_sizes_of_one_job_once(tiny_dataset, tmp_path):
     """bench/scaling.py: the smaller size is the job's first demos by attempt, each cell is
     trained and evaluated on the same episodes, and a second call redoes nothing."""
@@ -447,6 +611,16 @@ def test_sampler_recovers_the_sequence_an_exact_denoiser_knows():
     assert Cached.calls == 2  # one encoding per chunk, not one per denoising step
     warm = ddpm.sample(Exact(), x0.shape, obs, goal, 20, torch.Generator().manual_seed(0), init=x0 + 0.05)
     assert torch.allclose(warm, x0, atol=1e-4)
+    # The deterministic DDIM path lands on x0 too, from any start, and with a given start the
+    # generator is never drawn from.
+    start = torch.randn((1, 8, 3), generator=torch.Generator().manual_seed(9))
+    for steps in (20, 3):
+        gen = torch.Generator().manual_seed(0)
+        before = gen.get_state()
+        x = ddpm.sample(Exact(), x0.shape, obs, goal, steps, gen, kind="ddim", start_noise=start)
+        assert torch.allclose(x, x0, atol=1e-4) and torch.equal(gen.get_state(), before)
+    with pytest.raises(ValueError, match="sampler must be one of ddpm, ddim"):
+        ddpm.sample(Exact(), x0.shape, obs, goal, 5, kind="euler")
 
 
 def test_ddpm_schedule_and_posterior_step_match_their_closed_forms():
@@ -508,7 +682,8 @@ def test_two_ray_train_workers_train_checkpoint_and_resume(tiny_dataset, tmp_pat
     ck = torch.load(out / "latest.pt", weights_only=True)
     steps = ck["step"]
     assert ck["meta"]["workers"] == 2 and len(ck["rank_rng"]) == 2 and ck["epoch"] == 1 and steps == 256 // 32
-    assert ck["rank_rng"][0]["rng"] != ck["rank_rng"][1]["rng"]  # each rank draws its own windows
+    # each rank draws its own noise (and its own windows: StepBatches is seeded with the rank)
+    assert not torch.equal(ck["rank_rng"][0]["gen"], ck["rank_rng"][1]["gen"])
     # Resuming with more epochs would stretch the schedule of a run in progress: refused before
     # any worker starts.
     r = trainer_cli(*common, "--epochs", "2", "--resume")

@@ -13,6 +13,49 @@ from trainer.device import add_device_arg, device_or_exit
 os.environ.setdefault("MUJOCO_GL", "egl")
 
 
+# (flag, type, help) of the TrainConfig fields `trainer` can set; the field is the flag's name.
+_OVERRIDES = (
+    ("--batch-size", int, "windows per training step"),
+    ("--lr", float, "peak learning rate"),
+    ("--lr-schedule", str, "cosine (decay to 0 at the last step) or constant (a run can be extended)"),
+    ("--warmup-steps", int, "steps of linear warm-up"),
+    ("--action-horizon", int, "h_a, actions per predicted chunk"),
+    ("--execute-horizon", int, "actions executed before replanning in closed loop"),
+    ("--val-fraction", float, "share of demos held out for the choice of best.pt (0: train on all)"),
+    ("--action-error-every", int, "epochs between held-out action errors"),
+    ("--down-dims", str, "U-Net widths, comma-separated, e.g. 48,96,192"),
+)
+
+
+def _field(flag: str) -> str:
+    return flag[2:].replace("-", "_")
+
+
+def with_overrides(cfg, args):
+    """`cfg` with the recipe flags given on the command line (BadTrainConfig for one that cannot work)."""
+    from dataclasses import replace
+
+    from trainer.errors import BadTrainConfig
+
+    given = {_field(f): getattr(args, _field(f)) for f, _, _ in _OVERRIDES if getattr(args, _field(f)) is not None}
+    dims = given.pop("down_dims", None)
+    if dims is not None:
+        try:
+            widths = tuple(int(x) for x in dims.split(","))
+        except ValueError:
+            raise BadTrainConfig(f"down_dims must be comma-separated widths, got {dims!r}") from None
+        given["model"] = replace(cfg.model, down_dims=widths)
+    return replace(cfg, **given)
+
+
+def _name_flag(message: str) -> str:
+    """A config error as one line naming the flag that sets the field it starts with."""
+    field = message.split(" ", 1)[0].removeprefix("ModelConfig.")
+    flag = "--" + field.replace("_", "-")
+    known = {_field(f) for f, _, _ in _OVERRIDES} | {"epochs", "seed", "windows_per_epoch", "delta_power"}
+    return f"{flag}: {message}" if field in known else message
+
+
 def _train(argv) -> int:
     p = Parser(prog="trainer", description="train a goal-conditioned diffusion policy on a dataset version")
     p.add_argument(
@@ -45,6 +88,10 @@ def _train(argv) -> int:
         default=None,
         help="compand the normalised action offsets z as sign(z)|z|^P, P in (0, 1] (default: the preset's)",
     )
+    # Settings of the recipe a preset fixes, for A/B runs (docs/trainer.md, "The recipe"); each
+    # is checked with the preset's other settings, and a combination that cannot work is refused.
+    for flag, kind, what in _OVERRIDES:
+        p.add_argument(flag, type=kind, default=None, help=f"{what} (default: the preset's)")
     p.add_argument(
         "--resume",
         action="store_true",
@@ -70,6 +117,18 @@ def _train(argv) -> int:
         help="torch.compile the training step (faster after a compile of a few minutes; needs a C++ compiler on CPU)",
     )
     p.add_argument(
+        "--loader-workers",
+        type=int,
+        default=None,
+        help="processes that prepare batches ahead of the step (default: 4 on CUDA, 0 on CPU)",
+    )
+    p.add_argument(
+        "--precision",
+        default="auto",
+        choices=("auto", "fp32", "bf16"),
+        help="the network under bf16 autocast (auto: on CUDA) or in float32",
+    )
+    p.add_argument(
         "--snapshots",
         default="",
         help="comma-separated training steps at which to keep a "
@@ -82,6 +141,8 @@ def _train(argv) -> int:
         p.error("--windows-per-epoch must be at least 1")
     if args.workers < 1:
         p.error("--workers must be at least 1")
+    if args.loader_workers is not None and args.loader_workers < 0:
+        p.error("--loader-workers must be at least 0")
     if args.workers > 1 and args.compile:
         p.error("--compile is for one worker (--workers 1)")
     try:
@@ -118,8 +179,9 @@ def _train(argv) -> int:
             windows_per_epoch=args.windows_per_epoch,
             delta_power=args.delta_power,
         )
+        cfg = with_overrides(cfg, args)
     except ValueError as e:
-        p.error(str(e))
+        p.error(_name_flag(str(e)))
     if args.threads:
         torch.set_num_threads(args.threads)
     if cfg.batch_size % args.workers:
@@ -131,6 +193,7 @@ def _train(argv) -> int:
         cfg = with_task_horizons(
             cfg, for_pose_dim(len(man.goal)).name == "planar", task.obs_horizon, task.action_horizon
         )
+        cfg = with_overrides(cfg, args)  # a horizon given on the command line beats the task's
         folder = run_folder(store, f"{mix.name}-{cfg.preset}-seed{cfg.seed}", args.out)
         if args.resume and not folder.has("latest.pt"):
             print(f"trainer: error: --resume: no latest.pt in {folder.where}", file=sys.stderr)
@@ -154,11 +217,13 @@ def _train(argv) -> int:
             return _train_distributed(args, mix, store, folder, cfg, meta, snapshots)
         out = folder.local
         assert device is not None
-        tr = Trainer(store, mix, cfg, out, meta, device, snapshots, args.compile)
+        workers = args.loader_workers if args.loader_workers is not None else (4 if device.type == "cuda" else 0)
+        bf16 = None if args.precision == "auto" else args.precision == "bf16"
+        tr = Trainer(store, mix, cfg, out, meta, device, snapshots, args.compile, loader_workers=workers, bf16=bf16)
         if latest is not None:
             tr.load(latest)
     except (StoreError, TrainerError, ValueError) as e:
-        print(f"trainer: error: {e}", file=sys.stderr)
+        print(f"trainer: error: {_name_flag(str(e))}", file=sys.stderr)
         return 2
     n_params = sum(p.numel() for p in tr.model.parameters())
     print(
@@ -242,9 +307,9 @@ def _eval(argv) -> int:
         help="write the state each failed episode stalled at (factory.sim.evaluation.STALL_RULE) to this JSON "
         "file, for `factory generate --starts FILE` (the planner demonstrates from there)",
     )
-    from trainer.policy import add_inference_steps_arg
+    from trainer.policy import add_sampling_args
 
-    add_inference_steps_arg(p)
+    add_sampling_args(p)
     p.add_argument("--threads", type=int, default=None, help="torch CPU threads (1 on a loaded machine)")
     add_device_arg(p)
     args = p.parse_args(argv)
@@ -261,7 +326,7 @@ def _eval(argv) -> int:
 
     from factory.sim.evaluation import format_metrics
     from trainer.evaluate import evaluate
-    from trainer.policy import inference_steps_or_exit, load_policy
+    from trainer.policy import load_policy, sampling_or_exit
 
     if args.threads:
         torch.set_num_threads(args.threads)
@@ -270,8 +335,8 @@ def _eval(argv) -> int:
         adjust = load_policy(adjust_ck, device) if adjust_ck else None
     except ValueError as e:
         p.error(str(e))
-    policy = inference_steps_or_exit(p, args, policy)
-    adjust = inference_steps_or_exit(p, args, adjust) if adjust is not None else None
+    policy = sampling_or_exit(p, args, policy)
+    adjust = sampling_or_exit(p, args, adjust) if adjust is not None else None
     task = eval_task_or_exit(p, args, policy.meta["task"])
     hybrid = hybrid_or_exit(p, args, adjust is not None, task)
     if adjust is not None and (adjust.meta["task"], adjust.meta["dt"]) != (policy.meta["task"], policy.meta["dt"]):
@@ -293,6 +358,8 @@ def _eval(argv) -> int:
         "warm_start": args.warm_start,
         "ensemble": args.ensemble,
         "inference_steps": policy.cfg.inference_steps,
+        "sampler": policy.cfg.sampler,
+        "sampler_noise": policy.cfg.sampler_noise,
         "dataset_version": policy.meta.get("dataset_version"),
         "task": task,
         **(

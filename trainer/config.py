@@ -37,6 +37,11 @@ class ModelConfig:
             )
 
 
+LR_SCHEDULES = ("cosine", "constant")
+SAMPLERS = ("ddpm", "ddim")  # trainer/model.py DDPM.sample
+SAMPLER_NOISE = ("chunk", "fixed")
+
+
 @dataclass(frozen=True)
 class TrainConfig:
     """Everything that determines a training run (recorded in every checkpoint; a resume must
@@ -45,18 +50,31 @@ class TrainConfig:
     preset: str = "paper"
     model: ModelConfig = field(default_factory=ModelConfig)
     obs_horizon: int = 3  # h_o
-    action_horizon: int = 60  # h_a (a multiple of 4: the U-Net halves the horizon twice)
+    action_horizon: int = 60  # h_a (a multiple of 2^(levels-1): the U-Net halves it at each level but the last)
     train_steps: int = 100  # diffusion steps in training
     inference_steps: int = 20  # strided steps at inference
+    # The sampler at inference (trainer/model.py DDPM.sample): "ddpm" draws fresh noise at every
+    # step; "ddim" is deterministic given its starting noise. `sampler_noise` "chunk" draws that
+    # noise for every chunk; "fixed" uses one draw (from `seed`) for every chunk of every episode.
+    sampler: str = "ddpm"
+    sampler_noise: str = "chunk"
     batch_size: int = 256
     epochs: int = 50
     lr: float = 1e-4
     weight_decay: float = 1e-6
     warmup_steps: int = 500
+    # "cosine": warm-up, then cosine decay to 0 at the last step (the schedule depends on the
+    # run's length). "constant": warm-up, then lr; with the EMA doing the averaging, a checkpoint
+    # at step N is what an N-step run ends with, so a finished run can be extended (trainer/resume.py).
+    lr_schedule: str = "cosine"
     ema_power: float = 0.75
     ema_max_decay: float = 0.9999
     windows_per_epoch: int | None = None  # default: one window per dataset step
     val_fraction: float = 0.05  # demos held out for the best-checkpoint choice
+    # Epochs between held-out action errors (the choice of best.pt); the last epoch always has one.
+    # A sampled error costs 256 windows x 2 draws x the denoising steps: 6-10 % of a cpu-preset
+    # epoch, for a choice the reported figures do not use (they use latest.pt).
+    action_error_every: int = 1
     # Chunks that continue one another form one run: windows and goals span it (trainer/data.py).
     # RunTolerance(0, 0, 0) joins only chunks whose reset moved nothing at all.
     run_tolerance: RunTolerance = field(default_factory=RunTolerance)
@@ -69,11 +87,22 @@ class TrainConfig:
     seed: int = 0
 
     def __post_init__(self):
-        if self.action_horizon < 4 or self.action_horizon % 4:
+        halvings = len(self.model.down_dims) - 1
+        if self.action_horizon < 1 or self.action_horizon % 2**halvings:
             raise BadTrainConfig(
-                f"action_horizon must be a positive multiple of 4 (the U-Net halves it twice), "
-                f"got {self.action_horizon}"
+                f"action_horizon must be a positive multiple of {2**halvings} (the U-Net of {halvings + 1} "
+                f"levels halves it {halvings} times), got {self.action_horizon}"
             )
+        if self.sampler not in SAMPLERS:
+            raise BadTrainConfig(f"sampler must be one of {', '.join(SAMPLERS)}, got {self.sampler!r}")
+        if self.sampler_noise not in SAMPLER_NOISE:
+            raise BadTrainConfig(f"sampler_noise must be one of {', '.join(SAMPLER_NOISE)}, got {self.sampler_noise!r}")
+        if self.lr_schedule not in LR_SCHEDULES:
+            raise BadTrainConfig(f"lr_schedule must be one of {', '.join(LR_SCHEDULES)}, got {self.lr_schedule!r}")
+        if self.action_error_every < 1:
+            raise BadTrainConfig(f"action_error_every must be at least 1, got {self.action_error_every}")
+        if self.warmup_steps < 0:
+            raise BadTrainConfig(f"warmup_steps must be non-negative, got {self.warmup_steps}")
         if self.obs_horizon < 1:
             raise BadTrainConfig(f"obs_horizon must be at least 1, got {self.obs_horizon}")
         if not 1 <= self.inference_steps <= self.train_steps:

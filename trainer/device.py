@@ -30,10 +30,11 @@ def resolve_device(name: str) -> torch.device:
     return torch.device(name)
 
 
-def autocast(device: torch.device):
-    """bf16 autocast on CUDA (weights, optimiser and checkpoints stay float32); nothing on CPU."""
-    if device.type == "cuda":
-        return torch.autocast("cuda", dtype=torch.bfloat16)
+def autocast(device: torch.device, bf16: bool | None = None):
+    """bf16 autocast (weights, optimiser and checkpoints stay float32) when `bf16`, by default on
+    CUDA only: this project's CPUs have no bf16 arithmetic, so there it is for testing the path."""
+    if device.type == "cuda" if bf16 is None else bf16:
+        return torch.autocast(device.type, dtype=torch.bfloat16)
     return contextlib.nullcontext()
 
 

@@ -69,9 +69,10 @@ def _train_func(config: dict) -> None:
     def on_epoch(record: dict) -> None:
         if rank == 0:
             folder.sync()
+            err = record["val_action_error"]
             print(
                 f"trainer: epoch {record['epoch']}/{tr.cfg.epochs}, loss {record['loss']:.4f}, "
-                f"val action error {record['val_action_error']:.4f}, {record['samples_per_s']:.0f} samples/s",
+                f"val action error {'-' if err is None else f'{err:.4f}'}, {record['samples_per_s']:.0f} samples/s",
                 file=sys.stderr,
                 flush=True,
             )

@@ -9,7 +9,7 @@ from typing import Any, cast
 import torch
 from torch import nn
 
-from trainer.config import ModelConfig
+from trainer.config import SAMPLERS, ModelConfig
 
 
 class _MishFunction(torch.autograd.Function):
@@ -194,10 +194,20 @@ class DDPM:
         generator: torch.Generator | None = None,
         init: torch.Tensor | None = None,
         strength: float = 0.5,
+        kind: str = "ddpm",
+        start_noise: torch.Tensor | None = None,
     ) -> torch.Tensor:
         """Denoise from Gaussian noise in `steps` strided steps; with `init` (a warm start), noise
         `init` to the fraction `strength` of the schedule and denoise from there in proportionally
-        fewer steps, so the chunk stays in the mode of `init` unless the observation disagrees."""
+        fewer steps, so the chunk stays in the mode of `init` unless the observation disagrees.
+
+        `kind` "ddpm": the ancestral sampler, fresh noise at every step. "ddim": the deterministic
+        DDIM step (eta 0): the chunk is a function of the starting noise and the condition only.
+        `start_noise` (broadcast to `shape`) replaces the first draw: with "ddim" and the same
+        `start_noise` for every chunk the policy is a deterministic map from observation and goal
+        to a chunk, so nearby observations get nearby chunks rather than independent samples."""
+        if kind not in SAMPLERS:
+            raise ValueError(f"sampler must be one of {', '.join(SAMPLERS)}, got {kind!r}")
         ab = self.alpha_bar.to(obs.device)
         if init is None:
             ks = self.timesteps(steps)
@@ -208,7 +218,7 @@ class DDPM:
         def noise():  # drawn on the (CPU) generator, so CPU and CUDA runs draw the same noise
             return torch.randn(shape, generator=generator).to(dev)
 
-        x = noise()
+        x = noise() if start_noise is None else start_noise.to(dev).expand(shape).clone()
         if init is not None:
             x = ab[ks[0]].sqrt() * init + (1 - ab[ks[0]]).sqrt() * x
         context = model.encode(obs, goal) if hasattr(model, "encode") else None
@@ -221,6 +231,10 @@ class DDPM:
             if i + 1 == len(ks):
                 x = x0
                 break
+            if kind == "ddim":  # x_prev on the deterministic path through x0 and the implied noise
+                eps = (x - a_t.sqrt() * x0) / (1 - a_t).sqrt()
+                x = a_prev.sqrt() * x0 + (1 - a_prev).sqrt() * eps
+                continue
             # Posterior q(x_prev | x_t, x0) across the stride.
             beta = 1 - a_t / a_prev
             mean = (a_prev.sqrt() * beta / (1 - a_t)) * x0 + ((1 - beta).sqrt() * (1 - a_prev) / (1 - a_t)) * x

@@ -2,7 +2,7 @@
 
 from __future__ import annotations
 
-from dataclasses import dataclass, replace
+from dataclasses import asdict, dataclass, replace
 from pathlib import Path
 
 import numpy as np
@@ -37,6 +37,17 @@ def checkpoint_features(meta: dict) -> PoseFeatures:
     return by_name(meta.get("pose_features", PLANAR.name))
 
 
+@dataclass(frozen=True)
+class Sampling:
+    """How a loaded policy samples, where it differs from its checkpoint (None: the checkpoint's):
+    denoising steps, sampler ("ddpm" or "ddim") and starting noise ("chunk" or "fixed"); the
+    names are TrainConfig's fields."""
+
+    inference_steps: int | None = None
+    sampler: str | None = None
+    sampler_noise: str | None = None
+
+
 @dataclass
 class Policy:
     """Observation history and goal in (physical units, poses as the task stores them), an action
@@ -67,10 +78,19 @@ class Policy:
     def action_dim(self) -> int:
         return len(self.normalizer.lo["action"])
 
-    def with_inference_steps(self, steps: int | None) -> Policy:
-        """This policy sampling with `steps` strided denoising steps (None: as trained). Fewer is a
-        faster, coarser sampler of the same network; outside [1, train_steps] is BadTrainConfig."""
-        return self if steps is None else replace(self, cfg=replace(self.cfg, inference_steps=steps))
+    def with_sampling(self, sampling: Sampling) -> Policy:
+        """This policy sampled as `sampling` says (what it leaves None stays the checkpoint's).
+        Fewer steps is a faster, coarser sampler of the same network; a value the config does
+        not allow is BadTrainConfig."""
+        given = {k: v for k, v in asdict(sampling).items() if v is not None}
+        return replace(self, cfg=replace(self.cfg, **given)) if given else self
+
+    def start_noise(self) -> torch.Tensor | None:
+        """The one starting draw every chunk shares under `sampler_noise` "fixed" (None: a draw per chunk)."""
+        if self.cfg.sampler_noise != "fixed":
+            return None
+        gen = torch.Generator().manual_seed(self.cfg.seed)
+        return torch.randn((1, self.cfg.action_horizon, self.action_dim), generator=gen)
 
     @torch.no_grad()
     def act(
@@ -102,7 +122,16 @@ class Policy:
         shape = (o.shape[0], self.cfg.action_horizon, self.action_dim)
         with autocast(dev):
             x = DDPM(self.cfg.train_steps).sample(
-                self.model, shape, o, g, self.cfg.inference_steps, generator, x0, strength
+                self.model,
+                shape,
+                o,
+                g,
+                self.cfg.inference_steps,
+                generator,
+                x0,
+                strength,
+                self.cfg.sampler,
+                self.start_noise(),
             )
         return n.unnormalize("delta", expand(x.float().cpu().numpy(), p)) + q
 
@@ -125,20 +154,45 @@ def load_policy(path: str | Path, device: torch.device | str = "cpu") -> Policy:
     return Policy(model.to(device).eval(), norm, cfg, ck["meta"], device)
 
 
-def add_inference_steps_arg(p) -> None:
-    """`--inference-steps`, for the commands that sample a loaded policy (trainer eval, policy-server)."""
+def add_sampling_args(p) -> None:
+    """`--inference-steps`, `--sampler`, `--noise`: for the commands that sample a loaded policy
+    (trainer eval, policy-server)."""
     p.add_argument(
         "--inference-steps",
         type=int,
         default=None,
         help="strided denoising steps per chunk (default: the checkpoint's; fewer is faster and coarser)",
     )
+    p.add_argument(
+        "--sampler",
+        default=None,
+        help="ddpm (fresh noise at every denoising step) or ddim (deterministic given its start; default: the checkpoint's)",
+    )
+    p.add_argument(
+        "--noise",
+        default=None,
+        help="chunk (a starting draw per chunk) or fixed (one draw for every chunk; default: the checkpoint's)",
+    )
 
 
-def inference_steps_or_exit(p, args, policy: Policy) -> Policy:
-    """`policy` with --inference-steps applied, or exit 2 with one line when the policy cannot take it."""
+def sampling_of(args) -> Sampling:
+    """The sampling flags of `add_sampling_args`."""
+    return Sampling(args.inference_steps, args.sampler, args.noise)
+
+
+SAMPLING_FLAGS = {"inference_steps": "--inference-steps", "sampler": "--sampler", "sampler_noise": "--noise"}
+
+
+def sampling_error(e: BadTrainConfig) -> str:
+    """A refused sampling setting as one line naming its flag."""
+    field = str(e).split(" ", 1)[0]
+    return f"{SAMPLING_FLAGS.get(field, '--inference-steps')}: {e}"
+
+
+def sampling_or_exit(p, args, policy: Policy) -> Policy:
+    """`policy` with the sampling flags applied, or exit 2 with one line naming the flag."""
     try:
-        return policy.with_inference_steps(args.inference_steps)
+        return policy.with_sampling(sampling_of(args))
     except BadTrainConfig as e:
-        p.error(f"--inference-steps: {e}")
+        p.error(sampling_error(e))
         raise  # p.error exits; this keeps the type checker informed

@@ -4,7 +4,12 @@ A resumed run continues its checkpoint's learning-rate schedule, EMA, validation
 streams. Anything that shapes those has to be what the checkpoint was trained with: a longer
 `epochs` stretches the cosine schedule in mid-run, another `seed` or `val_fraction` draws another
 demo split (so validation demos are trained on), another preset is another network. The resume is
-refused, naming the first setting that differs; to train longer or differently, start a new run.
+refused, naming the first setting that differs; to train differently, start a new run.
+
+One exception: under the "constant" learning-rate schedule the length of a run shapes nothing
+before its end (the rate after warm-up is the same at every step), so a run may be resumed with
+more `epochs` than it was started with: a finished run is extended, and its checkpoint at step N
+is still what an N-step run ends with.
 """
 
 from __future__ import annotations
@@ -38,6 +43,8 @@ MAY_DIFFER = {
     "--threads": "torch CPU threads",
     "--device": "all noise is drawn from CPU generators; on CUDA the U-Net runs under bf16 autocast",
     "--compile": "torch.compile shares the parameters of the plain module",
+    "--loader-workers": "batches are a function of the step (trainer/loader.py), whoever prepares them",
+    "--precision": "bf16 autocast changes the arithmetic, not what is trained or its random streams",
     "--snapshots": "which extra step checkpoints are kept",
     "code_version": "recorded as the resuming code's in the checkpoints written from then on",
 }
@@ -89,9 +96,22 @@ def resume_refusal(ck: dict, cfg: TrainConfig, version: str, manifest_sha: str, 
         "manifest_sha256": manifest_sha,
         "workers": workers,
     }
+    if saved["format"] == CHECKPOINT_FORMAT and "rng" in ck:
+        return (
+            "its batches were drawn from one sequential stream (a trainer before batches became a "
+            "function of the step, trainer/loader.py): start a new run"
+        )
     if saved["format"] == CHECKPOINT_FORMAT:  # another format's config need not have these fields
-        saved.update(_flat(ck["config"]))
+        # read as a config, so a field added after the checkpoint was written takes its default
+        saved.update(_flat(TrainConfig.from_dict(ck["config"]).to_dict()))
         here.update(_flat(cfg.to_dict()))
+        if cfg.lr_schedule == "constant" and saved.get("lr_schedule") == "constant":
+            if cfg.epochs < ck["epoch"]:
+                return (
+                    f"epochs is {cfg.epochs} here, but the checkpoint has trained {ck['epoch']} "
+                    f"(an extension needs --epochs of at least {ck['epoch']})"
+                )
+            saved["epochs"] = here["epochs"]  # the constant schedule does not depend on it
     for key in {**saved, **here}:
         a, b = saved.get(key, _ABSENT), here.get(key, _ABSENT)
         if a != b:

@@ -20,6 +20,7 @@ from trainer.config import TrainConfig
 from trainer.data import Normalizer, WindowSampler, compand, delta_range, load_version, split_demos
 from trainer.device import autocast
 from trainer.errors import BadTrainConfig
+from trainer.loader import StepBatches, batches
 from trainer.mix import DataMix, MixedSampler, combined_sha256
 from trainer.model import DDPM, GoalConditionedUnet
 from trainer.policy import CHECKPOINT_FORMAT, Policy, build_model
@@ -53,10 +54,12 @@ def make_optimizer(model: torch.nn.Module, cfg: TrainConfig) -> torch.optim.Adam
     )
 
 
-def lr_factor(step: int, warmup: int, total: int) -> float:
-    """Linear warm-up, then cosine decay to 0."""
+def lr_factor(step: int, warmup: int, total: int, schedule: str = "cosine") -> float:
+    """Linear warm-up, then cosine decay to 0 at `total`, or ("constant") the full rate."""
     if step < warmup:
         return (step + 1) / warmup
+    if schedule == "constant":
+        return 1.0
     return 0.5 * (1 + math.cos(math.pi * min(1.0, (step - warmup) / max(1, total - warmup))))
 
 
@@ -91,13 +94,14 @@ def make_batch(
     )
 
 
-def diffusion_loss(model, ddpm: DDPM, batch: Batch, gen: torch.Generator) -> torch.Tensor:
+def diffusion_loss(model, ddpm: DDPM, batch: Batch, gen: torch.Generator, bf16: bool | None = None) -> torch.Tensor:
     """Noise-prediction MSE at random diffusion steps (noise drawn on the CPU generator, so a run's
-    random stream does not depend on the device)."""
+    random stream does not depend on the device); the network under bf16 autocast when `bf16`
+    (default: on CUDA)."""
     device = batch.actions.device
     noise = torch.randn(batch.actions.shape, generator=gen).to(device)
     k = torch.randint(0, ddpm.T, (batch.actions.shape[0],), generator=gen).to(device)
-    with autocast(device):
+    with autocast(device, bf16):
         pred = model(ddpm.add_noise(batch.actions, noise, k), k, batch.obs, batch.goal)
     return torch.nn.functional.mse_loss(pred.float(), noise)
 
@@ -151,6 +155,8 @@ class Trainer:
         compile: bool = False,
         rank: int = 0,
         world: int = 1,
+        loader_workers: int = 0,
+        bf16: bool | None = None,
     ):
         if cfg.batch_size % world:
             raise ValueError(f"batch size {cfg.batch_size} does not split evenly over {world} workers")
@@ -221,12 +227,15 @@ class Trainer:
         self.windows = cfg.windows_per_epoch or self.train.num_windows
         self.steps_per_epoch = max(1, self.windows // cfg.batch_size)
         self.total_steps = self.steps_per_epoch * cfg.epochs
+        # Windows: batch k is a pure function of (seed, rank, k) (trainer/loader.py), so loader
+        # workers can prepare batches ahead. Diffusion noise and steps: one stream per rank.
+        self.batches = StepBatches(self.train, self.norm, self.batch, cfg.seed, rank, self.total_steps, cfg.delta_power)
+        self.loader_workers = loader_workers
+        self.bf16 = self.device.type == "cuda" if bf16 is None else bf16
         if world == 1:
-            self.rng = np.random.default_rng(cfg.seed)
             self.gen = torch.Generator().manual_seed(cfg.seed)
         else:  # one independent stream per rank, a pure function of (seed, rank)
             ss = np.random.SeedSequence([cfg.seed, rank])
-            self.rng = np.random.default_rng(ss)
             self.gen = torch.Generator().manual_seed(int(ss.generate_state(1, np.uint64)[0] >> np.uint64(1)))
         self.step, self.epoch, self.best = 0, 0, math.inf
         self.meta = {
@@ -245,6 +254,7 @@ class Trainer:
             "seed": cfg.seed,
             "device": self.device.type,
             "compiled": compile,
+            "bf16": self.bf16,
             "workers": world,
             "train_windows": self.train.num_windows,
             "train_demos": train_demos,
@@ -266,7 +276,6 @@ class Trainer:
             "step": self.step,
             "epoch": self.epoch,
             "best": self.best,
-            "rng": self.rng.bit_generator.state,
             "gen": self.gen.get_state(),
             "torch_rng": torch.get_rng_state(),
         }
@@ -285,7 +294,7 @@ class Trainer:
             return None
         import torch.distributed as dist
 
-        mine = {"rng": self.rng.bit_generator.state, "gen": self.gen.get_state()}
+        mine = {"gen": self.gen.get_state()}
         out: list = [None] * self.world
         dist.all_gather_object(out, mine)
         return out
@@ -302,23 +311,21 @@ class Trainer:
         ranks = ck.get("rank_rng")
         self.step, self.epoch, self.best = ck["step"], ck["epoch"], ck["best"]
         own = ranks[self.rank] if ranks else ck
-        self.rng.bit_generator.state = own["rng"]
         self.gen.set_state(own["gen"])
         torch.set_rng_state(ck["torch_rng"])
 
     # --- training ----------------------------------------------------------------------------
-    def train_step(self) -> float:
+    def train_step(self, batch: tuple[torch.Tensor, torch.Tensor, torch.Tensor] | None = None) -> float:
+        """One optimiser step on `batch` (default: this step's, StepBatches)."""
+        obs, actions, goal = self.batches[self.step] if batch is None else batch
+        dev, nb = self.device, self.device.type == "cuda"
+        b = Batch(obs.to(dev, non_blocking=nb), actions.to(dev, non_blocking=nb), goal.to(dev, non_blocking=nb))
         for group in self.opt.param_groups:
-            group["lr"] = self.cfg.lr * lr_factor(self.step, self.cfg.warmup_steps, self.total_steps)
+            group["lr"] = self.cfg.lr * lr_factor(
+                self.step, self.cfg.warmup_steps, self.total_steps, self.cfg.lr_schedule
+            )
         self.model.train()
-        loss = diffusion_loss(
-            self.train_model,
-            self.ddpm,
-            make_batch(
-                self.train, self.norm, self.rng, self.batch, device=self.device, delta_power=self.cfg.delta_power
-            ),
-            self.gen,
-        )
+        loss = diffusion_loss(self.train_model, self.ddpm, b, self.gen, self.bf16)
         self.opt.zero_grad(set_to_none=True)
         loss.backward()
         self.opt.step()
@@ -366,10 +373,11 @@ class Trainer:
 
         `on_epoch(record)` runs on every rank after each epoch (rank 0's record, {} elsewhere):
         Ray Train's report, which is also the barrier that keeps ranks in step."""
+        stream = batches(self.batches, self.step, self.loader_workers, self.device.type == "cuda")
         while self.epoch < self.cfg.epochs:
             t0, losses = time.perf_counter(), []
             for _ in range(self.steps_per_epoch):
-                losses.append(self.train_step())
+                losses.append(self.train_step(next(stream)))
                 if progress:
                     progress(self, losses[-1])
             self.epoch += 1
@@ -379,7 +387,8 @@ class Trainer:
                     on_epoch({})
                 continue
             val = self.validation_loss()
-            act_err = self.action_error()
+            due = self.epoch % self.cfg.action_error_every == 0 or self.epoch == self.cfg.epochs
+            act_err = self.action_error() if due else None
             rate = self.steps_per_epoch * self.cfg.batch_size / (time.perf_counter() - t0)
             record = {
                 "epoch": self.epoch,
@@ -390,7 +399,8 @@ class Trainer:
                 "lr": self.opt.param_groups[0]["lr"],
                 "samples_per_s": round(rate, 1),
             }
-            if act_err < self.best:  # the best checkpoint is the one whose sampled actions are closest
+            # the best checkpoint is the one whose sampled actions are closest
+            if act_err is not None and act_err < self.best:
                 self.best = act_err
                 self.save("best.pt", rank_rng)
             self.save("latest.pt", rank_rng)

@@ -5,7 +5,7 @@ simulator's scene) is compiled into a kinematics-only MuJoCo model: one body per
 per collision sphere. `mj_kinematics` then writes every sphere centre and the object's placement
 into contiguous arrays, where Pinocchio's Python binding hands back one joint placement at a time
 (an `oMi[j]` and its `.homogeneous` per joint per configuration: 6 of the 9 µs a configuration's
-check cost on IiwaBimanual, measured with bench/profile.py). The values agree with Pinocchio's to
+check cost on IiwaBimanual, measured with bench/generation_profile.py). The values agree with Pinocchio's to
 rounding (about 1e-16 m, tests/test_collision.py); contact detection, which needs Jacobians,
 stays on Pinocchio.
 """

@@ -1,6 +1,6 @@
 """Where a demo's seconds go, per planner, and what a job pays outside its demos.
 
-    python bench/profile.py [--cases greedy:iiwa_bimanual,rrt:iiwa_bimanual,roadmap:allegro_hand_easy:main]
+    python bench/generation_profile.py [--cases greedy:iiwa_bimanual,rrt:iiwa_bimanual,roadmap:allegro_hand_easy:main]
                             [--demos 4] [--job-seed 39391] [--jobs 4,24,100] [--job-workers 2]
 
 **Demos.** Each case makes the first `--demos` demos of job `--job-seed` (its shard 0's demo
