@@ -87,11 +87,20 @@ def client_main(argv=None) -> int:
         md = client.metadata
         if md["task"] != args.sim:
             p.error(f"--sim {args.sim}: the server's policy is for {md['task']}")
-        rc = check_eval_args(p, args, md["action_horizon"], md["execute_horizon"])
+        rc = check_eval_args(
+            p, args, md["action_horizon"], md["execute_horizon"], md.get("ensemble", 0.0), md.get("warm_start", False)
+        )
         adj = md.get("adjust")
         hybrid = hybrid_or_exit(p, args, adj is not None, args.sim)
         if adj is not None:
-            check_eval_args(p, args, adj["action_horizon"], adj["execute_horizon"])
+            check_eval_args(
+                p,
+                args,
+                adj["action_horizon"],
+                adj["execute_horizon"],
+                adj.get("ensemble", 0.0),
+                adj.get("warm_start", False),
+            )
 
         def act(obs, goal, seed, init):
             return client.act(obs, goal, seed, init)[0]
@@ -122,8 +131,8 @@ def client_main(argv=None) -> int:
         "seed": args.seed,
         "time_limit": res.time_limit,
         "execute": args.execute or md["execute_horizon"],
-        "warm_start": args.warm_start,
-        "ensemble": args.ensemble,
+        "warm_start": rc.warm_start,
+        "ensemble": rc.ensemble,
         "inference_steps": md["inference_steps"],
         "sampler": md.get("sampler"),
         "sampler_noise": md.get("sampler_noise"),

@@ -28,13 +28,19 @@ def add_eval_args(p: Parser) -> None:
         default=None,
         help="actions executed per chunk before replanning (default: the policy's execute horizon)",
     )
-    p.add_argument("--warm-start", action="store_true", help="denoise each chunk from the rest of the previous one")
+    p.add_argument(
+        "--warm-start",
+        action=argparse.BooleanOptionalAction,
+        default=None,
+        help="denoise each chunk from the rest of the previous one (default: the policy's, where its chunks overlap)",
+    )
     p.add_argument(
         "--ensemble",
         type=float,
-        default=0.0,
+        default=None,
         help="temporal ensembling: blend each new chunk's first actions with the unexecuted rest of "
-        "the previous chunk, weight W on the old falling linearly to 0 across the overlap (W in [0, 1); needs --execute below h_a)",
+        "the previous chunk, weight W on the old falling linearly to 0 across the overlap (W in [0, 1); "
+        "needs --execute below h_a; default: the policy's, 0 is off)",
     )
     p.add_argument(
         "--switch-tolerance",
@@ -93,15 +99,24 @@ def hybrid_or_exit(p: Parser, args, pair: bool, task: str):
         p.error(str(e))
 
 
-def check_eval_args(p: Parser, args, h_a: int | None = None, execute_default: int | None = None):
-    """Exit 2 on bad evaluation options; with the policy's h_a known, return its EvalConfig."""
+def check_eval_args(
+    p: Parser,
+    args,
+    h_a: int | None = None,
+    execute_default: int | None = None,
+    ensemble_default: float = 0.0,
+    warm_default: bool = False,
+):
+    """Exit 2 on bad evaluation options; with the policy's h_a known, return its EvalConfig.
+    Without --ensemble or --warm-start the policy's own settings are used (its preset's,
+    `ensemble_default` and `warm_default`), where its chunks overlap."""
     if args.episodes < 1:
         p.error("--episodes must be at least 1")
     if args.seed < 0:
         p.error("--seed must be non-negative")
     if args.time_limit is not None and not 0 < args.time_limit <= 3600:
         p.error("--time-limit must be in (0, 3600] seconds")
-    if not 0 <= args.ensemble < 1:
+    if args.ensemble is not None and not 0 <= args.ensemble < 1:
         p.error(f"--ensemble must be in [0, 1), got {args.ensemble}")
     if h_a is None:
         return None
@@ -109,7 +124,10 @@ def check_eval_args(p: Parser, args, h_a: int | None = None, execute_default: in
 
     if args.execute is not None and not 1 <= args.execute <= h_a:
         p.error(f"--execute must be in [1, {h_a}] (the policy's h_a)")
-    rc = EvalConfig(args.time_limit, args.execute, args.warm_start, ensemble=args.ensemble)
+    overlap = (args.execute or execute_default or h_a) < h_a
+    ensemble = args.ensemble if args.ensemble is not None else ensemble_default if overlap else 0.0
+    warm = args.warm_start if args.warm_start is not None else warm_default and overlap
+    rc = EvalConfig(args.time_limit, args.execute, warm, ensemble=ensemble)
     try:
         check_rollout(rc, h_a, execute_default or h_a)
     except BadEvalConfig as e:

@@ -23,6 +23,8 @@ class AdjustMetadata(BaseModel):
     obs_horizon: int
     action_horizon: int
     execute_horizon: int
+    ensemble: float = 0.0
+    warm_start: bool = False
     inference_steps: int
     sampler: str = "ddpm"
     sampler_noise: str = "chunk"
@@ -45,6 +47,10 @@ class Metadata(BaseModel):
     obs_horizon: int
     action_horizon: int
     execute_horizon: int  # actions the policy was trained to run before replanning
+    # The closed loop a client runs by default: the temporal-ensembling weight (0: off) and
+    # whether each chunk's denoising starts from the previous chunk's rest
+    ensemble: float = 0.0
+    warm_start: bool = False
     step_seconds: float
     inference_steps: int
     # "ddpm" (fresh noise at every denoising step) or "ddim" (deterministic given its start);

@@ -70,7 +70,7 @@ def _train(argv) -> int:
         help="weights of the --dataset versions, e.g. 1:5 (each window drawn from a version in that "
         "ratio; default: their windows pooled)",
     )
-    p.add_argument("--preset", default="paper", help="paper, cpu or tiny")
+    p.add_argument("--preset", default="paper", help="paper, cpu, cpu-hour or tiny")
     p.add_argument("--epochs", type=int, default=None)
     p.add_argument(
         "--windows-per-epoch", type=int, default=None, help="training windows per epoch (default: the preset's)"
@@ -344,9 +344,13 @@ def _eval(argv) -> int:
             f"--adjust-checkpoint: trained on {adjust.meta['task']} at {adjust.meta['dt']} s, --checkpoint on "
             f"{policy.meta['task']} at {policy.meta['dt']} s: a hybrid pair is of one task"
         )
-    rc = check_eval_args(p, args, policy.cfg.action_horizon, policy.cfg.execute)
+    rc = check_eval_args(
+        p, args, policy.cfg.action_horizon, policy.cfg.execute, policy.cfg.ensemble, policy.cfg.warm_start
+    )
     if adjust is not None:
-        check_eval_args(p, args, adjust.cfg.action_horizon, adjust.cfg.execute)
+        check_eval_args(
+            p, args, adjust.cfg.action_horizon, adjust.cfg.execute, adjust.cfg.ensemble, adjust.cfg.warm_start
+        )
     res = evaluate(policy, args.episodes, args.seed, rc, task=task, adjust=adjust, hybrid=hybrid)
     m = {
         **res.metrics(),
@@ -355,8 +359,8 @@ def _eval(argv) -> int:
         "device": device.type,
         "time_limit": res.time_limit,
         "execute": args.execute or policy.cfg.execute,
-        "warm_start": args.warm_start,
-        "ensemble": args.ensemble,
+        "warm_start": rc.warm_start,
+        "ensemble": rc.ensemble,
         "inference_steps": policy.cfg.inference_steps,
         "sampler": policy.cfg.sampler,
         "sampler_noise": policy.cfg.sampler_noise,

@@ -79,6 +79,11 @@ class TrainConfig:
     # RunTolerance(0, 0, 0) joins only chunks whose reset moved nothing at all.
     run_tolerance: RunTolerance = field(default_factory=RunTolerance)
     execute_horizon: int | None = None  # actions run before replanning in closed loop (None: all h_a)
+    # The closed loop's temporal-ensembling weight by default (factory/sim/evaluation.py
+    # ensemble_chunk; `trainer eval --ensemble` and the policy client may override it); needs
+    # chunks that overlap (execute below h_a). 0: off.
+    ensemble: float = 0.0
+    warm_start: bool = False  # the closed loop's warm start by default (EvalConfig.warm_start)
     # Companding of the normalised action offsets z in [-1, 1]: the network learns
     # sign(z) |z|^delta_power. Below 1 it widens small offsets: in greedy data the contact
     # windows' offsets fill only 6-8 % of the per-offset range that transits set (docs/trainer.md),
@@ -112,6 +117,18 @@ class TrainConfig:
         if self.execute_horizon is not None and not 1 <= self.execute_horizon <= self.action_horizon:
             raise BadTrainConfig(
                 f"execute_horizon must be in [1, action_horizon={self.action_horizon}], got {self.execute_horizon}"
+            )
+        if not 0 <= self.ensemble < 1:
+            raise BadTrainConfig(f"ensemble must be in [0, 1), got {self.ensemble}")
+        if self.ensemble and self.execute == self.action_horizon:
+            raise BadTrainConfig(
+                f"ensemble needs chunks that overlap: execute_horizon ({self.execute}) must be below "
+                f"action_horizon ({self.action_horizon})"
+            )
+        if self.warm_start and self.execute == self.action_horizon:
+            raise BadTrainConfig(
+                f"warm_start needs an unexecuted rest of the chunk: execute_horizon ({self.execute}) must be "
+                f"below action_horizon ({self.action_horizon})"
             )
         for name in ("batch_size", "epochs"):
             if getattr(self, name) < 1:
@@ -158,6 +175,28 @@ PRESETS = {
         warmup_steps=500,
         windows_per_epoch=25_600,
     ),
+    # The most closed-loop success per CPU-minute found on this 2-core machine (docs/trainer.md,
+    # "The recipe"): `cpu`'s network, h_a 16 executed 8 at a time, batch 256 at lr 1e-3: 1.9x the
+    # samples per second of `cpu`, 66 % against 41 % at the same 14-16 minutes on the tuning
+    # seed. The constant schedule was as good as cosine there (71 % against 66 %) and lets a run
+    # be extended. Each new chunk is blended with the previous one's rest (ensemble 0.5) and
+    # denoised from it (warm start): 76 % and 5.5 yaw sign changes per episode against 66 % and
+    # 9.2. The action error is computed only at the end (it cost 6-10 % of every epoch).
+    "cpu-hour": TrainConfig(
+        preset="cpu-hour",
+        model=ModelConfig(down_dims=(32, 64, 128), step_embed_dim=64, cond_dim=64),
+        action_horizon=16,
+        execute_horizon=8,
+        ensemble=0.5,
+        warm_start=True,
+        batch_size=256,
+        epochs=180,
+        lr=1e-3,
+        lr_schedule="constant",
+        warmup_steps=1000,
+        windows_per_epoch=51_200,
+        action_error_every=1_000_000,
+    ),
     "tiny": TrainConfig(
         preset="tiny",
         model=ModelConfig(down_dims=(16, 32), kernel_size=3, n_groups=4, step_embed_dim=16, cond_dim=16, attn_heads=2),
@@ -176,7 +215,14 @@ def with_task_horizons(cfg: TrainConfig, planar: bool, obs_horizon: int, action_
     h_a 40 at 0.05 s, the whole chunk executed: 2 s between replans)."""
     if planar:
         return cfg
-    return replace(cfg, obs_horizon=obs_horizon, action_horizon=action_horizon, execute_horizon=None)
+    return replace(
+        cfg,
+        obs_horizon=obs_horizon,
+        action_horizon=action_horizon,
+        execute_horizon=None,
+        ensemble=0.0,
+        warm_start=False,
+    )
 
 
 def preset(name: str, **overrides) -> TrainConfig:

@@ -34,6 +34,11 @@ def evaluate(
     goals for a policy trained on Easy data). With `adjust`, the hybrid policy: `policy` until the
     switch, then `adjust` (HybridConfig)."""
 
+    overlap = (cfg.execute or policy.cfg.execute) < policy.cfg.action_horizon
+    if cfg.ensemble is None:  # the policy's own blend and warm start, where its chunks overlap
+        cfg = replace(cfg, ensemble=policy.cfg.ensemble if overlap else 0.0)
+    if cfg.warm_start is None:
+        cfg = replace(cfg, warm_start=policy.cfg.warm_start and overlap)
     if cfg.max_tilt is None and "max_tilt" in policy.meta:
         # The tilt limit the checkpoint's dataset was generated with (older checkpoints do not
         # record it: the evaluation then uses the generator's default).

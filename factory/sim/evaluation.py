@@ -217,14 +217,17 @@ class EvalConfig:
 
     time_limit: float | None = None  # s; None: the task's (Task.eval_time_limit)
     execute: int | None = None  # actions executed before replanning (default: the policy's execute horizon)
-    warm_start: bool = False  # start each chunk's denoising from the unexecuted rest of the previous one
+    # start each chunk's denoising from the unexecuted rest of the previous one; None: the policy's
+    # own (trainer/evaluate.py), off for a loop that knows none
+    warm_start: bool | None = None
     # rad: tilt beyond which an upright task's episode fails; None: the data generator's default
     # (`trainer eval` passes the limit its checkpoint's dataset recorded).
     max_tilt: float | None = None
     # Temporal ensembling: the first h_a - execute actions of a new chunk are blended with the
     # previous chunk's unexecuted rest, weight `ensemble` on the old at the first action falling
-    # linearly to 0 at the end of the overlap (`ensemble_chunk`). 0: off.
-    ensemble: float = 0.0
+    # linearly to 0 at the end of the overlap (`ensemble_chunk`). 0: off; None: the policy's own
+    # (its preset's, trainer/evaluate.py), off for a loop that knows none.
+    ensemble: float | None = None
 
     def __post_init__(self):
         if self.time_limit is not None and not 0 < self.time_limit <= 3600:
@@ -233,7 +236,7 @@ class EvalConfig:
             raise BadEvalConfig(f"max_tilt must be positive, got {self.max_tilt}")
         if self.execute is not None and self.execute < 1:
             raise BadEvalConfig(f"execute must be at least 1, got {self.execute}")
-        if not 0 <= self.ensemble < 1:
+        if self.ensemble is not None and not 0 <= self.ensemble < 1:
             raise BadEvalConfig(f"ensemble must be in [0, 1), got {self.ensemble}")
 
 
