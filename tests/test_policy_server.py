@@ -334,3 +334,34 @@ def test_the_deterministic_sampler_is_served_and_its_seed_changes_nothing(tiny_c
         r = run_eval("--checkpoint", str(tiny_checkpoint), flag, bad, "--episodes", "1")
         assert r.returncode == 2 and r.stderr.strip().startswith(f"trainer eval: error: {flag}: "), r.stderr
         assert len(r.stderr.strip().splitlines()) == 1
+
+
+def test_a_policys_closed_loop_settings_are_the_default_and_can_be_overridden(tiny_dataset, tmp_path):
+    """A config's ensemble weight and warm start (the cpu-hour preset's way of running) are what
+    `trainer eval` and the server's metadata use without flags; flags override them; a full-chunk
+    execute turns both off instead of failing; a config that asks for them without overlapping
+    chunks is refused."""
+    from deploy.server import load_served
+    from trainer.config import preset
+    from trainer.errors import BadTrainConfig
+    from trainer.train import Trainer
+
+    store, version = tiny_dataset
+    cfg = preset("tiny", epochs=1, execute_horizon=30, ensemble=0.5, warm_start=True)
+    Trainer(store, version, cfg, tmp_path / "run", {"code_version": {"git_commit": "test"}}).run()
+    ck = str(tmp_path / "run" / "latest.pt")
+    md = load_served(ck).metadata
+    assert (md.ensemble, md.warm_start, md.execute_horizon) == (0.5, True, 30)
+    common = ["--checkpoint", ck, "--episodes", "1", "--time-limit", "2", "--json"]
+    for flags, want in (
+        ((), (0.5, True)),
+        (("--ensemble", "0", "--no-warm-start"), (0.0, False)),
+        (("--execute", "60"), (0.0, False)),
+    ):
+        r = run_eval(*common, *flags)
+        assert r.returncode == 0, r.stderr
+        m = json.loads(r.stdout.strip().splitlines()[-1])
+        assert (m["ensemble"], m["warm_start"]) == want, (flags, m)
+    for bad in ({"ensemble": 0.5}, {"warm_start": True}):
+        with pytest.raises(BadTrainConfig, match="must be below action_horizon"):
+            preset("tiny", **bad)
