@@ -229,7 +229,9 @@ class Trainer:
         self.total_steps = self.steps_per_epoch * cfg.epochs
         # Windows: batch k is a pure function of (seed, rank, k) (trainer/loader.py), so loader
         # workers can prepare batches ahead. Diffusion noise and steps: one stream per rank.
-        self.batches = StepBatches(self.train, self.norm, self.batch, cfg.seed, rank, self.total_steps, cfg.delta_power)
+        self.step_batches = StepBatches(
+            self.train, self.norm, self.batch, cfg.seed, rank, self.total_steps, cfg.delta_power
+        )
         self.loader_workers = loader_workers
         self.bf16 = self.device.type == "cuda" if bf16 is None else bf16
         if world == 1:
@@ -317,7 +319,7 @@ class Trainer:
     # --- training ----------------------------------------------------------------------------
     def train_step(self, batch: tuple[torch.Tensor, torch.Tensor, torch.Tensor] | None = None) -> float:
         """One optimiser step on `batch` (default: this step's, StepBatches)."""
-        obs, actions, goal = self.batches[self.step] if batch is None else batch
+        obs, actions, goal = self.step_batches[self.step] if batch is None else batch
         dev, nb = self.device, self.device.type == "cuda"
         b = Batch(obs.to(dev, non_blocking=nb), actions.to(dev, non_blocking=nb), goal.to(dev, non_blocking=nb))
         for group in self.opt.param_groups:
@@ -373,7 +375,7 @@ class Trainer:
 
         `on_epoch(record)` runs on every rank after each epoch (rank 0's record, {} elsewhere):
         Ray Train's report, which is also the barrier that keeps ranks in step."""
-        stream = batches(self.batches, self.step, self.loader_workers, self.device.type == "cuda")
+        stream = batches(self.step_batches, self.step, self.loader_workers, self.device.type == "cuda")
         while self.epoch < self.cfg.epochs:
             t0, losses = time.perf_counter(), []
             for _ in range(self.steps_per_epoch):
