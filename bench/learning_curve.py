@@ -81,6 +81,7 @@ def extend_run(run: Path, home: str | None, steps: int, every: int) -> int:
     from factory.data.store import open_store
     from trainer.config import TrainConfig
     from trainer.errors import TrainerError
+    from trainer.mix import DataMix
     from trainer.train import Trainer
 
     latest = run / "latest.pt"
@@ -95,8 +96,12 @@ def extend_run(run: Path, home: str | None, steps: int, every: int) -> int:
             file=sys.stderr,
         )
         raise SystemExit(2)
-    done, version, per_epoch = int(ck["step"]), ck["meta"]["dataset_version"], int(ck["step"]) // max(1, ck["epoch"])
+    meta = ck["meta"]
+    done, per_epoch = int(ck["step"]), int(ck["step"]) // max(1, ck["epoch"])
     del ck
+    parts = meta.get("datasets") or [{"version": meta["dataset_version"], "weight": None}]
+    weights = [p["weight"] for p in parts]
+    mix = DataMix(tuple(p["version"] for p in parts), None if None in weights else tuple(weights))
     if steps <= done:
         return done
     epochs = -(-steps // per_epoch)
@@ -104,11 +109,12 @@ def extend_run(run: Path, home: str | None, steps: int, every: int) -> int:
     try:
         tr = Trainer(
             open_store(home),
-            version,
+            mix,
             replace(cfg, epochs=epochs),
             run,
             {"code_version": code_version()},
             snapshot_steps=snaps,
+            bf16=bool(meta.get("bf16", False)),  # the run's arithmetic (on the CPU: slow, but the same run)
         )
         tr.load(latest)
     except TrainerError as e:

@@ -134,8 +134,8 @@ def client_main(argv=None) -> int:
         "warm_start": rc.warm_start,
         "ensemble": rc.ensemble,
         "inference_steps": md["inference_steps"],
-        "sampler": md.get("sampler"),
-        "sampler_noise": md.get("sampler_noise"),
+        "sampler": md.get("sampler", "ddpm"),  # a server older than the field samples so
+        "sampler_noise": md.get("sampler_noise", "chunk"),
         "dataset_version": md["dataset_version"],
         "checkpoint_sha256": md["checkpoint_sha256"],
         "task": args.sim,

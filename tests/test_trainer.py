@@ -226,14 +226,18 @@ def test_the_gpu_paths_loader_workers_and_bf16_run_on_cpu(tiny_dataset, tmp_path
     ahead = Trainer(store, version, cfg, tmp_path / "ahead", {}, loader_workers=2)
     ahead.run()
     assert _same_weights(_weights(tmp_path / "plain" / "latest.pt"), _weights(tmp_path / "ahead" / "latest.pt"))
-    half = Trainer(store, version, replace(cfg, epochs=4), tmp_path / "bf16", {}, loader_workers=2, bf16=True)
+    half = Trainer(store, version, cfg, tmp_path / "bf16", {}, loader_workers=2, bf16=True)
+    dtypes = set()
+    half.model.out.register_forward_hook(lambda m, i, o: dtypes.add(o.dtype))
     log = io.StringIO()
     half.run(log=log)
+    assert dtypes == {torch.bfloat16}  # the network ran under autocast
     losses = [json.loads(x)["loss"] for x in log.getvalue().splitlines()]
     assert np.isfinite(losses).all() and losses[-1] < losses[0], losses
     ck = torch.load(tmp_path / "bf16" / "latest.pt", weights_only=True)
-    assert ck["meta"]["bf16"] is True and ck["step"] == 4 * half.steps_per_epoch
+    assert ck["meta"]["bf16"] is True and ck["step"] == 2 * half.steps_per_epoch
     assert all(v.dtype == torch.float32 for v in ck["model"].values() if v.is_floating_point())
+    # the same batches and noise, other arithmetic: other weights
     assert not _same_weights(_weights(tmp_path / "plain" / "latest.pt"), _weights(tmp_path / "bf16" / "latest.pt"))
 
 
@@ -259,14 +263,32 @@ def test_the_gpu_paths_loader_workers_and_bf16_run_on_cpu(tiny_dataset, tmp_path
         ),
     ],
 )
-def test_a_recipe_that_cannot_work_is_refused_naming_the_flag(args, message, tmp_path, capsys):
+def test_a_recipe_that_cannot_work_is_refused_naming_the_flag(tiny_dataset, args, message, tmp_path, capsys):
     from trainer.cli import main
 
-    with pytest.raises(SystemExit) as e:
-        main(["--dataset", "v1", "--home", str(tmp_path / "none"), "--preset", "cpu", *args])
+    store, version = tiny_dataset
+    out = tmp_path / "run"
+    try:
+        rc = main(["--dataset", version, "--home", str(store.home), "--preset", "cpu", "--out", str(out), *args])
+    except SystemExit as e:  # refused by the parser, before the dataset is read
+        rc = e.code
     err = capsys.readouterr().err.strip()
-    assert e.value.code == 2 and err == f"trainer: error: {message}", err
-    assert not (tmp_path / "none").exists()
+    assert rc == 2 and err == f"trainer: error: {message}", err
+    assert not out.exists()
+
+
+def test_a_full_chunk_execute_turns_the_closed_loop_blend_off():
+    """cpu-hour blends and warm-starts overlapping chunks; asked to execute whole chunks, its
+    config drops both rather than refusing (as trainer eval does)."""
+    from argparse import Namespace
+
+    from trainer.cli import _OVERRIDES, _field, with_overrides
+
+    args = Namespace(**{_field(f): None for f, _, _ in _OVERRIDES})
+    args.execute_horizon = 16
+    cfg = with_overrides(preset("cpu-hour"), args)
+    assert (cfg.execute, cfg.action_horizon, cfg.ensemble, cfg.warm_start) == (16, 16, 0.0, False)
+    assert with_overrides(preset("cpu-hour"), args, horizons=False) == preset("cpu-hour")
 
 
 def trainer_cli(*args, timeout=600):
@@ -619,6 +641,22 @@ def test_sampler_recovers_the_sequence_an_exact_denoiser_knows():
         before = gen.get_state()
         x = ddpm.sample(Exact(), x0.shape, obs, goal, steps, gen, kind="ddim", start_noise=start)
         assert torch.allclose(x, x0, atol=1e-4) and torch.equal(gen.get_state(), before)
+    # DDIM's defining property: every step stays on the path of one noise. With the exact
+    # denoiser, x at step k is sqrt(ab_k) x0 + sqrt(1 - ab_k) e for the e that the start implies.
+    seen = []
+
+    class Recording(Exact):
+        def forward(self, x, k, obs, goal):
+            seen.append((int(k[0]), x.clone()))
+            return super().forward(x, k, obs, goal)
+
+    ddpm.sample(Recording(), x0.shape, obs, goal, 5, kind="ddim", start_noise=start)
+    ab = ddpm.alpha_bar
+    e = (start - ab[99].sqrt() * x0) / (1 - ab[99]).sqrt()
+    assert [k for k, _ in seen] == ddpm.timesteps(5)
+    for k, x in seen:
+        # (float32: the start carries x0 at sqrt(ab_99) = 5e-4, so x0 comes back to about 1e-4)
+        assert torch.allclose(x, ab[k].sqrt() * x0 + (1 - ab[k]).sqrt() * e, atol=5e-4), k
     with pytest.raises(ValueError, match="sampler must be one of ddpm, ddim"):
         ddpm.sample(Exact(), x0.shape, obs, goal, 5, kind="euler")
 

@@ -31,13 +31,26 @@ def _field(flag: str) -> str:
     return flag[2:].replace("-", "_")
 
 
-def with_overrides(cfg, args):
-    """`cfg` with the recipe flags given on the command line (BadTrainConfig for one that cannot work)."""
+_HORIZONS = ("action_horizon", "execute_horizon")
+
+
+def with_overrides(cfg, args, horizons: bool = True):
+    """`cfg` with the recipe flags given on the command line (BadTrainConfig for one that cannot
+    work); `horizons` False leaves h_a and the execute horizon to a later call (a task may bring
+    its own, `with_task_horizons`). Chunks made to not overlap turn the closed loop's ensemble
+    and warm start off, as `trainer eval` does."""
     from dataclasses import replace
 
     from trainer.errors import BadTrainConfig
 
     given = {_field(f): getattr(args, _field(f)) for f, _, _ in _OVERRIDES if getattr(args, _field(f)) is not None}
+    if not horizons:
+        given = {k: v for k, v in given.items() if k not in _HORIZONS}
+    if any(k in given for k in _HORIZONS):
+        h_a = given.get("action_horizon", cfg.action_horizon)
+        execute = given.get("execute_horizon", cfg.execute_horizon) or h_a
+        if execute >= h_a:
+            given.update(ensemble=0.0, warm_start=False)
     dims = given.pop("down_dims", None)
     if dims is not None:
         try:
@@ -143,6 +156,8 @@ def _train(argv) -> int:
         p.error("--workers must be at least 1")
     if args.loader_workers is not None and args.loader_workers < 0:
         p.error("--loader-workers must be at least 0")
+    if args.workers > 1 and (args.loader_workers is not None or args.precision != "auto"):
+        p.error("--loader-workers and --precision are for one worker (--workers 1)")
     if args.workers > 1 and args.compile:
         p.error("--compile is for one worker (--workers 1)")
     try:
@@ -179,7 +194,7 @@ def _train(argv) -> int:
             windows_per_epoch=args.windows_per_epoch,
             delta_power=args.delta_power,
         )
-        cfg = with_overrides(cfg, args)
+        cfg = with_overrides(cfg, args, horizons=False)
     except ValueError as e:
         p.error(_name_flag(str(e)))
     if args.threads:

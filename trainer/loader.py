@@ -59,5 +59,8 @@ def batches(
         num_workers=workers,
         pin_memory=pin_memory,
         prefetch_factor=4 if workers else None,
+        # its own generator for the workers' base seed: torch would draw it from the global
+        # random state, which the checkpoint saves (the batches do not use it)
+        generator=torch.Generator(),
     )
     return iter(loader)

@@ -57,6 +57,15 @@ _FLAGS = {
     "seed": "--seed",
     "windows_per_epoch": "--windows-per-epoch",
     "delta_power": "--delta-power",
+    "batch_size": "--batch-size",
+    "lr": "--lr",
+    "lr_schedule": "--lr-schedule",
+    "warmup_steps": "--warmup-steps",
+    "action_horizon": "--action-horizon",
+    "execute_horizon": "--execute-horizon",
+    "val_fraction": "--val-fraction",
+    "action_error_every": "--action-error-every",
+    "model.down_dims": "--down-dims",
 }
 _ABSENT = object()
 
@@ -119,7 +128,10 @@ def resume_refusal(ck: dict, cfg: TrainConfig, version: str, manifest_sha: str, 
             if key == "format":
                 hint = " (it was written by another trainer version: start a new run)"
             elif key in _FLAGS:
-                hint = f" (resume it without {_FLAGS[key]})" if a is None else f" (resume it with {_FLAGS[key]} {a})"
+                shown = ",".join(map(str, a)) if isinstance(a, tuple) else a
+                hint = (
+                    f" (resume it without {_FLAGS[key]})" if a is None else f" (resume it with {_FLAGS[key]} {shown})"
+                )
             return f"{key} is {_show(a)} in its checkpoint, {_show(b)} here{hint}"
     return None
 
