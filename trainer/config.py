@@ -155,6 +155,9 @@ class TrainConfig:
         return TrainConfig(**d)
 
 
+# The U-Net this 2-core CPU machine trains: 1/8 of the paper's widths, 1.25 M parameters.
+CPU_MODEL = ModelConfig(down_dims=(32, 64, 128), step_embed_dim=64, cond_dim=64)
+
 PRESETS = {
     "paper": TrainConfig(),
     # What this 2-core CPU machine can train in under an hour: a U-Net 1/8 as wide (1.25 M
@@ -166,7 +169,7 @@ PRESETS = {
     # pushed object twice as often (docs/trainer.md, "Reproduction").
     "cpu": TrainConfig(
         preset="cpu",
-        model=ModelConfig(down_dims=(32, 64, 128), step_embed_dim=64, cond_dim=64),
+        model=CPU_MODEL,
         action_horizon=32,
         execute_horizon=16,
         batch_size=64,
@@ -184,7 +187,7 @@ PRESETS = {
     # 9.2. The action error is computed only at the end (it cost 6-10 % of every epoch).
     "cpu-hour": TrainConfig(
         preset="cpu-hour",
-        model=ModelConfig(down_dims=(32, 64, 128), step_embed_dim=64, cond_dim=64),
+        model=CPU_MODEL,
         action_horizon=16,
         execute_horizon=8,
         ensemble=0.5,
