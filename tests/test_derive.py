@@ -275,7 +275,9 @@ def test_dagger_rounds_plan_from_stall_states_and_merge_with_lineage(home, ray_i
     reports = run_dagger(home, "v1", cfg, tmp_path / "dagger", say=lambda line: None)
     assert [r.round for r in reports] == [0, 1]
     r0, r1 = reports
-    assert r0.version == "v1" and r0.stall_states == r0.collect_failures == 2  # a 1-epoch policy fails
+    # A 1-epoch policy fails both episodes; a failure whose closest state left the pose bounds
+    # has no stall state to plan from (STALL_RULE), so there are one or two.
+    assert r0.version == "v1" and r0.collect_failures == 2 and 1 <= r0.stall_states <= 2
     assert r0.corrections == 1 and r1.version == r0.next_version and r1.demos == 3
     # The corrections were planned from the recorded stall states, and the merge names its sources.
     corr = load_manifest(home, r0.corrections_version)
