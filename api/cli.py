@@ -196,8 +196,8 @@ def _cmd_roadmap(args) -> int:
         "sha256": lib.sha256,
         "path": str(library_path(lib.key)),
         "primitives": {
-            f"{k}/{s}": [{"segments": len(p.segments), "validated": p.validated} for p in kept]
-            for (k, s), kept in sorted(lib.primitives.items())
+            f"{k}/{s}": {"segments": len(p.segments), "validated": p.validated}
+            for (k, s), p in sorted(lib.primitives.items())
         },
     }
     print(json.dumps(summary, indent=1))

@@ -47,14 +47,11 @@ def _primitives(task_name: str, starts: int) -> dict:
     assert lib is not None
     cm, world = ContactModel(task.scene), build_mujoco_world(task.scene)
     out = {}
-    for (kind, start), kept in sorted(lib.primitives.items()):
+    for (kind, start), prim in sorted(lib.primitives.items()):
         p0 = start_pose(task, start, cfg.library)
-        figures = []
-        for prim in kept:
-            segs = prim.anchored(p0)
-            plan = Plan("roadmap-primitive", segs[0].q[0].copy(), segs, True, 0)
-            figures.append(validate(task, plan, cfg.library, world, cm, starts, 99))
-        out[f"{kind}/{start}"] = figures
+        segs = prim.anchored(p0)
+        plan = Plan("roadmap-primitive", segs[0].q[0].copy(), segs, True, 0)
+        out[f"{kind}/{start}"] = validate(task, plan, cfg.library, world, cm, starts, 99)
     return {"library": lib.sha256, "primitives": out}
 
 
@@ -87,7 +84,6 @@ def _one(args):
         "leaned": bool(info.get("leaned", False)),
         "primitives_made": info["made"],
         "replans": info["replans"],
-        "variants": info.get("variants", []),
         "plan_success": plan_ok,
         "stopped_at": stopped,
         "plan_seconds": round(d.plan_seconds, 2),
@@ -118,8 +114,7 @@ def main() -> None:
         report.update(_primitives(a.task, a.primitive_starts))
         print(f"primitives from {a.primitive_starts} perturbed MuJoCo starts ({time.perf_counter() - t0:.0f} s):")
         for k, v in report["primitives"].items():
-            figures = ", ".join(f"{x:.0%}" for x in v)
-            print(f"  {k:16s} {figures} end within 1 cm and 0.2 rad of the plan (each kept primitive, the best first)")
+            print(f"  {k:16s} {v:.0%} end within 1 cm and 0.2 rad of the plan")
     seeds = range(a.first_seed, a.first_seed + a.seeds)
     if not seeds:  # --seeds 0: the primitives only
         load(report, "end")

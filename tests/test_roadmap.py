@@ -80,10 +80,7 @@ def _toy_primitives():
     q[:, 0] = [0.0, 0.01, 0.02]
     seg = Segment(CONTACT, q, np.zeros((2, 16)))
     return {
-        ("yaw+", "canonical"): (
-            Primitive("yaw+", "canonical", (seg, Segment(TRANSIT, q[:2], np.ones((1, 16)))), 1.0),
-            Primitive("yaw+", "canonical", (Segment(CONTACT, q, np.full((2, 16), 0.5)),), 0.25),
-        )
+        ("yaw+", "canonical"): Primitive("yaw+", "canonical", (seg, Segment(TRANSIT, q[:2], np.ones((1, 16)))), 1.0)
     }
 
 
@@ -100,11 +97,8 @@ def test_the_library_is_content_addressed_and_a_mismatched_build_is_refused(task
     lib = decode(data)
     assert lib.key == a.key(task)
     np.testing.assert_array_equal(
-        lib.get("yaw+", "canonical").segments[0].q, prims[("yaw+", "canonical")][0].segments[0].q
+        lib.get("yaw+", "canonical").segments[0].q, prims[("yaw+", "canonical")].segments[0].q
     )
-    # every variant comes back, the best first, with its figure
-    assert [p.validated for p in lib.primitives[("yaw+", "canonical")]] == [1.0, 0.25]
-    np.testing.assert_array_equal(lib.primitives[("yaw+", "canonical")][1].segments[0].u, np.full((2, 16), 0.5))
     assert (
         decode(library_bytes(a.key(task), jsonable(asdict(a)), prims)).sha256 == lib.sha256
     )  # same content, same hash
@@ -118,32 +112,8 @@ def test_the_library_is_content_addressed_and_a_mismatched_build_is_refused(task
         load_library(task, b, root=tmp_path)
 
 
-def test_a_query_draws_a_kinds_primitives_in_proportion_to_their_mujoco_figures(task):
-    """Library.draw: the kept primitives of a kind in proportion to their figures (1.0 : 0.25 here),
-    the same draws from the same seed; a kind with one primitive draws nothing from the generator."""
-    from dataclasses import asdict
-
-    from factory.planning.roadmap_library import jsonable
-
-    cfg = LibraryConfig()
-    lib = decode(library_bytes(cfg.key(task), jsonable(asdict(cfg)), _toy_primitives()))
-    draws = [lib.draw("yaw+", "canonical", np.random.default_rng([3, k]))[0] for k in range(2000)]
-    assert 0.75 < draws.count(0) / len(draws) < 0.85  # 1.0 / 1.25 = 0.8
-    again = [lib.draw("yaw+", "canonical", np.random.default_rng([3, k]))[0] for k in range(50)]
-    assert again == draws[:50]
-    one = decode(
-        library_bytes(
-            cfg.key(task), jsonable(asdict(cfg)), {("yaw+", "canonical"): _toy_primitives()[("yaw+", "canonical")][:1]}
-        )
-    )
-    rng = np.random.default_rng(5)
-    assert one.draw("yaw+", "canonical", rng)[0] == 0
-    assert lib.draw("yaw+", "canonical", rng, floor=0.5)[0] == 0  # 0.25 is below half of 1.0: not drawn
-    assert rng.random() == np.random.default_rng(5).random()
-
-
 def test_primitives_are_stored_relative_and_re_anchored_at_any_pose(task):
-    prim = _toy_primitives()[("yaw+", "canonical")][0]
+    prim = _toy_primitives()[("yaw+", "canonical")]
     start = se3.yaw_goal(task.init_pose, 0.3)
     rel = relative(prim.anchored(start), start)
     for s, r in zip(prim.segments, rel):

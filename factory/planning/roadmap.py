@@ -6,8 +6,7 @@ Each primitive starts from the open hand with the cube resting on the palm. Befo
 hand lets go where it is (a straight opening checked against the cube), the settling model says
 where the cube comes to rest, and the stored primitive is re-anchored at that pose; when that
 pose is further from the slot's nominal resting pose than `recenter`, a PlanContact push brings it
-back first (the primitive's commands were planned from the nominal pose). The library keeps a few
-primitives of each kind; each try draws one (Library.draw, with the demo's generator).
+back first (the primitive's commands were planned from the nominal pose).
 """
 
 from __future__ import annotations
@@ -97,9 +96,6 @@ class RoadmapConfig:
     # along the stored line from the open hand, up to this multiple of the stored one's length.
     reclose: bool = True
     reclose_reach: float = 1.5
-    # A query draws among a kind's kept primitives (Library.draw) only those whose MuJoCo figure
-    # is at least this fraction of the best's: a variant that rarely works costs a try.
-    variant_floor: float = 0.5
 
     def __post_init__(self):
         _check(self)
@@ -111,8 +107,6 @@ def _check(cfg: RoadmapConfig) -> None:
         raise BadConfig(f"RoadmapConfig.recenter must be two positive numbers (m, rad), got {v!r}")
     if not cfg.connect_fingers or not all(cfg.connect_fingers):
         raise BadConfig("RoadmapConfig.connect_fingers must name at least one non-empty finger set")
-    if not 0 <= cfg.variant_floor <= 1:
-        raise BadConfig(f"RoadmapConfig.variant_floor must lie in [0, 1], got {cfg.variant_floor}")
     if not 0 < cfg.connect_abduction <= np.pi / 2 or cfg.wrist_bound < 0:
         raise BadConfig("RoadmapConfig: connect_abduction must lie in (0, pi/2], wrist_bound be non-negative")
 
@@ -171,7 +165,6 @@ def roadmap_plan(cm: ContactModel, task: Task, q0: np.ndarray, rng: np.random.Ge
     info["wrist_start"] = wrist
     info["made"] = []  # the primitives made, in order (after a failed one, the path from where it left the cube)
     info["replans"] = 0
-    info["variants"] = []  # which of its kind's kept primitives each try drew (Library.draw)
     info["boundaries"] = []  # len(segments) after each primitive made: where an executor may plan again
     if done(q):
         info["connect_reached"] = True
@@ -198,9 +191,7 @@ def roadmap_plan(cm: ContactModel, task: Task, q0: np.ndarray, rng: np.random.Ge
                 q, ok = release(cm, task, q, segments)
             if not ok:
                 return finish(q, "primitive")
-        kept_at = wrist if wrist is not None else "canonical" if is_canonical(slot) else "turned"
-        v, prim = lib.draw(kind, kept_at, rng, cfg.variant_floor)
-        info["variants"].append(v)
+        prim = lib.get(kind, wrist if wrist is not None else "canonical" if is_canonical(slot) else "turned")
         # Re-anchored at the pose the cube rests at now: the stored motion is a world-frame one,
         # and a uniform cube at any canonical (or 45 degree) orientation is the one it was built on.
         q, ok = _track(cm, task, q, prim.anchored(q[:n_o]), cfg, segments, calls, done)

@@ -40,8 +40,7 @@ from factory.tasks.base import Task
 
 # 2: a candidate is checked as the query makes it again from a perturbed start, then executed in
 # MuJoCo (factory.sim.primitives.validate, with RoadmapConfig's defaults: a change to those bumps it).
-# 3: up to `variants` primitives kept per kind, the best first.
-LIBRARY_FORMAT = 3
+LIBRARY_FORMAT = 2
 HOME_ENV = "FACTORY_HOME"
 DIR_ENV = "FACTORY_ROADMAP_DIR"
 # The primitives and the slot they start from: "canonical" (the identity) or "turned" (Rz(45)).
@@ -74,16 +73,10 @@ class LibraryConfig:
 
     graph: GraphConfig = field(default_factory=lambda: GraphConfig(pitch_angle=-np.pi / 2))
     seed: int = 0
-    candidates: int = 12  # builds per primitive (different seeds); the best in MuJoCo are kept
+    candidates: int = 8  # builds per primitive (different seeds); the best in MuJoCo is kept
     wrist_candidates: int = 16  # builds of a wrist-side pitch: its tip reaches the cube's top face only just
-    validation_starts: int = 8  # perturbed starts per candidate (the screen) ...
-    confirm_starts: int = 20  # ... and for the best `variants + 1` of the screen: the figure the library records
-    # Primitives kept per kind, the best by that figure first (one whose figure is 0 only when no
-    # candidate has more). A query draws one in proportion to the figures (RoadmapConfig.
-    # variant_floor): in MuJoCo a primitive that misses mostly leaves the cube where it was, and
-    # a plan made again there may draw another, whose misses are not the same ones
-    # (docs/roadmap.md, "Variants").
-    variants: int = 3
+    validation_starts: int = 6  # perturbed starts per candidate (the screen) ...
+    confirm_starts: int = 20  # ... and for the kept one: the figure the library records
     # m (x and y each), rad (yaw) of those starts: the query's own tolerance (RoadmapConfig.recenter),
     # the furthest from its nominal start that a primitive is made from.
     perturbation: tuple[float, float] = (0.006, 0.08)
@@ -112,7 +105,6 @@ class LibraryConfig:
             "wrist_candidates",
             "validation_starts",
             "confirm_starts",
-            "variants",
             "pitch_tilt",
             "yaw_end_fraction",
             "pitch_end_fraction",
@@ -177,26 +169,10 @@ class Library:
     key: str
     sha256: str  # of its content (_content_hash)
     settings: dict
-    primitives: dict[tuple[str, str], tuple[Primitive, ...]]  # per (kind, start), the best first
+    primitives: dict[tuple[str, str], Primitive]
 
     def get(self, kind: str, start: str) -> Primitive:
-        """The best primitive of a kind (the highest MuJoCo figure)."""
-        return self.primitives[(kind, start)][0]
-
-    def draw(self, kind: str, start: str, rng: np.random.Generator, floor: float = 0.0) -> tuple[int, Primitive]:
-        """One of a kind's primitives, drawn in proportion to their MuJoCo figures among those
-        whose figure is at least `floor` times the best's (uniformly when every figure is 0), and
-        its index; a kind with one such primitive draws nothing from `rng`."""
-        kept = self.primitives[(kind, start)]
-        w = np.array([p.validated for p in kept], float)
-        w[w < floor * w.max()] = 0.0
-        if w.max() == 0:
-            w[:] = 1.0
-        if np.count_nonzero(w) == 1:
-            i = int(np.argmax(w))
-            return i, kept[i]
-        i = int(rng.choice(len(kept), p=w / w.sum()))
-        return i, kept[i]
+        return self.primitives[(kind, start)]
 
 
 def relative(segments, q_obj0: np.ndarray) -> tuple[Segment, ...]:
@@ -365,14 +341,13 @@ def library_bytes(key: str, settings: dict, prims: dict) -> bytes:
 
 def _arrays(key: str, settings: dict, prims: dict) -> dict[str, np.ndarray]:
     arrays, index = {}, []
-    for (kind, start), kept in sorted(prims.items()):
-        for v, p in enumerate(kept):
-            segs = []
-            for j, s in enumerate(p.segments):
-                name = f"{kind}|{start}|{v}|{j}"
-                arrays[name + "|q"], arrays[name + "|u"] = s.q, s.u
-                segs.append(s.kind)
-            index.append({"kind": kind, "start": start, "variant": v, "segments": segs, "validated": p.validated})
+    for (kind, start), p in sorted(prims.items()):
+        segs = []
+        for j, s in enumerate(p.segments):
+            name = f"{kind}|{start}|{j}"
+            arrays[name + "|q"], arrays[name + "|u"] = s.q, s.u
+            segs.append(s.kind)
+        index.append({"kind": kind, "start": start, "segments": segs, "validated": p.validated})
     meta = {"format": LIBRARY_FORMAT, "key": key, "settings": settings, "primitives": index}
     arrays["meta"] = np.frombuffer(json.dumps(meta, sort_keys=True).encode(), dtype=np.uint8)
     return arrays
@@ -382,19 +357,12 @@ def decode(data: bytes) -> Library:
     with np.load(io.BytesIO(data)) as z:
         arrays = {k: z[k] for k in z.files}
     meta = json.loads(bytes(arrays["meta"]).decode())
-    if meta.get("format") != LIBRARY_FORMAT:
-        raise LibraryMismatch(
-            f"roadmap library {meta.get('key')} has format {meta.get('format')}, this code reads"
-            f" {LIBRARY_FORMAT}; rebuild it: factory roadmap build"
-        )
-    prims: dict[tuple[str, str], list[Primitive]] = {}
-    for p in sorted(meta["primitives"], key=lambda p: (p["kind"], p["start"], p["variant"])):
-        name = f"{p['kind']}|{p['start']}|{p['variant']}"
+    prims = {}
+    for p in meta["primitives"]:
+        name = f"{p['kind']}|{p['start']}"
         segs = tuple(Segment(k, arrays[f"{name}|{j}|q"], arrays[f"{name}|{j}|u"]) for j, k in enumerate(p["segments"]))
-        prims.setdefault((p["kind"], p["start"]), []).append(
-            Primitive(p["kind"], p["start"], segs, float(p["validated"]))
-        )
-    return Library(meta["key"], _content_hash(arrays), meta["settings"], {k: tuple(v) for k, v in prims.items()})
+        prims[(p["kind"], p["start"])] = Primitive(p["kind"], p["start"], segs, float(p["validated"]))
+    return Library(meta["key"], _content_hash(arrays), meta["settings"], prims)
 
 
 def library_dir() -> Path:

@@ -1,7 +1,7 @@
 """The roadmap's primitive library built and checked in MuJoCo: each primitive kind planned a few
 times (factory.planning.roadmap_library.build_candidate), every candidate executed from perturbed
-starts without resets, the few that end at their planned end most often kept (best first), and
-the library written once as its content-addressed file. Also the roadmap planner's preparation: the settings
+starts without resets, the one that ends at its planned end most often kept, and the library
+written once as its content-addressed file. Also the roadmap planner's preparation: the settings
 a job records, with the library's sha256 filled in (built first if it is missing)."""
 
 from __future__ import annotations
@@ -78,9 +78,8 @@ def validate(task: Task, plan: Plan, cfg: LibraryConfig, world, cm: ContactModel
 def build_library(task: Task, cfg: LibraryConfig = LibraryConfig(), log=None, workers: int | None = None) -> Library:
     """Build every primitive (library_primitives): `cfg.candidates` seeded builds each
     (`wrist_candidates` for a wrist-side pitch), screened from `validation_starts` perturbed MuJoCo
-    starts; the `variants + 1` that end at their planned end from most (ties: the first built) are
-    checked again from `confirm_starts` others, and the best `variants` of those by that figure
-    are kept with it (none whose figure is 0 unless no candidate has more). A wrist-side pitch that no build makes is
+    starts; the one that ends at its planned end from most is kept (ties: the first) and checked
+    again from `confirm_starts`, the figure recorded. A wrist-side pitch that no build makes is
     left out (the query then uses the wrist-side start nearest it); any other is LibraryBuildFailed.
     The primitives are built in `workers` processes (default: up to 2, the CPUs there are); each
     has its own seeds, so the library's bytes do not depend on how many."""
@@ -105,12 +104,12 @@ def build_library(task: Task, cfg: LibraryConfig = LibraryConfig(), log=None, wo
     return encode(cfg.key(task), jsonable(asdict(cfg)), prims)
 
 
-def _build_primitive(job) -> tuple[tuple[Primitive, ...] | None, list[str]]:
+def _build_primitive(job) -> tuple[Primitive | None, list[str]]:
     task, cfg, i, kind, start = job
     cm = ContactModel(task.scene)
     world = build_mujoco_world(task.scene)
     lines: list[str] = []
-    screened: list[tuple[float, int, Plan]] = []
+    best: tuple[float, int, Plan] | None = None
     for c in range(cfg.wrist_candidates if start.startswith("wrist") else cfg.candidates):
         plan = build_candidate(cm, task, kind, start, cfg, 1000 * i + c)
         if plan is None:
@@ -120,24 +119,18 @@ def _build_primitive(job) -> tuple[tuple[Primitive, ...] | None, list[str]]:
         lines.append(
             f"{kind} from {start}: candidate {c} made again and executed to its end from {score:.0%} of starts"
         )
-        screened.append((score, c, plan))
-    if not screened:
+        if best is None or score > best[0]:
+            best = (score, c, plan)
+        if score == 1.0:
+            break
+    if best is None:
         return None, lines
-    # The best of the screen (ties: the first built) confirmed from other starts; the figures
-    # order what is kept.
-    confirmed = []
-    for _, c, plan in sorted(screened, key=lambda t: (-t[0], t[1]))[: cfg.variants + 1]:
-        figure = validate(task, plan, cfg, world, cm, cfg.confirm_starts, 1000 * i + c + 500)
-        confirmed.append((figure, c, plan))
-    confirmed.sort(key=lambda t: (-t[0], t[1]))
-    kept = [t for t in confirmed[: cfg.variants] if t[0] > 0] or confirmed[:1]
-    for figure, c, _ in kept:
-        lines.append(
-            f"{kind} from {start}: kept candidate {c}, made again and executed to its end from {figure:.0%} of {cfg.confirm_starts} starts"
-        )
-    return tuple(
-        Primitive(kind, start, relative(plan.segments, plan.q0[:7]), figure) for figure, _, plan in kept
-    ), lines
+    _, c, plan = best
+    confirmed = validate(task, plan, cfg, world, cm, cfg.confirm_starts, 1000 * i + c + 500)
+    lines.append(
+        f"{kind} from {start}: kept candidate {c}, made again and executed to its end from {confirmed:.0%} of {cfg.confirm_starts} starts"
+    )
+    return Primitive(kind, start, relative(plan.segments, plan.q0[:7]), confirmed), lines
 
 
 def ensure_library(task: Task, cfg: LibraryConfig, root: Path | None = None, log=None) -> Library:
