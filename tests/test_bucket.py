@@ -245,6 +245,26 @@ def test_the_service_and_dashboard_read_a_bucket_home(bucket_dataset, ray_info, 
     assert r.returncode == 2 and r.stderr.count("\n") == 1 and "cannot reach" in r.stderr, r.stderr
 
 
+def test_an_unreachable_endpoint_is_not_read_as_refused_credentials():
+    """The store's messages, as obstore words them (recorded from moto and from a closed port): a
+    403 status is refused credentials; a duration that holds the digits 403 is not."""
+    from factory.data.bucket import refused_credentials
+
+    unreachable = (
+        "Generic S3 error: Error performing list request: Error performing GET http://127.0.0.1:9/"
+        "factory-test?list-type=2&prefix=x%2F in 1.403612ms, after 3 retries, max_retries: 3, "
+        "retry_timeout: 60s  - HTTP error: error sending request"
+    )
+    refused = (
+        "Generic S3 error: Error performing list request: Error performing GET http://127.0.0.1:46131/"
+        "factory-test?list-type=2&prefix=x%2F in 35.458479ms - Server returned non-2xx status code: "
+        '403 Forbidden: <?xml version="1.0" encoding="utf-8"?>'
+    )
+    assert not refused_credentials(unreachable)
+    assert refused_credentials(refused)
+    assert refused_credentials("<Code>InvalidAccessKeyId</Code>")
+
+
 def test_refused_credentials_give_one_line(s3_server, bucket_home):
     import httpx
 

@@ -146,7 +146,7 @@ def translated(home: BucketHome) -> Iterator[None]:
         ) from None
     except ox.GenericError as e:
         msg = str(e)
-        if "InvalidAccessKeyId" in msg or "SignatureDoesNotMatch" in msg or "AccessDenied" in msg or "403" in msg:
+        if refused_credentials(msg):
             raise BucketError(
                 f"{home.describe()} refused the credentials; check AWS_ACCESS_KEY_ID, AWS_SECRET_ACCESS_KEY "
                 "and the bucket's policy"
@@ -156,6 +156,16 @@ def translated(home: BucketHome) -> Iterator[None]:
         raise BucketError(
             f"cannot reach {home.describe()} ({_first_line(e)}); check AWS_ENDPOINT_URL, AWS_REGION and the network"
         ) from None
+
+
+# How the object store says a request was refused: S3's error codes, or the HTTP status. A bare
+# "403" is no evidence: the store's messages also hold durations ("in 1.403612ms").
+_REFUSED = re.compile(r"InvalidAccessKeyId|SignatureDoesNotMatch|AccessDenied|status code: 403\b")
+
+
+def refused_credentials(message: str) -> bool:
+    """Whether an object store's error message says the request's credentials were refused."""
+    return _REFUSED.search(message) is not None
 
 
 def _first_line(e: Exception) -> str:
