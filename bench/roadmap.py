@@ -11,7 +11,10 @@ $FACTORY_ROADMAP_DIR say where). Reported per demo and summarised: whether the p
 goal (3 cm, 0.4 rad), whether the chunked execution does (chunks reset to their planned starts),
 whether the whole plan executed once without resets does (make_demo's no_reset, as a job records
 it), the plan time and where a failing plan stopped (the start connection, which primitive, or the
-final adjustment). The last line is one JSON object.
+final adjustment). For the runs without resets, each plan's round (factory.sim.replan.ReplanRound):
+what it ran, how far MuJoCo's cube ended from the plan's, where it lay on the palm; summarised as
+how often each primitive missed in MuJoCo (more than 1 cm or 0.2 rad from its planned end) and
+how the failing runs ended. The last line is one JSON object.
 """
 
 from __future__ import annotations
@@ -59,6 +62,7 @@ def _one(args):
     task_name, split, seed = args
     from dataclasses import replace
 
+    from factory import se3
     from factory.contact import ContactModel
     from factory.sim.demo import make_demo
     from factory.sim.mujoco_model import build_mujoco_world
@@ -77,6 +81,18 @@ def _one(args):
     elif stopped == "goal":  # the planner's own test (half the thresholds) passed, the task's did not
         stopped = "final adjustment"
     s = d.summary(task)
+    rounds = []
+    for r in d.no_reset_rounds:
+        dp, dr = se3.pose_errors(r.executed, r.planned)
+        rounds.append(
+            {
+                "ran": r.ran,
+                "reject": r.reject,
+                "miss": bool(dp > MISS[0] or dr > MISS[1]),
+                "mujoco_vs_plan": [round(dp, 4), round(dr, 3)],
+                "at": [round(float(x), 4) for x in r.executed[:2] - task.init_pose[:2]],
+            }
+        )
     return {
         "seed": seed,
         "path": info["path"],
@@ -93,7 +109,29 @@ def _one(args):
         "no_reset_success": bool(nr is not None and nr.success),
         "no_reset_errors": None if nr is None else [round(nr.position_error, 4), round(nr.orientation_error, 3)],
         "no_reset_plans": d.no_reset_plans,
+        "no_reset_ended": _ended(nr, rounds),
+        "rounds": rounds,
     }
+
+
+# m, rad between MuJoCo's cube and the plan's at the end of a round: a primitive that missed (the
+# library's own check, factory.sim.primitives.validate)
+MISS = (0.01, 0.2)
+
+
+def _ended(nr, rounds: list[dict]) -> str:
+    """How a run without resets ended: "goal", or why not."""
+    if nr is None:
+        return "start never connected"
+    if nr.success:
+        return "goal"
+    if not nr.accepted:
+        return "not accepted (bounds, tilt or divergence)"
+    if rounds and rounds[-1]["reject"]:
+        return "the last plan made again did not connect"
+    if len(rounds) >= 8:
+        return "out of plans"
+    return "short of the goal"
 
 
 def main() -> None:
@@ -134,8 +172,16 @@ def main() -> None:
             "median_plan_seconds": float(np.median([r["plan_seconds"] for r in rows])),
             "median_rollout_seconds": float(np.median([r["rollout_seconds"] for r in rows])),
             "stopped_at": dict(Counter(r["stopped_at"] for r in rows if r["stopped_at"] != "none")),
+            "no_reset_ended": dict(Counter(r["no_reset_ended"] for r in rows)),
+            "mujoco_misses": {
+                k: [sum(x["miss"] for x in ran), len(ran)]
+                for k in sorted({x["ran"] for r in rows for x in r["rounds"]})
+                for ran in [[x for r in rows for x in r["rounds"] if x["ran"] == k and not x["reject"]]]
+            },
         }
     )
+    print("runs without resets, how they ended:", report["no_reset_ended"])
+    print("rounds that missed in MuJoCo / rounds run, by what they ran:", report["mujoco_misses"])
     load(report, "end")
     print(json.dumps(report))
 

@@ -255,3 +255,33 @@ def test_a_start_on_the_wrist_side_begins_with_the_pitch_built_from_there(task):
     assert _wrist_start(task, at(0.025), cfg, both) == "wrist1"
     assert _wrist_start(task, at(0.03), cfg, both) == "wrist1"  # the furthest there is
     assert _wrist_start(task, at(0.025), cfg, both - {"wrist1"}) == "wrist0"  # a pitch the build left out
+
+
+def test_a_run_without_resets_records_each_plan_it_made(task, cm, small_library):
+    """execute_replanning's rounds (what bench/roadmap.py reports): one per plan made, each naming
+    what it ran, the pose its plan ended at and the pose MuJoCo left the cube at."""
+    from factory.planning.plan import Plan
+    from factory.sim.replan import execute_replanning
+
+    _, _, lib = small_library
+    segs = lib.get("yaw-", "canonical").anchored(task.init_pose)
+    start = np.concatenate([task.init_pose, task.park])
+    first = Plan("roadmap", start, segs, True, 0, {"made": ["yaw-"], "boundaries": [len(segs)], "stage": "goal"})
+    refused = {"stage": "connect", "reject": "the start connection did not arrive"}
+    asked = []
+
+    def replan(state):
+        asked.append(state)
+        return Plan("roadmap", state, (), False, 0, refused)
+
+    rounds: list = []
+    goal = replace(task, goal=se3.yaw_goal(task.init_pose, 1.0))  # beyond one 45 degree yaw: not met by the first
+    out, n = execute_replanning(
+        goal, build_mujoco_world(task.scene), first, replan, RolloutConfig(), cm, rounds_out=rounds
+    )
+    assert n == len(rounds) == 2 and len(asked) == 1
+    assert rounds[0].ran == "yaw-" and rounds[0].reject is None and rounds[0].stage == "goal"
+    np.testing.assert_array_equal(rounds[0].planned, segs[-1].q[-1][:7])
+    np.testing.assert_array_equal(rounds[0].executed, asked[0][:7])  # the next plan starts where MuJoCo left the cube
+    assert rounds[1].ran == "whole" and rounds[1].reject == refused["reject"]
+    np.testing.assert_array_equal(rounds[1].executed, out.final_state[:7])

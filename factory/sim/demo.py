@@ -14,7 +14,7 @@ from factory.planning.plan import Plan
 from factory.planning.registry import PLANNERS, task_settings
 from factory.sim.mujoco_model import MujocoWorld, build_mujoco_world
 from factory.sim.primitives import prepare_roadmap
-from factory.sim.replan import execute_replanning
+from factory.sim.replan import ReplanRound, execute_replanning
 from factory.sim.rollout import NoResetOutcome, Rollout, RolloutConfig, execute_without_resets, rollout_plan
 from factory.tasks import Task
 from factory.tasks.base import Split
@@ -89,6 +89,7 @@ class DemoResult:
     # the plans that run was made of (the roadmap plans again at each primitive boundary).
     no_reset: NoResetOutcome | None = None
     no_reset_plans: int = 0
+    no_reset_rounds: tuple[ReplanRound, ...] = ()  # each of those plans' run (factory.sim.replan)
 
     def summary(self, task: Task) -> dict:
         task = replace(task, goal=self.goal)
@@ -185,13 +186,21 @@ def make_demo(
     t1 = time.perf_counter()
     ro = rollout_plan(task, world, plan, rollout_cfg, cm)
     nr, rounds = None, 0
+    runs: list[ReplanRound] = []
     if no_reset and not plan.info.get("reject"):  # (a plan that is no demo is not run again)
         regrasp = entry.execution_regrasp(cm, task, cfg) if entry.execution_regrasp is not None else None
         if entry.replans_without_resets:
             nr, rounds = execute_replanning(
-                task, world, plan, lambda state: entry.plan(cm, task, state, rng, cfg), rollout_cfg, cm, regrasp
+                task,
+                world,
+                plan,
+                lambda state: entry.plan(cm, task, state, rng, cfg),
+                rollout_cfg,
+                cm,
+                regrasp,
+                rounds_out=runs,
             )
         else:
             nr, rounds = execute_without_resets(task, world, plan, rollout_cfg, cm, regrasp), 1
     t2 = time.perf_counter()
-    return DemoResult(planner, seed, plan, ro, t1 - t0, t2 - t1, goal, nr, rounds)
+    return DemoResult(planner, seed, plan, ro, t1 - t0, t2 - t1, goal, nr, rounds, tuple(runs))

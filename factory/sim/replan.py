@@ -12,7 +12,7 @@ when the goal is met, a plan is empty, or `max_rounds` plans were made.
 from __future__ import annotations
 
 from collections.abc import Callable
-from dataclasses import replace
+from dataclasses import dataclass, replace
 
 import numpy as np
 
@@ -21,6 +21,17 @@ from factory.planning.plan import Plan
 from factory.sim.mujoco_model import MujocoWorld
 from factory.sim.rollout import NoResetOutcome, RolloutConfig, chunk_plan, execute_chunks_without_resets
 from factory.tasks import Task
+
+
+@dataclass(frozen=True)
+class ReplanRound:
+    """One plan's run in `execute_replanning`: what it ran and where MuJoCo left the cube."""
+
+    ran: str  # the plan's first primitive (run up to its end), or "whole" (a plan with none left)
+    stage: str  # the plan's Plan.info["stage"] (where the planner says it stopped)
+    reject: str | None  # the plan's Plan.info["reject"]: a plan that is no demo (its connection did not arrive)
+    planned: np.ndarray  # the object's planned pose at the end of what ran
+    executed: np.ndarray  # MuJoCo's object pose there
 
 
 def execute_replanning(
@@ -32,10 +43,12 @@ def execute_replanning(
     cm: ContactModel | None = None,
     regrasp: Callable[[np.ndarray, np.ndarray], np.ndarray] | None = None,
     max_rounds: int = 8,
+    rounds_out: list[ReplanRound] | None = None,
 ) -> tuple[NoResetOutcome, int]:
     """Run `plan` from its start without resets, planning again with `replan(executed state)` at
     each primitive boundary; the outcome over the whole run (as execute_without_resets reports
-    it) and how many plans were made in all."""
+    it) and how many plans were made in all. `rounds_out`: a list that receives each plan's
+    ReplanRound, for a look at where such runs fail (bench/roadmap.py --rounds)."""
     n_o = world.n_obj_q
     q0 = np.asarray(plan.q0, float)
     reset, rounds = True, 1
@@ -48,6 +61,17 @@ def execute_replanning(
             task, world, chunk_plan(replace(plan, segments=segments)), q0, cfg, cm, regrasp, reset
         )
         parts.append(out)
+        if rounds_out is not None:
+            made = plan.info.get("made") or []
+            rounds_out.append(
+                ReplanRound(
+                    made[0] if cut and not last and made else "whole",
+                    str(plan.info.get("stage", "")),
+                    plan.info.get("reject"),
+                    np.array(segments[-1].q[-1][:n_o] if segments else q0[:n_o], float),
+                    np.array(out.final_state[:n_o], float),
+                )
+            )
         # A plan run whole (its final adjustment) that left the goal unmet is planned again too:
         # MuJoCo's pushes fall short of the planned ones by a few hundredths of a radian each.
         if last or out.reached_goal or not out.accepted or not segments:
