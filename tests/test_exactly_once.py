@@ -275,11 +275,14 @@ def test_a_cancelled_resumed_job_waiting_for_a_slot_ends_cancelled(planned_shard
         ids.reverse()
     assert db.existing(ids[1])["state"] == JobState.RUNNING
     assert mgr.cancel(ids[1])["id"] == ids[1]
+    staging = Path(home) / "staging" / ids[1]
     deadline = time.monotonic() + 10
-    while db.existing(ids[1])["state"] != JobState.CANCELLED and time.monotonic() < deadline:
+    # The waiting thread marks the row CANCELLED, then removes the staging (JobManager._cancelled):
+    # both within the deadline.
+    while (db.existing(ids[1])["state"] != JobState.CANCELLED or staging.exists()) and time.monotonic() < deadline:
         time.sleep(0.05)
     assert db.existing(ids[1])["state"] == JobState.CANCELLED
-    assert not (Path(home) / "staging" / ids[1]).exists()
+    assert not staging.exists()
     hold.gate.set()
     _wait_done(mgr)
     assert db.existing(ids[0])["state"] == JobState.SUCCEEDED
