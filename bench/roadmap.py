@@ -134,6 +134,18 @@ def _ended(nr, rounds: list[dict]) -> str:
     return "short of the goal"
 
 
+def _misses(rows: list[dict]) -> dict[str, list[int]]:
+    """Per primitive a round ran: [rounds that missed in MuJoCo, rounds run] (refused plans left out)."""
+    out: dict[str, list[int]] = {}
+    for r in rows:
+        for x in r["rounds"]:
+            if not x["reject"]:
+                counts = out.setdefault(x["ran"], [0, 0])
+                counts[0] += int(x["miss"])
+                counts[1] += 1
+    return dict(sorted(out.items()))
+
+
 def main() -> None:
     p = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     p.add_argument("--task", default="allegro_hand_easy")
@@ -173,11 +185,7 @@ def main() -> None:
             "median_rollout_seconds": float(np.median([r["rollout_seconds"] for r in rows])),
             "stopped_at": dict(Counter(r["stopped_at"] for r in rows if r["stopped_at"] != "none")),
             "no_reset_ended": dict(Counter(r["no_reset_ended"] for r in rows)),
-            "mujoco_misses": {
-                k: [sum(x["miss"] for x in ran), len(ran)]
-                for k in sorted({x["ran"] for r in rows for x in r["rounds"]})
-                for ran in [[x for r in rows for x in r["rounds"] if x["ran"] == k and not x["reject"]]]
-            },
+            "mujoco_misses": _misses(rows),
         }
     )
     print("runs without resets, how they ended:", report["no_reset_ended"])

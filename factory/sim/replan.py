@@ -48,7 +48,7 @@ def execute_replanning(
     """Run `plan` from its start without resets, planning again with `replan(executed state)` at
     each primitive boundary; the outcome over the whole run (as execute_without_resets reports
     it) and how many plans were made in all. `rounds_out`: a list that receives each plan's
-    ReplanRound, for a look at where such runs fail (bench/roadmap.py --rounds)."""
+    ReplanRound, for a look at where such runs fail (bench/roadmap.py reports them)."""
     n_o = world.n_obj_q
     q0 = np.asarray(plan.q0, float)
     reset, rounds = True, 1
